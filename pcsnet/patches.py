@@ -1,0 +1,175 @@
+"""Patches: seed placement, Voronoi cells, fixed-size patch extraction and the patch frame.
+
+A patch is the Voronoi cell of a seed (each point belongs to its nearest seed). The network
+sees exactly ``n`` points per patch, expressed in the patch frame: centred at the seed and
+scaled so that the farthest patch point is at distance 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.sampling import as_points, farthest_point_sampling
+
+# FPS over more than this many points runs on a random subsample (keeps seeding ~linear in N)
+SEED_SUBSAMPLE = 200_000
+
+
+def fps_seeds(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Indices ``(k,) int64`` of k patch seeds by FPS; on clouds larger than
+    ``SEED_SUBSAMPLE`` FPS runs on a random subsample of that size (the seeds still index
+    ``points : (N, 3)``), so the cost stays about linear in N."""
+    pts = as_points(points)
+    n = len(pts)
+    if not 0 < k <= n:
+        raise ValueError(f"number of seeds must be in [1, {n}], got {k}")
+    if n <= SEED_SUBSAMPLE or k * 4 > SEED_SUBSAMPLE:
+        return farthest_point_sampling(pts, k, seed)
+    sub = np.sort(np.random.default_rng(seed).choice(n, SEED_SUBSAMPLE, replace=False))
+    return sub[farthest_point_sampling(pts[sub], k, seed)]
+
+
+def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Cell label ``(N,) int64`` of each point of ``points : (N, 3)``: the index of its nearest
+    row of ``seeds : (K, 3)`` (ties go to the lower index, as the KD-tree returns them)."""
+    pts = as_points(points)
+    sd = as_points(seeds, "seeds")
+    return cKDTree(sd).query(pts, k=1, workers=-1)[1].astype(np.int64)
+
+
+def voronoi_assign_weighted(points: np.ndarray, seeds: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Multiplicatively weighted Voronoi cells: point → argmin_j |p - s_j| / r_j, using the
+    ``radii : (K,)`` of the seeds (Poisson-disk radii in adaptive mode: small radius, small
+    cell). Candidates come from the 8 nearest seeds. Returns ``(N,) int64``."""
+    pts = as_points(points)
+    sd = as_points(seeds, "seeds")
+    r = np.asarray(radii, dtype=np.float64)
+    if r.shape != (len(sd),) or not np.all(r > 0):
+        raise ValueError(f"radii must be ({len(sd)},) positive, got {r.shape}")
+    kk = min(8, len(sd))
+    dist, idx = cKDTree(sd).query(pts, k=kk, workers=-1)
+    if kk == 1:
+        return idx.astype(np.int64)
+    best = np.argmin(dist / r[idx], axis=1)
+    return idx[np.arange(len(pts)), best].astype(np.int64)
+
+
+def cells(labels: np.ndarray, k: int) -> list[np.ndarray]:
+    """Split point indices by cell label: ``cells(labels)[j]`` is the sorted ``int64`` index
+    array of the points in cell j (possibly empty)."""
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(k + 1))
+    return [order[bounds[j] : bounds[j + 1]] for j in range(k)]
+
+
+@dataclass(frozen=True)
+class PatchFrame:
+    """``x_patch = (x - center) / scale`` for one patch."""
+
+    center: np.ndarray  # (3,)
+    scale: float
+
+
+def pick_fixed(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Exactly n entries of ``index``: a random subset without replacement when it has at
+    least n, otherwise all of them followed by random repeats (padding)."""
+    if len(index) == 0:
+        raise ValueError("cannot build a patch from an empty cell")
+    if len(index) >= n:
+        return index[rng.choice(len(index), n, replace=False)]
+    pad = index[rng.integers(0, len(index), n - len(index))]
+    return np.concatenate([index, pad])
+
+
+def patch_frame(patch: np.ndarray, center: np.ndarray) -> PatchFrame:
+    """Frame centred at ``center : (3,)`` whose unit is the distance to the farthest point of
+    ``patch : (n, 3)`` (a tiny floor keeps a degenerate patch finite)."""
+    c = np.asarray(center, dtype=np.float64)
+    scale = float(np.sqrt(((patch - c) ** 2).sum(axis=1).max()))
+    return PatchFrame(center=c, scale=max(scale, 1e-9))
+
+
+def extract_patches(
+    points: np.ndarray,
+    seed_points: np.ndarray,
+    labels: np.ndarray,
+    n: int,
+    seed: int,
+    halo: int = 0,
+) -> tuple[np.ndarray, list[PatchFrame], np.ndarray]:
+    """Fixed-size network inputs for every cell.
+
+    points : (N, 3), seed_points : (K, 3), labels : (N,) cell of each point. With
+    ``halo == 0`` the n points are drawn from the seed's own cell; with ``halo > 0`` they are
+    drawn from the seed's ``n + halo`` nearest points (context across the cell border).
+    Returns ``batch : (K, n, 3) float32`` in each patch frame, the frames, and
+    ``index : (K, n) int64`` of the chosen points in ``points``. Empty cells (possible only
+    for weighted cells) fall back to the seed's nearest points.
+    """
+    pts = as_points(points)
+    sd = as_points(seed_points, "seed_points")
+    k = len(sd)
+    rng = np.random.default_rng(seed)
+    groups = cells(np.asarray(labels, dtype=np.int64), k)
+    tree = None
+    batch = np.empty((k, n, 3), dtype=np.float32)
+    index = np.empty((k, n), dtype=np.int64)
+    frames: list[PatchFrame] = []
+    for j in range(k):
+        cell = groups[j]
+        if halo > 0 or len(cell) == 0:
+            if tree is None:
+                tree = cKDTree(pts)
+            want = min(len(pts), n + halo if halo > 0 else n)
+            cell = np.sort(np.atleast_1d(tree.query(sd[j], k=want)[1]).astype(np.int64))
+        chosen = pick_fixed(cell, n, rng)
+        patch = pts[chosen]
+        frame = patch_frame(patch, sd[j])
+        batch[j] = (patch - frame.center) / frame.scale
+        index[j] = chosen
+        frames.append(frame)
+    return batch, frames, index
+
+
+def poisson_disk_seeds(
+    points: np.ndarray, radii: np.ndarray, seed: int, max_seeds: int | None = None
+) -> np.ndarray:
+    """Saliency-weighted Poisson-disk seed placement (adaptive mode).
+
+    points : (N, 3); radii : (N,) the disk radius wanted at each point (small where the
+    surface has detail). Points are visited in a random order (``seed``) and a point becomes a
+    seed when no earlier seed lies within ``min(r_p, r_s)`` of it. Returns ``(K,) int64``.
+    """
+    pts = as_points(points)
+    r = np.asarray(radii, dtype=np.float64)
+    if r.shape != (len(pts),) or not np.all(r > 0):
+        raise ValueError(f"radii must be ({len(pts)},) positive, got {r.shape}")
+    order = np.random.default_rng(seed).permutation(len(pts))
+    rmax = float(r.max())
+    cell = rmax
+    grid: dict[tuple[int, int, int], list[int]] = {}
+    chosen: list[int] = []
+    keys = np.floor(pts / cell).astype(np.int64)
+    offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+    for i in order:
+        kx, ky, kz = keys[i]
+        p, ri = pts[i], r[i]
+        ok = True
+        for dx, dy, dz in offsets:
+            for j in grid.get((kx + dx, ky + dy, kz + dz), ()):
+                lim = min(ri, r[j])
+                d = pts[j] - p
+                if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < lim * lim:
+                    ok = False
+                    break
+            if not ok:
+                break
+        if ok:
+            grid.setdefault((int(kx), int(ky), int(kz)), []).append(int(i))
+            chosen.append(int(i))
+            if max_seeds is not None and len(chosen) >= max_seeds:
+                break
+    return np.asarray(chosen, dtype=np.int64)

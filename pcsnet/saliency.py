@@ -1,0 +1,68 @@
+"""Geometric point saliency (paper Eq. 14-15).
+
+``s_i`` is the distance of point i to the least-squares plane of its k nearest neighbours;
+``ŝ_i`` is the Gaussian-weighted average of ``s`` over the same neighbourhood with width h.
+Both are computed in the unit-sphere frame of the cloud, so h = 0.01 means 1% of its radius.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pcsnet.sampling import as_points, knn, unit_sphere_frame
+
+_CHUNK = 65536
+
+
+def plane_distance(points: np.ndarray, k: int = 20) -> np.ndarray:
+    """Raw saliency ``s : (N,) float64`` (Eq. 14): distance from each point of
+    ``points : (N, 3)`` to the least-squares plane of its k nearest neighbours (the point
+    itself excluded from the fit). Distances are in the units of ``points``."""
+    pts = as_points(points)
+    if len(pts) <= k:
+        raise ValueError(f"need more than k={k} points, got {len(pts)}")
+    _, idx = knn(pts, pts, k + 1)
+    out = np.empty(len(pts))
+    for lo in range(0, len(pts), _CHUNK):
+        hi = min(lo + _CHUNK, len(pts))
+        nb = pts[idx[lo:hi, 1:]]  # (c, k, 3)
+        centroid = nb.mean(axis=1)
+        centered = nb - centroid[:, None, :]
+        cov = np.einsum("cki,ckj->cij", centered, centered)
+        # the plane normal is the eigenvector of the smallest eigenvalue
+        _, vecs = np.linalg.eigh(cov)
+        normal = vecs[:, :, 0]
+        out[lo:hi] = np.abs(((pts[lo:hi] - centroid) * normal).sum(axis=1))
+    return out
+
+
+def smooth_saliency(points: np.ndarray, s: np.ndarray, k: int = 20, h: float = 0.01) -> np.ndarray:
+    """Smoothed saliency ``ŝ : (N,)`` (Eq. 15): Gaussian-weighted mean of ``s : (N,)`` over the
+    k nearest neighbours (the point itself included) with weights exp(-d²/h²)."""
+    pts = as_points(points)
+    s = np.asarray(s, dtype=np.float64)
+    if s.shape != (len(pts),):
+        raise ValueError(f"s must have shape ({len(pts)},), got {s.shape}")
+    dist, idx = knn(pts, pts, k)
+    w = np.exp(-(dist**2) / (h * h))
+    return (w * s[idx]).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-300)
+
+
+def saliency(points: np.ndarray, k: int = 20, h: float = 0.01) -> np.ndarray:
+    """Smoothed saliency ``ŝ : (N,) float64`` of ``points : (N, 3)`` computed in the
+    unit-sphere frame of the cloud (Eq. 14 then Eq. 15)."""
+    unit = unit_sphere_frame(points).forward(as_points(points))
+    return smooth_saliency(unit, plane_distance(unit, k), k, h)
+
+
+def plane_distance_naive(points: np.ndarray, k: int = 20) -> np.ndarray:
+    """Per-point loop twin of :func:`plane_distance` (brute-force neighbours, SVD fit)."""
+    pts = as_points(points)
+    out = np.empty(len(pts))
+    for i, p in enumerate(pts):
+        d = ((pts - p) ** 2).sum(axis=1)
+        nb = pts[np.argsort(d, kind="stable")[1 : k + 1]]
+        c = nb.mean(axis=0)
+        normal = np.linalg.svd(nb - c)[2][-1]
+        out[i] = abs(np.dot(p - c, normal))
+    return out

@@ -1,0 +1,204 @@
+"""Point sampling primitives: normalization, surface sampling, farthest point sampling, kNN.
+
+NumPy/SciPy only (fpsample, a compiled FPS, is used when importable). Every random
+function takes an explicit ``seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    """Validate ``points : (N, 3)`` float array and return it as contiguous float64."""
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class SphereFrame:
+    """A similarity transform ``x_unit = (x - center) / scale`` to the unit sphere."""
+
+    center: np.ndarray  # (3,) float64
+    scale: float
+
+    def forward(self, points: np.ndarray) -> np.ndarray:
+        """Map ``points : (N, 3)`` into the unit-sphere frame."""
+        return (np.asarray(points, dtype=np.float64) - self.center) / self.scale
+
+    def inverse(self, points: np.ndarray) -> np.ndarray:
+        """Map ``points : (N, 3)`` from the unit-sphere frame back to the original frame."""
+        return np.asarray(points, dtype=np.float64) * self.scale + self.center
+
+
+def unit_sphere_frame(points: np.ndarray) -> SphereFrame:
+    """Frame that puts the bounding-box centre of ``points : (N, 3)`` at the origin and the
+    farthest point at distance 1 (the bounding sphere about that centre)."""
+    pts = as_points(points)
+    if len(pts) == 0:
+        raise ValueError("points must not be empty")
+    center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    scale = float(np.sqrt(((pts - center) ** 2).sum(axis=1).max()))
+    if not np.isfinite(scale) or scale <= 0:
+        scale = 1.0
+    return SphereFrame(center=center, scale=scale)
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, n: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted i.i.d. random samples on a triangle mesh.
+
+    vertices : (V, 3) float, faces : (F, 3) int. Returns ``points : (n, 3) float64`` and
+    ``face_index : (n,) int64`` (the triangle each sample lies on).
+    """
+    v = as_points(vertices, "vertices")
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"faces must have shape (F, 3) with F > 0, got {f.shape}")
+    if n <= 0:
+        raise ValueError(f"n must be positive, got {n}")
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise ValueError("mesh has zero surface area")
+    rng = np.random.default_rng(seed)
+    face_index = rng.choice(len(f), size=n, p=area / total)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    a, b, c = tri[face_index, 0], tri[face_index, 1], tri[face_index, 2]
+    pts = (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+    return pts, face_index
+
+
+def farthest_point_sampling(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Indices of ``k`` points chosen by farthest point sampling.
+
+    points : (N, 3) float. Returns ``(k,) int64`` indices, the first chosen at random with
+    ``seed``. Uses fpsample's bucket KD-line FPS when available (150K → 15K in ~0.1 s),
+    else the exact O(N·k) NumPy loop :func:`farthest_point_sampling_naive`.
+    """
+    pts = as_points(points)
+    n = len(pts)
+    if not 0 < k <= n:
+        raise ValueError(f"k must be in [1, {n}], got {k}")
+    start = int(np.random.default_rng(seed).integers(n))
+    if k == n:
+        return np.random.default_rng(seed).permutation(n).astype(np.int64)
+    try:
+        import fpsample
+    except ImportError:  # pragma: no cover - fpsample is a runtime dependency
+        return farthest_point_sampling_naive(pts, k, seed)
+    height = 7 if n > 4096 else 5
+    idx = fpsample.bucket_fps_kdline_sampling(pts.astype(np.float32), k, h=height, start_idx=start)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def farthest_point_sampling_naive(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Exact FPS, O(N·k): the obviously-correct twin of :func:`farthest_point_sampling`."""
+    pts = as_points(points)
+    n = len(pts)
+    if not 0 < k <= n:
+        raise ValueError(f"k must be in [1, {n}], got {k}")
+    idx = np.empty(k, dtype=np.int64)
+    idx[0] = int(np.random.default_rng(seed).integers(n))
+    dist = ((pts - pts[idx[0]]) ** 2).sum(axis=1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, ((pts - pts[idx[i]]) ** 2).sum(axis=1))
+    return idx
+
+
+def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """k nearest neighbours of each query among ``points`` (KD-tree).
+
+    points : (N, 3), queries : (Q, 3). Returns ``dist : (Q, k) float64`` (Euclidean, not
+    squared) and ``idx : (Q, k) int64``, sorted by distance. A query that is itself in
+    ``points`` gets itself as its first neighbour.
+    """
+    pts = as_points(points)
+    q = as_points(queries, "queries")
+    if not 0 < k <= len(pts):
+        raise ValueError(f"k must be in [1, {len(pts)}], got {k}")
+    dist, idx = cKDTree(pts).query(q, k=k, workers=-1)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    return dist, idx.astype(np.int64)
+
+
+def knn_naive(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force twin of :func:`knn` (O(N·Q) memory: small inputs only)."""
+    pts = as_points(points)
+    q = as_points(queries, "queries")
+    d2 = ((q[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+    idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return np.sqrt(np.take_along_axis(d2, idx, axis=1)), idx.astype(np.int64)
+
+
+def nearest_neighbor_spacing(points: np.ndarray) -> np.ndarray:
+    """Distance of each point of ``points : (N, 3)`` to its nearest other point, ``(N,)``."""
+    dist, _ = knn(points, points, 2)
+    return dist[:, 1]
+
+
+def spacing_cv(points: np.ndarray) -> float:
+    """Coefficient of variation (std / mean) of the nearest-neighbour spacing: 0 is perfectly
+    regular; i.i.d. samples score about 0.5."""
+    s = nearest_neighbor_spacing(points)
+    return float(s.std() / max(s.mean(), 1e-12))
+
+
+def dedupe(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
+    """Indices of the first occurrence of each distinct point of ``points : (N, 3)``.
+
+    With ``tol == 0`` exact duplicates are removed; otherwise points closer than ``tol`` to an
+    earlier kept point are dropped. Returned indices are sorted.
+    """
+    pts = as_points(points)
+    if tol <= 0:
+        _, first = np.unique(pts, axis=0, return_index=True)
+        return np.sort(first).astype(np.int64)
+    pairs = cKDTree(pts).query_pairs(tol, output_type="ndarray")
+    keep = np.ones(len(pts), dtype=bool)
+    if len(pairs):
+        # drop the later index of each close pair, unless that one was dropped already
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        for i, j in pairs:
+            if keep[i]:
+                keep[j] = False
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -> np.ndarray:
+    """Return exactly ``m`` points: trim ``candidates : (C, 3)`` by FPS when C > m, or fill
+    from ``points : (N, 3)`` by FPS seeded with the candidates when C < m (the fill takes the
+    input points farthest from everything kept so far). Result ``(m, 3) float64``."""
+    pts = as_points(points)
+    cand = as_points(candidates, "candidates")
+    if m <= 0:
+        raise ValueError(f"m must be positive, got {m}")
+    if len(cand) > m:
+        return cand[farthest_point_sampling(cand, m, seed)]
+    if len(cand) == m:
+        return cand
+    need = m - len(cand)
+    if len(pts) < need:
+        raise ValueError(f"cannot fill to {m} points from {len(pts)} inputs")
+    if len(cand) == 0:
+        return pts[farthest_point_sampling(pts, m, seed)]
+    # greedy fill: repeatedly add the input point farthest from the current set
+    dist = cKDTree(cand).query(pts, k=1, workers=-1)[0] ** 2
+    extra = np.empty(need, dtype=np.int64)
+    for i in range(need):
+        j = int(np.argmax(dist))
+        extra[i] = j
+        dist = np.minimum(dist, ((pts - pts[j]) ** 2).sum(axis=1))
+    return np.concatenate([cand, pts[extra]], axis=0)

@@ -1,0 +1,195 @@
+"""Training patches: mesh → unit sphere → random surface samples → FPS seeds + Voronoi cells
+→ n random points per cell, stored clean in each patch frame and cached as npz.
+
+Noise and rotation are added on the fly (``augment``), so the cache holds clean targets only.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+from pcsnet.saliency import saliency
+from pcsnet.sampling import sample_surface, unit_sphere_frame
+
+DATA_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+CACHE_VERSION = 2
+
+
+@dataclass
+class DataConfig:
+    """How patches are cut; every field enters the cache key."""
+
+    data_dir: str = str(DATA_DIR)
+    points_per_mesh: int = 150_000
+    patches_per_mesh: int = 235  # ceil(15K / m) at m = 64: 10% simplification
+    n: int = 512
+    with_saliency: bool = False
+    max_meshes: int | None = None  # for quick runs
+    synthetic: bool = False  # smoke runs: sphere/torus/box made in code, no shared data
+    seed: int = 0
+    val_patches_per_mesh: int = 24
+    noise_max: float = 0.02  # input-only Gaussian noise std, in units of the mesh radius
+    val_noise: float = 0.01
+
+
+@dataclass
+class PatchSet:
+    """Clean patches in patch frames plus what is needed to map them back."""
+
+    clean: np.ndarray  # (P, n, 3) float32, patch frame
+    scale: np.ndarray  # (P,) float32: patch radius in the mesh's unit-sphere frame
+    center: np.ndarray  # (P, 3) float32: patch centre in the mesh's unit-sphere frame
+    mesh_id: np.ndarray  # (P,) int32
+    saliency: np.ndarray | None = None  # (P, n) float32
+    names: list[str] = field(default_factory=list)
+
+
+def split_files(data_dir: str | Path, split: str) -> list[Path]:
+    """Mesh files of one split of the shared manifest, sorted by name."""
+    root = Path(data_dir)
+    with open(root / "manifest.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["split"] == split and r["kind"] == "mesh"]
+    return sorted(root / r["file"] for r in rows)
+
+
+def split_hash(files: list[Path]) -> str:
+    """sha256 over the names and bytes of the files of a split (first 16 hex digits)."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def synthetic_meshes() -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Small shapes made in code for smoke runs and tests."""
+    import trimesh
+
+    shapes = [
+        ("sphere", trimesh.creation.icosphere(subdivisions=3)),
+        ("torus", trimesh.creation.torus(major_radius=1.0, minor_radius=0.35)),
+        ("box", trimesh.creation.box(extents=(1.0, 0.7, 0.5))),
+    ]
+    return [(name, np.asarray(m.vertices), np.asarray(m.faces)) for name, m in shapes]
+
+
+def load_meshes(cfg: DataConfig, split: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, vertices, faces) of the split, or the synthetic shapes."""
+    import trimesh
+
+    if cfg.synthetic:
+        return synthetic_meshes()
+    files = split_files(cfg.data_dir, split)
+    if cfg.max_meshes:
+        files = files[: cfg.max_meshes]
+    out = []
+    for f in files:
+        mesh = trimesh.load(f, process=False, force="mesh")
+        out.append((f.stem, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)))
+    return out
+
+
+def mesh_patches(
+    vertices: np.ndarray, faces: np.ndarray, cfg: DataConfig, n_patches: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Clean patches of one mesh in the mesh's unit-sphere frame.
+
+    Returns clean ``(K, n, 3)`` in patch frames, scales ``(K,)``, centres ``(K, 3)`` and the
+    smoothed saliency of the patch points ``(K, n)`` (computed on the whole cloud before
+    cutting, so borders see the same values) when ``cfg.with_saliency``.
+    """
+    frame = unit_sphere_frame(vertices)
+    v = frame.forward(vertices)
+    pts, _ = sample_surface(v, faces, cfg.points_per_mesh, seed)
+    sal = saliency(pts) if cfg.with_saliency else None
+    seeds = fps_seeds(pts, cfg.patches_per_mesh, seed)
+    labels = voronoi_assign(pts, pts[seeds])
+    batch, frames, index = extract_patches(pts, pts[seeds], labels, cfg.n, seed)
+    keep = np.random.default_rng(seed).permutation(len(seeds))[:n_patches]
+    scale = np.array([frames[i].scale for i in keep], dtype=np.float32)
+    center = np.array([frames[i].center for i in keep], dtype=np.float32)
+    s = sal[index[keep]].astype(np.float32) if sal is not None else None
+    return batch[keep], scale, center, s
+
+
+def cache_key(cfg: DataConfig, split: str, files_hash: str) -> str:
+    """Hash of the data and of every field that changes the patches."""
+    blob = json.dumps(
+        {"cfg": asdict(cfg), "split": split, "data": files_hash, "v": CACHE_VERSION}, sort_keys=True
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def build_patches(cfg: DataConfig, split: str, cache_dir: Path, progress=None) -> PatchSet:
+    """All patches of a split, read from the npz cache when its key matches."""
+    files_hash = "synthetic" if cfg.synthetic else split_hash(split_files(cfg.data_dir, split))
+    key = cache_key(cfg, split, files_hash)
+    path = Path(cache_dir) / f"{split}-{key}.npz"
+    if path.is_file():
+        z = np.load(path, allow_pickle=False)
+        return PatchSet(
+            clean=z["clean"],
+            scale=z["scale"],
+            center=z["center"],
+            mesh_id=z["mesh_id"],
+            saliency=z["saliency"] if "saliency" in z.files else None,
+            names=[str(x) for x in z["names"]],
+        )
+    meshes = load_meshes(cfg, split)
+    per_mesh = cfg.patches_per_mesh if split == "train" else cfg.val_patches_per_mesh
+    parts = []
+    for i, (name, v, f) in enumerate(meshes):
+        parts.append(mesh_patches(v, f, cfg, per_mesh, cfg.seed + 1000 * i + (split != "train")))
+        if progress:
+            progress(i + 1, len(meshes), name)
+    ps = PatchSet(
+        clean=np.concatenate([p[0] for p in parts]),
+        scale=np.concatenate([p[1] for p in parts]),
+        center=np.concatenate([p[2] for p in parts]),
+        mesh_id=np.concatenate([np.full(len(p[0]), i, np.int32) for i, p in enumerate(parts)]),
+        saliency=np.concatenate([p[3] for p in parts]) if cfg.with_saliency else None,
+        names=[m[0] for m in meshes],
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    arrays = dict(
+        clean=ps.clean, scale=ps.scale, center=ps.center, mesh_id=ps.mesh_id, names=np.array(ps.names)
+    )
+    if ps.saliency is not None:
+        arrays["saliency"] = ps.saliency
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+    return ps
+
+
+def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
+    """``(count, 3, 3)`` uniformly random rotation matrices (QR of Gaussian matrices)."""
+    q, r = np.linalg.qr(rng.normal(size=(count, 3, 3)))
+    q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    det = np.linalg.det(q)
+    q[det < 0, :, 0] *= -1
+    return q
+
+
+def augment(
+    clean: np.ndarray, scale: np.ndarray, noise_max: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy input and clean target for a batch of patches ``clean : (B, n, 3)``.
+
+    Each patch gets one random rotation (both sides) and Gaussian noise of std drawn from
+    U[0, noise_max] in the mesh's unit-sphere frame (so divided by the patch ``scale``), on
+    the input only. Returns ``(noisy, target)`` float32.
+    """
+    b = len(clean)
+    rot = random_rotations(b, rng)
+    target = np.einsum("bij,bnj->bni", rot, clean)
+    sigma = rng.uniform(0.0, noise_max, size=b) / np.maximum(scale, 1e-9)
+    noisy = target + rng.normal(size=target.shape) * sigma[:, None, None]
+    return noisy.astype(np.float32), target.astype(np.float32)

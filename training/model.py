@@ -1,0 +1,166 @@
+"""PCS-Net (paper section 3.2) in PyTorch: feature extractor f, T-Softmax simplification and
+double-scale resampling. Tensors are channels-last: ``(B, n, C)``.
+
+Edge layers use the split form W·[c, nb − c] = W_c·c + W_n·nb: the per-point projections
+run before the neighbour gather, so the (B, n, k, C) edge tensor is only built for the few
+growth channels (same function class as the concatenated edge feature, far less memory).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class ModelConfig:
+    """Sizes of the network; recorded in checkpoints and in the ONNX metadata."""
+
+    n: int = 1024  # points per input patch
+    m: int = 128  # points per output patch
+    k: int = 16  # neighbours in feature space
+    base: int = 24  # width of the first 1x1 layer
+    growth: int = 12  # growth rate of the dense layers
+    layers: int = 3  # dense layers per block
+    blocks: int = 2  # dense blocks
+    compress: int = 48  # width of the compression layer between blocks
+    head: int = 256  # hidden width of the score head
+    saliency_head: bool = False  # adds the saliency regressor (adaptive mode)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)`` (itself first)."""
+    sq = (x * x).sum(-1)
+    d = sq.unsqueeze(2) - 2.0 * torch.bmm(x, x.transpose(1, 2)) + sq.unsqueeze(1)
+    return torch.topk(d, k, dim=-1, largest=False, sorted=True).indices
+
+
+def gather_neighbors(feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``feat : (B, n, C)``, ``idx : (B, n, k)`` → ``(B, n, k, C)``."""
+    b, n, k = idx.shape
+    c = feat.shape[-1]
+    flat = idx.reshape(b, n * k, 1).expand(b, n * k, c)
+    return torch.gather(feat, 1, flat).reshape(b, n, k, c)
+
+
+class DenseEdgeBlock(nn.Module):
+    """MPU-style dense block: kNN in feature space, ``layers`` edge layers with growth rate g
+    and dense concatenation, max over neighbours. ``(B, n, C_in) → (B, n, C_in + layers·g)``."""
+
+    def __init__(self, c_in: int, growth: int, layers: int, k: int) -> None:
+        super().__init__()
+        self.k = k
+        self.center = nn.ModuleList(nn.Linear(c_in, growth) for _ in range(layers))
+        self.neigh = nn.ModuleList(nn.Linear(c_in, growth, bias=False) for _ in range(layers))
+        self.dense = nn.ModuleList(
+            nn.Linear(i * growth, growth, bias=False) for i in range(1, layers)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        idx = knn_indices(x, min(self.k, x.shape[1]))
+        grown: list[torch.Tensor] = []
+        for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
+            z = gather_neighbors(wn(x), idx) + wc(x).unsqueeze(2)
+            if grown:
+                z = z + self.dense[i - 1](torch.cat(grown, dim=-1))
+            grown.append(torch.relu(z))
+        return torch.cat([x, torch.cat(grown, dim=-1).amax(dim=2)], dim=-1)
+
+
+class FeatureExtractor(nn.Module):
+    """f(·): 1x1 layer to ``base`` channels, then dense blocks with compression layers
+    between them; all block outputs concatenated. ``(B, n, 3) → (B, n, out_channels)``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.stem = nn.Linear(3, cfg.base)
+        self.blocks = nn.ModuleList()
+        self.compress = nn.ModuleList()
+        c = cfg.base
+        total = cfg.base
+        for b in range(cfg.blocks):
+            c_in = c if b == 0 else cfg.compress
+            if b > 0:
+                self.compress.append(nn.Linear(c, cfg.compress))
+            self.blocks.append(DenseEdgeBlock(c_in, cfg.growth, cfg.layers, cfg.k))
+            c = c_in + cfg.layers * cfg.growth
+            total += c
+        self.out_channels = total
+
+    def forward(self, pts: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.stem(pts))
+        outs = [x]
+        for b, block in enumerate(self.blocks):
+            inp = x if b == 0 else torch.relu(self.compress[b - 1](x))
+            x = block(inp)
+            outs.append(x)
+        return torch.cat(outs, dim=-1)
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Shared (per-point) MLP with ReLU between layers and a linear last layer."""
+    mods: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        mods.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            mods.append(nn.ReLU())
+    return nn.Sequential(*mods)
+
+
+class PCSNet(nn.Module):
+    """Per-patch PCS-Net. ``forward(P' : (B, n, 3), t) → (Q', R', S)`` with Q', R' ``(B, m, 3)``
+    and the sampling matrix S ``(B, m, n)``.
+
+    S = softmax(F1 / t) over the n points for each of the m rows (the printed Eq. 5 puts t²
+    inside and outside the exponent, which cancels; dividing the logits by t is the
+    temperature softmax it describes: t → 0 makes each row one-hot). ``hard=True`` replaces S
+    by the one-hot of its row-wise argmax (R' ⊂ P' exactly). The same f serves F1, F2 and F3.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.f = FeatureExtractor(cfg)
+        c = self.f.out_channels
+        self.score = mlp([2 * c, cfg.head, cfg.m])
+        self.offset = mlp([2 * c, 128, 128, 64, 3])
+        self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
+
+    def sampling_matrix(self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool) -> torch.Tensor:
+        glob = feat.amax(dim=1, keepdim=True).expand_as(feat)
+        logits = self.score(torch.cat([feat, glob], dim=-1)).transpose(1, 2)  # (B, m, n)
+        if hard:
+            arg = logits.argmax(dim=-1)
+            return torch.nn.functional.one_hot(arg, logits.shape[-1]).to(feat.dtype)
+        return torch.softmax(logits / t, dim=-1)
+
+    def forward(
+        self, pts: torch.Tensor, t: float | torch.Tensor = 0.1, hard: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feat = self.f(pts)  # F1 = F2 = f(P')
+        s = self.sampling_matrix(feat, t, hard)
+        r = torch.bmm(s, pts)  # Eq. 3: R' = S P'
+        fused = torch.cat([torch.bmm(s, feat), self.f(r)], dim=-1)  # Eq. 7
+        q = r + self.offset(fused)  # Eq. 8
+        return q, r, s
+
+    def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:
+        """Saliency regressor (paper Fig. 6): ``(B, n, 3) → (B, n)``."""
+        if self.saliency is None:
+            raise RuntimeError("this model has no saliency head")
+        return self.saliency(self.f(pts)).squeeze(-1)
+
+
+def temperature(fraction: float, start: float = 1.0, end: float = 0.1) -> float:
+    """Annealing of t over training progress ``fraction`` in [0, 1]: ``start`` for the first
+    60%, linear to ``end`` at 80%, then ``end`` (the paper's 1200/1600/2000 epochs)."""
+    if fraction <= 0.6:
+        return start
+    if fraction >= 0.8:
+        return end
+    return start + (end - start) * (fraction - 0.6) / 0.2

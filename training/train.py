@@ -1,0 +1,324 @@
+"""Training loop: config from TOML, cached patches, Adam, T-Softmax annealing, CSV log, val
+metrics each epoch, checkpoints every few minutes and at the end, resume.
+
+An "epoch" here is ``steps_per_epoch`` optimizer steps over patches drawn at random from the
+cached train set (the cache is cut once; noise and rotation are new at every draw).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import subprocess
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from pcsnet.sampling import farthest_point_sampling
+from training.data import DataConfig, PatchSet, augment, build_patches, load_meshes
+from training.losses import total_loss
+from training.model import ModelConfig, PCSNet, temperature
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class RunConfig:
+    name: str = "uniform"
+    steps: int = 6000
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    steps_per_epoch: int = 500
+    checkpoint_minutes: float = 5.0
+    seed: int = 0
+    threads: int = 0  # 0: all cores
+    out_dir: str = "training/checkpoints"
+    cache_dir: str = "training/cache"
+
+
+@dataclass
+class LossConfig:
+    alpha: float = 0.01
+    beta: float = 0.0012
+    rep_radius: float = 0.2  # patch frame (unit radius); about 1.3x the spacing of m=64 points
+    saliency_weighted: bool = False  # adaptive mode: L_sp → L_s (Eq. 13)
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def to_dict(self) -> dict:
+        return {k: asdict(getattr(self, k)) for k in ("run", "model", "data", "loss")}
+
+
+def _fill(cls, values: dict):
+    names = {f.name for f in fields(cls)}
+    unknown = set(values) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
+    return cls(**values)
+
+
+def load_config(path: str | Path) -> Config:
+    """Parse a TOML config with sections [run], [model], [data], [loss]."""
+    with open(path, "rb") as fh:
+        raw = tomllib.load(fh)
+    cfg = Config(
+        run=_fill(RunConfig, raw.get("run", {})),
+        model=_fill(ModelConfig, raw.get("model", {})),
+        data=_fill(DataConfig, raw.get("data", {})),
+        loss=_fill(LossConfig, raw.get("loss", {})),
+    )
+    if cfg.data.n != cfg.model.n:
+        raise ValueError(f"data.n ({cfg.data.n}) must equal model.n ({cfg.model.n})")
+    return cfg
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        )
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+class Validator:
+    """Fixed-seed validation on val patches at ``val_noise``: per-patch Chamfer (unit-sphere
+    frame, squared, symmetric), p2f to the GT mesh, and the coefficient of variation of the
+    nearest-neighbour spacing inside each output patch. FPS of the same noisy patches is
+    scored alongside as a reference."""
+
+    def __init__(self, cfg: Config, val: PatchSet, meshes: list) -> None:
+        rng = np.random.default_rng(12345)
+        self.val = val
+        sigma = cfg.data.val_noise / np.maximum(val.scale, 1e-9)
+        self.noisy = (val.clean + rng.normal(size=val.clean.shape) * sigma[:, None, None]).astype(
+            np.float32
+        )
+        self.scenes = [_surface_query(v, f) for _, v, f in meshes]
+        self.m = cfg.model.m
+        fps_idx = [farthest_point_sampling(p, self.m, 0) for p in self.noisy]
+        self.reference = self.score(np.stack([p[i] for p, i in zip(self.noisy, fps_idx, strict=True)]))
+
+    def score(self, q: np.ndarray) -> dict[str, float]:
+        """Metrics of output patches ``q : (P, m, 3)`` in patch frames."""
+        v = self.val
+        unit = q * v.scale[:, None, None] + v.center[:, None, :]
+        clean = v.clean * v.scale[:, None, None] + v.center[:, None, :]
+        d1 = ((unit[:, :, None] - clean[:, None]) ** 2).sum(-1)
+        chamfer = float((d1.min(2).mean(1) + d1.min(1).mean(1)).mean())
+        p2f = []
+        for mid, scene in enumerate(self.scenes):
+            sel = v.mesh_id == mid
+            if sel.any():
+                p2f.append(scene(unit[sel].reshape(-1, 3)))
+        cv = []
+        for patch in q:
+            s = cKDTree(patch).query(patch, k=2)[0][:, 1]
+            cv.append(s.std() / max(s.mean(), 1e-12))
+        return {
+            "chamfer": chamfer,
+            "p2f": float(np.concatenate(p2f).mean()),
+            "spacing_cv": float(np.mean(cv)),
+        }
+
+    def run(self, net: PCSNet, t: float, device: str) -> dict[str, float]:
+        net.eval()
+        out = {}
+        with torch.no_grad():
+            for hard in (False, True):
+                qs = []
+                for lo in range(0, len(self.noisy), 64):
+                    x = torch.from_numpy(self.noisy[lo : lo + 64]).to(device)
+                    qs.append(net(x, t, hard=hard)[0].cpu().numpy())
+                tag = "hard_" if hard else ""
+                out.update({tag + k: val for k, val in self.score(np.concatenate(qs)).items()})
+        net.train()
+        return out
+
+
+def _surface_query(vertices: np.ndarray, faces: np.ndarray):
+    """Unsigned point-to-mesh distance function in the mesh's unit-sphere frame."""
+    import open3d as o3d
+
+    from pcsnet.sampling import unit_sphere_frame
+
+    v = unit_sphere_frame(vertices).forward(vertices).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(v), o3d.core.Tensor(np.asarray(faces, dtype=np.uint32))
+    )
+
+    def query(points: np.ndarray) -> np.ndarray:
+        return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+    return query
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Atomic torch.save."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = False) -> dict:
+    """Run (or resume) training; returns the summary written to ``summary.json``."""
+    rc = cfg.run
+    if rc.threads:
+        torch.set_num_threads(rc.threads)
+    out = ROOT / rc.out_dir / rc.name if not Path(rc.out_dir).is_absolute() else Path(rc.out_dir) / rc.name
+    cache = ROOT / rc.cache_dir if not Path(rc.cache_dir).is_absolute() else Path(rc.cache_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_prep = time.time()
+    bar = None if quiet else tqdm(desc="cutting patches", unit="mesh", leave=False)
+
+    def prog(i, total, name):
+        if bar is not None:
+            bar.total = total
+            bar.update(1)
+
+    train_set = build_patches(cfg.data, "train", cache, prog)
+    val_split = "train" if cfg.data.synthetic else "val"
+    val_set = build_patches(cfg.data, val_split, cache, prog)
+    if bar is not None:
+        bar.close()
+    val_meshes = load_meshes(cfg.data, val_split)
+    validator = Validator(cfg, val_set, val_meshes)
+    prep_seconds = time.time() - t_prep
+
+    torch.manual_seed(rc.seed)
+    net = PCSNet(cfg.model).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=rc.lr)
+    step, elapsed, epoch_rows = 0, 0.0, []
+    rng = np.random.default_rng(rc.seed)
+    ckpt = out / "last.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, map_location=device, weights_only=False)
+        if state["config"] != cfg.to_dict():
+            raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step, elapsed, epoch_rows = state["step"], state["elapsed"], state["epochs"]
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+    elif not resume:
+        for stale in ("log.csv", "summary.json"):
+            (out / stale).unlink(missing_ok=True)
+
+    def snapshot() -> dict:
+        return {
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+            "epochs": epoch_rows,
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "config": cfg.to_dict(),
+            "model_config": cfg.model.to_dict(),
+        }
+
+    log_path = out / "log.csv"
+    pbar = None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}", unit="step")
+    last_ckpt = time.time()
+    running: dict[str, float] = {}
+    seg_start = time.time()
+    net.train()
+    while step < rc.steps:
+        frac = step / rc.steps
+        t = temperature(frac)
+        lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        pick = rng.integers(0, len(train_set.clean), rc.batch_size)
+        noisy, target = augment(train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng)
+        x = torch.from_numpy(noisy).to(device)
+        y = torch.from_numpy(target).to(device)
+        w = None
+        if cfg.loss.saliency_weighted and train_set.saliency is not None:
+            sal = train_set.saliency[pick]
+            w = torch.from_numpy(sal / max(float(sal.mean()), 1e-12)).to(device)
+        q, _, _ = net(x, t)
+        loss, terms = total_loss(q, y, cfg.loss.alpha, cfg.loss.beta, cfg.loss.rep_radius, w)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        for k, v in terms.items():
+            running[k] = running.get(k, 0.0) + v
+        running["n"] = running.get("n", 0) + 1
+        if pbar is not None:
+            pbar.update(1)
+            pbar.set_postfix(loss=f"{terms['loss']:.2e}", t=f"{t:.2f}")
+        if step % rc.steps_per_epoch == 0 or step == rc.steps:
+            elapsed += time.time() - seg_start
+            seg_start = time.time()
+            metrics = validator.run(net, temperature(step / rc.steps), device)
+            cnt = running.pop("n")
+            row = {"epoch": len(epoch_rows) + 1, "step": step, "seconds": round(elapsed, 1),
+                   "temperature": round(t, 4), "lr": lr}
+            row.update({k: v / cnt for k, v in running.items()})
+            row.update({"val_" + k: v for k, v in metrics.items()})
+            epoch_rows.append(row)
+            running = {}
+            _write_log(log_path, epoch_rows)
+            if pbar is not None:
+                pbar.write(
+                    f"epoch {row['epoch']} step {step}: loss {row['loss']:.3e} "
+                    f"val chamfer {metrics['chamfer']:.3e} p2f {metrics['p2f']:.4f} "
+                    f"cv {metrics['spacing_cv']:.3f} (hard p2f {metrics['hard_p2f']:.4f})"
+                )
+        if time.time() - last_ckpt > rc.checkpoint_minutes * 60 or step == rc.steps:
+            elapsed += time.time() - seg_start
+            seg_start = time.time()
+            save_checkpoint(ckpt, snapshot())
+            last_ckpt = time.time()
+    if pbar is not None:
+        pbar.close()
+    summary = {
+        "name": rc.name,
+        "steps": step,
+        "train_seconds": round(elapsed, 1),
+        "prep_seconds": round(prep_seconds, 1),
+        "train_patches": int(len(train_set.clean)),
+        "val_patches": int(len(val_set.clean)),
+        "train_meshes": train_set.names,
+        "val_meshes": val_set.names,
+        "final": epoch_rows[-1] if epoch_rows else {},
+        "fps_reference": validator.reference,
+        "config": cfg.to_dict(),
+        "commit": git_commit(),
+        "device": device,
+        "threads": torch.get_num_threads(),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    keys = list(rows[0].keys())
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
