@@ -1,0 +1,42 @@
+import numpy as np
+import trimesh
+
+from pcsnet import saliency
+from pcsnet.sampling import sample_surface
+
+
+def test_plane_distance_matches_naive():
+    pts = np.random.default_rng(0).normal(size=(400, 3))
+    np.testing.assert_allclose(
+        saliency.plane_distance(pts, 20), saliency.plane_distance_naive(pts, 20), atol=1e-9
+    )
+
+
+def test_flat_plane_has_zero_saliency():
+    rng = np.random.default_rng(1)
+    pts = np.c_[rng.random((2000, 2)), np.zeros(2000)]
+    assert saliency.saliency(pts).max() < 1e-12
+
+
+def test_edges_of_a_box_are_salient():
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    pts = sample_surface(box.vertices, box.faces, 20000, seed=0)[0]
+    s = saliency.saliency(pts)
+    # distance to the nearest of the 12 edges: |two coordinates| near 0.5
+    a = np.sort(np.abs(pts), axis=1)
+    near_edge = a[:, 1] > 0.48
+    assert s[near_edge].mean() > 10 * s[a[:, 1] < 0.4].mean()
+
+
+def test_smoothing_is_a_weighted_mean():
+    pts = np.random.default_rng(2).random((500, 3)) * 0.05
+    s = np.random.default_rng(3).random(500)
+    sm = saliency.smooth_saliency(pts, s, k=20, h=0.01)
+    assert sm.min() >= s.min() - 1e-12 and sm.max() <= s.max() + 1e-12
+    assert sm.std() < s.std()
+    # huge h: plain mean over the 20 neighbours
+    flat = saliency.smooth_saliency(pts, s, k=20, h=1e6)
+    from pcsnet.sampling import knn
+
+    _, idx = knn(pts, pts, 20)
+    np.testing.assert_allclose(flat, s[idx].mean(axis=1), rtol=1e-9)

@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+import trimesh
+
+from pcsnet import sampling
+
+
+@pytest.fixture
+def cloud():
+    rng = np.random.default_rng(0)
+    return rng.normal(size=(3000, 3))
+
+
+def test_fps_is_exact_farthest_point_order(cloud):
+    """Each chosen point is the farthest from those chosen before it, as in the naive twin."""
+    fast = sampling.farthest_point_sampling(cloud, 200, seed=3)
+    slow = sampling.farthest_point_sampling_naive(cloud, 200, seed=3)
+    assert len(np.unique(fast)) == 200
+    for idx in (fast, slow):
+        d = ((cloud - cloud[idx[0]]) ** 2).sum(1)
+        for i in idx[1:]:
+            assert d[i] == pytest.approx(d.max(), rel=1e-5)
+            d = np.minimum(d, ((cloud - cloud[i]) ** 2).sum(1))
+
+    def cover(idx):
+        return sampling.knn(cloud[idx], cloud, 1)[0].max()
+
+    assert cover(fast) == pytest.approx(cover(slow), rel=0.2)
+
+
+def test_fps_deterministic(cloud):
+    a = sampling.farthest_point_sampling(cloud, 100, seed=7)
+    b = sampling.farthest_point_sampling(cloud, 100, seed=7)
+    c = sampling.farthest_point_sampling(cloud, 100, seed=8)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_fps_rejects_bad_k(cloud):
+    with pytest.raises(ValueError, match="k must be"):
+        sampling.farthest_point_sampling(cloud, 0, seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        sampling.farthest_point_sampling(cloud[:, :2], 5, seed=0)
+
+
+def test_knn_matches_naive(cloud):
+    q = cloud[:50] + 0.01
+    d1, i1 = sampling.knn(cloud, q, 8)
+    d2, i2 = sampling.knn_naive(cloud, q, 8)
+    np.testing.assert_allclose(d1, d2, atol=1e-12)
+    assert np.array_equal(i1, i2)
+
+
+def test_sample_surface_on_sphere_is_area_uniform():
+    mesh = trimesh.creation.icosphere(subdivisions=4)
+    pts, face = sampling.sample_surface(mesh.vertices, mesh.faces, 20000, seed=1)
+    assert pts.shape == (20000, 3)
+    r = np.linalg.norm(pts, axis=1)
+    assert r.max() <= 1.0 + 1e-9 and r.min() > 0.98
+    # each octant holds about 1/8 of an area-uniform sample
+    octant = (pts > 0).astype(int) @ np.array([1, 2, 4])
+    counts = np.bincount(octant, minlength=8)
+    assert np.all(np.abs(counts / 20000 - 0.125) < 0.015)
+    again, _ = sampling.sample_surface(mesh.vertices, mesh.faces, 20000, seed=1)
+    assert np.array_equal(pts, again)
+
+
+def test_unit_sphere_frame_round_trip(cloud):
+    pts = cloud * 40 + 7
+    frame = sampling.unit_sphere_frame(pts)
+    unit = frame.forward(pts)
+    assert np.linalg.norm(unit, axis=1).max() == pytest.approx(1.0)
+    np.testing.assert_allclose(frame.inverse(unit), pts, atol=1e-9)
+
+
+def test_dedupe_exact_and_tolerance():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 0], [1.0005, 0, 0], [2, 0, 0]], float)
+    assert sampling.dedupe(pts).tolist() == [0, 1, 3, 4]
+    assert sampling.dedupe(pts, tol=0.01).tolist() == [0, 1, 4]
+
+
+def test_exact_count_trims_and_fills(cloud):
+    cand = cloud[:500]
+    assert sampling.exact_count(cloud, cand, 300, seed=0).shape == (300, 3)
+    filled = sampling.exact_count(cloud, cand, 520, seed=0)
+    assert filled.shape == (520, 3)
+    np.testing.assert_array_equal(filled[:500], cand)
+    # the fill adds input points, each far from what was already kept
+    assert len(np.unique(filled, axis=0)) == 520
+
+
+def test_spacing_cv_orders_regular_below_random():
+    g = np.stack(np.meshgrid(np.arange(30), np.arange(30), [0]), -1).reshape(-1, 3).astype(float)
+    rnd = np.random.default_rng(0).random((900, 3)) * [30, 30, 0]
+    assert sampling.spacing_cv(g) < 1e-9
+    assert sampling.spacing_cv(rnd) > 0.3

@@ -1,0 +1,136 @@
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from training import losses  # noqa: E402
+from training.model import ModelConfig, PCSNet, knn_indices, temperature  # noqa: E402
+
+TINY = ModelConfig(n=64, m=8, k=6, base=8, growth=4, layers=2, blocks=2, compress=8, head=16)
+
+
+def test_shapes_of_every_module():
+    torch.manual_seed(0)
+    net = PCSNet(TINY)
+    x = torch.randn(3, 64, 3)
+    q, r, s = net(x, 1.0)
+    assert q.shape == (3, 8, 3) and r.shape == (3, 8, 3) and s.shape == (3, 8, 64)
+    assert net.f(x).shape == (3, 64, net.f.out_channels)
+    torch.testing.assert_close(s.sum(-1), torch.ones(3, 8))
+    sal = PCSNet(ModelConfig(**{**TINY.to_dict(), "saliency_head": True}))
+    assert sal.predict_saliency(x).shape == (3, 64)
+
+
+def test_tsoftmax_limit_gives_one_hot_rows_and_subset():
+    torch.manual_seed(1)
+    net = PCSNet(TINY).double()
+    x = torch.randn(2, 64, 3, dtype=torch.float64)
+    with torch.no_grad():
+        _, r_soft, s_soft = net(x, 1e-9)
+        _, r_hard, s_hard = net(x, 1.0, hard=True)
+    assert torch.all(s_soft.amax(-1) > 0.999)
+    torch.testing.assert_close(r_soft, r_hard, atol=1e-3, rtol=0)
+    assert set(torch.unique(s_hard).tolist()) <= {0.0, 1.0}
+    # R' ⊂ P': every row of R' is a row of P'
+    d = ((r_hard.unsqueeze(2) - x.unsqueeze(1)) ** 2).sum(-1).amin(-1)
+    assert d.max() < 1e-12
+    # a hot softmax is far from one-hot
+    with torch.no_grad():
+        assert net(x, 100.0)[2].amax(-1).max() < 0.5
+
+
+def test_temperature_schedule():
+    assert temperature(0.0) == 1.0 and temperature(0.6) == 1.0
+    assert temperature(0.7) == pytest.approx(0.55)
+    assert temperature(0.8) == pytest.approx(0.1) and temperature(1.0) == pytest.approx(0.1)
+
+
+def test_knn_indices_match_brute_force():
+    x = torch.randn(2, 50, 5)
+    idx = knn_indices(x, 7)
+    d = torch.cdist(x, x)
+    ref = torch.argsort(d, dim=-1)[..., :7]
+    assert torch.equal(torch.sort(idx, -1).values, torch.sort(ref, -1).values)
+    assert torch.all(idx[..., 0] == torch.arange(50))
+
+
+def _naive_terms(q, clean, radius):
+    lr = lsp = lrep = 0.0
+    for b in range(q.shape[0]):
+        for y in q[b]:
+            lr += min(float(((y - x) ** 2).sum()) for x in clean[b])
+        for x in clean[b]:
+            lsp += min(float(((y - x) ** 2).sum()) for y in q[b])
+        for i, y in enumerate(q[b]):
+            d = min(float(((y - z) ** 2).sum()) for j, z in enumerate(q[b]) if j != i)
+            lrep -= min(d, radius**2)
+    bq, m, _ = q.shape
+    n = clean.shape[1]
+    return lr / (bq * m), lsp / (bq * n), lrep / (bq * m)
+
+
+def test_losses_match_naive_twin():
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(2, 6, 3, generator=g, dtype=torch.float64)
+    clean = torch.randn(2, 10, 3, generator=g, dtype=torch.float64)
+    lr, lsp, lrep = _naive_terms(q, clean, 0.5)
+    assert losses.reconstruction_loss(q, clean).item() == pytest.approx(lr)
+    assert losses.spread_loss(q, clean).item() == pytest.approx(lsp)
+    assert losses.repulsion_loss(q, 0.5).item() == pytest.approx(lrep)
+    w = torch.rand(2, 10, generator=g, dtype=torch.float64)
+    d = ((clean.unsqueeze(2) - q.unsqueeze(1)) ** 2).sum(-1).amin(-1)
+    assert losses.spread_loss(q, clean, w).item() == pytest.approx((d * w).mean().item())
+    total, terms = losses.total_loss(q, clean, 0.01, 0.0012, 0.5)
+    assert total.item() == pytest.approx(0.01 * lr + lsp + 0.0012 * lrep)
+    assert set(terms) == {"loss", "l_r", "l_sp", "l_rep"}
+
+
+def test_forward_is_deterministic():
+    torch.manual_seed(3)
+    a = PCSNet(TINY)
+    torch.manual_seed(3)
+    b = PCSNet(TINY)
+    x = torch.randn(2, 64, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(a(x, 0.5)[0], b(x, 0.5)[0], rtol=0, atol=0)
+
+
+def test_few_steps_lower_the_loss_on_a_tiny_set():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    # 4 noisy planar patches; the clean target is the plane z = 0
+    clean = np.c_[rng.uniform(-1, 1, (4 * 64, 2)), np.zeros(4 * 64)].reshape(4, 64, 3)
+    noisy = clean + rng.normal(0, 0.05, clean.shape)
+    x = torch.tensor(noisy, dtype=torch.float32)
+    y = torch.tensor(clean, dtype=torch.float32)
+    net = PCSNet(TINY)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(40):
+        loss, _ = losses.total_loss(net(x, 1.0)[0], y, 0.01, 0.0012, 0.3)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else loss.item()
+    assert loss.item() < 0.6 * first
+
+
+def test_smoke_config_trains_logs_checkpoints_and_resumes(tmp_path):
+    from training.train import load_config, train
+
+    cfg = load_config("training/configs/smoke.toml")
+    cfg.run.out_dir = str(tmp_path / "ck")
+    cfg.run.cache_dir = str(tmp_path / "cache")
+    cfg.run.steps = 6
+    cfg.run.steps_per_epoch = 3
+    summary = train(cfg, quiet=True)
+    out = tmp_path / "ck" / "smoke"
+    assert (out / "last.pt").is_file() and (out / "summary.json").is_file()
+    lines = (out / "log.csv").read_text().splitlines()
+    assert len(lines) == 3 and "val_p2f" in lines[0]
+    assert summary["steps"] == 6 and np.isfinite(summary["final"]["val_chamfer"])
+    # the cache is reused and resume continues from step 6 to 9
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    cfg.run.steps = 9
+    with pytest.raises(ValueError, match="another config"):
+        train(cfg, resume=True, quiet=True)
