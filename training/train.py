@@ -186,6 +186,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     out = ROOT / rc.out_dir / rc.name if not Path(rc.out_dir).is_absolute() else Path(rc.out_dir) / rc.name
     cache = ROOT / rc.cache_dir if not Path(rc.cache_dir).is_absolute() else Path(rc.cache_dir)
     out.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()  # the code the run starts from
     t_prep = time.time()
     bar = None if quiet else tqdm(desc="cutting patches", unit="mesh", leave=False)
 
@@ -304,7 +305,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         "final": epoch_rows[-1] if epoch_rows else {},
         "fps_reference": validator.reference,
         "config": cfg.to_dict(),
-        "commit": git_commit(),
+        "commit": commit,
         "device": device,
         "threads": torch.get_num_threads(),
     }
