@@ -93,6 +93,8 @@ def farthest_point_sampling(points: np.ndarray, k: int, seed: int) -> np.ndarray
     start = int(np.random.default_rng(seed).integers(n))
     if k == n:
         return np.random.default_rng(seed).permutation(n).astype(np.int64)
+    if n < 1024:  # the exact loop is fast here, and fpsample needs 2**h <= n
+        return farthest_point_sampling_naive(pts, k, seed)
     try:
         import fpsample
     except ImportError:  # pragma: no cover - fpsample is a runtime dependency
@@ -177,16 +179,21 @@ def dedupe(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
     return np.flatnonzero(keep).astype(np.int64)
 
 
+FILL_POOL = 200_000  # the greedy fill searches at most this many input points
+
+
 def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -> np.ndarray:
     """Return exactly ``m`` points: trim ``candidates : (C, 3)`` by FPS when C > m, or fill
-    from ``points : (N, 3)`` by FPS seeded with the candidates when C < m (the fill takes the
-    input points farthest from everything kept so far). Result ``(m, 3) float64``."""
+    from ``points : (N, 3)`` when C < m by greedy farthest-point insertion (each added point is
+    the input point farthest from everything kept so far; on large inputs the search runs over
+    a random pool of ``FILL_POOL`` input points). Result ``(m, 3) float64``; the candidates
+    come first, unchanged, when filling."""
     pts = as_points(points)
     cand = as_points(candidates, "candidates")
     if m <= 0:
         raise ValueError(f"m must be positive, got {m}")
     if len(cand) > m:
-        return cand[farthest_point_sampling(cand, m, seed)]
+        return cand[np.sort(farthest_point_sampling(cand, m, seed))]
     if len(cand) == m:
         return cand
     need = m - len(cand)
@@ -194,11 +201,13 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
         raise ValueError(f"cannot fill to {m} points from {len(pts)} inputs")
     if len(cand) == 0:
         return pts[farthest_point_sampling(pts, m, seed)]
-    # greedy fill: repeatedly add the input point farthest from the current set
-    dist = cKDTree(cand).query(pts, k=1, workers=-1)[0] ** 2
+    pool = pts
+    if len(pts) > FILL_POOL:
+        pool = pts[np.random.default_rng(seed).choice(len(pts), FILL_POOL, replace=False)]
+    dist = cKDTree(cand).query(pool, k=1, workers=-1)[0] ** 2
     extra = np.empty(need, dtype=np.int64)
     for i in range(need):
         j = int(np.argmax(dist))
         extra[i] = j
-        dist = np.minimum(dist, ((pts - pts[j]) ** 2).sum(axis=1))
-    return np.concatenate([cand, pts[extra]], axis=0)
+        dist = np.minimum(dist, ((pool - pool[j]) ** 2).sum(axis=1))
+    return np.concatenate([cand, pool[extra]], axis=0)

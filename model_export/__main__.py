@@ -1,0 +1,42 @@
+"""``python -m model_export --checkpoint CKPT --out models/pcsnet-uniform.onnx``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
+    p.add_argument("--checkpoint", required=True, help="training checkpoint or shipped .pt")
+    p.add_argument("--out", required=True, help="output .onnx path")
+    p.add_argument("--mode", default="uniform", choices=["uniform", "adaptive"])
+    p.add_argument("--temperature", type=float, default=0.1)
+    p.add_argument("--hard", action="store_true", help="one-hot argmax of S instead of softmax")
+    p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
+    args = p.parse_args(argv)
+    from model_export.export import export, load_checkpoint
+
+    try:
+        meta = export(
+            args.checkpoint, args.out, mode=args.mode, temperature=args.temperature, hard=args.hard
+        )
+        if args.weights_out:
+            import torch
+
+            net, state = load_checkpoint(args.checkpoint)
+            torch.save(
+                {"model": net.state_dict(), "model_config": net.cfg.to_dict(),
+                 "config": state.get("config"), "step": state.get("step")},
+                args.weights_out,
+            )
+    except (OSError, RuntimeError, KeyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: meta[k] for k in ("n", "m", "parity_max_abs", "bytes", "sha256")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

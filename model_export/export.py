@@ -1,0 +1,129 @@
+"""Export the per-patch PCS-Net to ONNX with a dynamic batch dimension, check parity against
+torch, and write the metadata the runtime reads.
+
+Graph: ``points : (B, n, 3) float32`` in the patch frame → ``simplified : (B, m, 3) float32``
+(Q') and ``selected : (B, m) int64`` (row-wise argmax of the sampling matrix S, indices into
+the n input points). The point counts n and m are fixed by the model; only B is dynamic.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from torch import nn
+
+from training.model import ModelConfig, PCSNet
+
+OPSET = 17
+FORMAT_VERSION = "1"
+
+
+class PatchGraph(nn.Module):
+    """The network at a fixed temperature, as the runtime calls it."""
+
+    def __init__(self, net: PCSNet, temperature: float, hard: bool) -> None:
+        super().__init__()
+        self.net = net
+        self.temperature = temperature
+        self.hard = hard
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        q, _, s = self.net(points, self.temperature, hard=self.hard)
+        return q, s.argmax(dim=-1)
+
+
+def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
+    """Model and raw checkpoint dict from a training checkpoint (``last.pt``) or a shipped
+    weights file (``{"model": state_dict, "model_config": {...}}``)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = ModelConfig(**state["model_config"])
+    net = PCSNet(cfg)
+    net.load_state_dict(state["model"])
+    net.eval()
+    return net, state
+
+
+def parity(net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray) -> float:
+    """Max abs difference of Q' between onnxruntime and torch on ``patches : (B, n, 3)``."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"points": patches.astype(np.float32)})[0]
+    with torch.no_grad():
+        want = net(torch.from_numpy(patches.astype(np.float32)), temperature, hard=hard)[0].numpy()
+    return float(np.abs(got - want).max())
+
+
+def export(
+    checkpoint: str | Path,
+    out: str | Path,
+    *,
+    mode: str = "uniform",
+    temperature: float = 0.1,
+    hard: bool = False,
+    real_patches: np.ndarray | None = None,
+    extra_meta: dict | None = None,
+) -> dict:
+    """Write ``out`` (a single self-contained .onnx file) and return its metadata, including
+    the parity error on random and (if given) real patches. Raises if parity > 1e-4."""
+    net, state = load_checkpoint(checkpoint)
+    cfg = net.cfg
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    graph = PatchGraph(net, temperature, hard).eval()
+    example = torch.randn(2, cfg.n, 3)
+    example = example / example.norm(dim=-1).amax(dim=1, keepdim=True)[..., None]
+    torch.onnx.export(
+        graph,
+        (example,),
+        str(tmp),
+        input_names=["points"],
+        output_names=["simplified", "selected"],
+        dynamic_axes={"points": {0: "batch"}, "simplified": {0: "batch"}, "selected": {0: "batch"}},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    train_cfg = state.get("config", {})
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "mode": mode,
+        "n": cfg.n,
+        "m": cfg.m,
+        "temperature": temperature,
+        "hard_selection": hard,
+        "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
+        "opset": OPSET,
+        "model_config": cfg.to_dict(),
+        "training_config": train_cfg,
+        "parameters": sum(p.numel() for p in net.parameters()),
+        "training_steps": state.get("step"),
+    }
+    meta.update(extra_meta or {})
+    rng = np.random.default_rng(0)
+    rand = rng.normal(size=(8, cfg.n, 3))
+    rand /= np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
+    errors = {"random": parity(net, tmp, temperature, hard, rand)}
+    if real_patches is not None:
+        errors["real"] = parity(net, tmp, temperature, hard, real_patches)
+    meta["parity_max_abs"] = errors
+    if max(errors.values()) > 1e-4:
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(f"ONNX parity check failed: max abs difference {errors}")
+    model = onnx.load(str(tmp))
+    model.metadata_props.clear()
+    for k, v in meta.items():
+        entry = model.metadata_props.add()
+        entry.key = k
+        entry.value = v if isinstance(v, str) else json.dumps(v)
+    onnx.save(model, str(tmp))
+    os.replace(tmp, out)
+    meta["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
+    meta["bytes"] = out.stat().st_size
+    return meta

@@ -1,0 +1,251 @@
+"""``pcsnet bench``: the network and every baseline side by side on the same clouds.
+
+Quality: for each mesh of a manifest split, the GT mesh is put in its unit sphere, 150K
+i.i.d. surface samples get Gaussian noise of std σ (fraction of the radius), every method
+simplifies them to 10% (15K), the result is meshed with Co3Ne (MS brings its own mesh) and
+scored with :func:`pcsnet.metrics.evaluate`. Speed: the same methods on larger clouds,
+seconds per stage. Results go to ``OUT/results.md`` and raw JSON beside it.
+
+Methods: ``pcsnet`` (shipped model), ``pcsnet@PATH`` (another ONNX model), and the
+baselines ``fps random voxel pdisk wlop ms``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pcsnet.pipeline import SimplifyParams, simplify
+from pcsnet.sampling import sample_surface, spacing_cv, unit_sphere_frame
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DEFAULT_METHODS = ["pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms"]
+METRIC_KEYS = ["chamfer", "hausdorff", "p2f", "G", "theta_avg", "pct_under_30"]
+HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
+
+
+def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams:
+    if method.startswith("pcsnet"):
+        model = method.split("@", 1)[1] if "@" in method else None
+        return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, threads=0)
+    return SimplifyParams(points=m, method=method, seed=seed, mesh=mesh and method != "ms")
+
+
+def run_method(method: str, cloud: np.ndarray, m: int, seed: int, mesh: bool = True):
+    """(points, mesh vertices, faces, timings) of one method on ``cloud : (N, 3)``."""
+    t = time.perf_counter()
+    if method == "ms" and mesh:
+        from pcsnet.baselines import ms_reconstruct
+
+        res = ms_reconstruct(cloud, m, seed)
+        total = time.perf_counter() - t
+        return res.points, res.vertices, res.faces, {"simplify+mesh": total, "total": total}
+    r = simplify(cloud, _method_params(method, m, seed, mesh))
+    return r.points, r.mesh_vertices, r.faces, r.timings
+
+
+def manifest_meshes(data: Path, split: str) -> list[Path]:
+    with open(data / "manifest.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["split"] == split and r["kind"] == "mesh"]
+    return sorted(data / r["file"] for r in rows)
+
+
+def quality(
+    data: Path,
+    split: str,
+    methods: list[str],
+    noises: list[float],
+    limit: int | None,
+    n_input: int = 150_000,
+    ratio: float = 0.1,
+    log=print,
+) -> list[dict]:
+    """One row per (mesh, noise, method) with the six metrics, health and seconds."""
+    from pcsnet.io import read_mesh
+    from pcsnet.metrics import evaluate, point_to_face
+
+    files = manifest_meshes(data, split)[: limit or None]
+    rows = []
+    for fi, f in enumerate(files):
+        v, fc = read_mesh(f)
+        v = unit_sphere_frame(v).forward(v)
+        clean, _ = sample_surface(v, fc, n_input, seed=fi)
+        for noise in noises:
+            rng = np.random.default_rng(1000 + fi)
+            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+            input_p2f = float(point_to_face(cloud, v, fc))
+            m = int(round(ratio * n_input))
+            for method in methods:
+                try:
+                    pts, mv, mf, timings = run_method(method, cloud, m, seed=0)
+                    ev = evaluate(pts, mv, mf, v, fc, seed=0)
+                    row = {k: ev[k] for k in METRIC_KEYS + HEALTH_KEYS}
+                    row["spacing_cv"] = spacing_cv(pts)
+                    row["seconds"] = timings.get("total", float("nan"))
+                    row["error"] = ""
+                except Exception as err:  # a failing method is a result, not a crash
+                    row = {k: float("nan") for k in METRIC_KEYS + HEALTH_KEYS}
+                    row.update(spacing_cv=float("nan"), seconds=float("nan"), error=str(err)[:200])
+                row.update(mesh=f.stem, noise=noise, method=method, input_p2f=input_p2f)
+                rows.append(row)
+                log(
+                    f"[{fi + 1}/{len(files)}] {f.stem} σ={noise:g} {method:>8}: "
+                    f"p2f {row['p2f']:.5f} Dc {row['chamfer']:.3e} G {row['G']:.3f} "
+                    f"<30° {row['pct_under_30']:.1f}% comps {row['components']} "
+                    f"{row['seconds']:.2f}s {row['error']}"
+                )
+    return rows
+
+
+def speed(sizes: list[int], methods: list[str], log=print) -> list[dict]:
+    """Per-stage seconds for each method on a torus cloud of each size (→ 10%), read and
+    write through real files included."""
+    import trimesh
+
+    from pcsnet.io import read_points, write_mesh, write_points
+
+    torus = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            pts, _ = sample_surface(torus.vertices, torus.faces, n, seed=0)
+            pts += np.random.default_rng(0).normal(0, 0.005, pts.shape)
+            src = Path(tmp) / f"in{n}.ply"
+            write_points(src, pts)
+            for method in methods:
+                if method in ("wlop", "ms") and n > 1_000_000:
+                    rows.append({"n": n, "method": method, "skipped": "slower than the budget"})
+                    continue
+                t = time.perf_counter()
+                cloud = read_points(src).points
+                read_s = time.perf_counter() - t
+                try:
+                    p, mv, mf, timings = run_method(method, cloud, n // 10, seed=0)
+                except Exception as err:
+                    rows.append({"n": n, "method": method, "skipped": str(err)[:200]})
+                    continue
+                t = time.perf_counter()
+                write_points(Path(tmp) / "out.ply", p)
+                if mf is not None:
+                    write_mesh(Path(tmp) / "out_mesh.ply", mv, mf)
+                write_s = time.perf_counter() - t
+                row = {"n": n, "method": method, "read": read_s, "write": write_s, **timings}
+                row["end_to_end"] = read_s + timings["total"] + write_s
+                rows.append(row)
+                log(f"speed n={n} {method}: {row['end_to_end']:.2f}s {json.dumps({k: round(v, 3) for k, v in timings.items()})}")
+    return rows
+
+
+def _fmt(x) -> str:
+    if isinstance(x, float):
+        if math.isnan(x):
+            return "–"
+        if math.isinf(x):
+            return "∞"
+        if abs(x) >= 100:
+            return f"{x:.1f}"
+        if abs(x) < 1e-2:
+            return f"{x:.2e}"
+        return f"{x:.3f}"
+    return str(x)
+
+
+def quality_table(rows: list[dict], methods: list[str]) -> str:
+    """Markdown: mean of each metric over meshes, per noise level and method."""
+    out = []
+    for noise in sorted({r["noise"] for r in rows}):
+        sel = [r for r in rows if r["noise"] == noise]
+        n_mesh = len({r["mesh"] for r in sel})
+        inp = np.mean([r["input_p2f"] for r in sel])
+        out.append(f"\n#### σ = {noise:g} ({n_mesh} meshes; p2f of the noisy input: {_fmt(float(inp))})\n")
+        cols = METRIC_KEYS + ["spacing_cv", "components", "seconds", "failed"]
+        out.append("| method | " + " | ".join(cols) + " |")
+        out.append("|" + "---|" * (len(cols) + 1))
+        for method in methods:
+            mr = [r for r in sel if r["method"] == method]
+            ok = [r for r in mr if not r["error"]]
+            vals = []
+            for c in cols[:-1]:
+                xs = [r[c] for r in ok if np.isfinite(r[c])]
+                vals.append(_fmt(float(np.mean(xs))) if xs else "–")
+            vals.append(str(len(mr) - len(ok)))
+            out.append(f"| {method} | " + " | ".join(vals) + " |")
+    return "\n".join(out)
+
+
+def wins_losses(rows: list[dict], a: str, b: str) -> str:
+    """Per-noise count of meshes where method a beats b on each metric (lower is better,
+    except G and theta_avg)."""
+    lines = []
+    higher = {"G", "theta_avg"}
+    for noise in sorted({r["noise"] for r in rows}):
+        ra = {r["mesh"]: r for r in rows if r["method"] == a and r["noise"] == noise and not r["error"]}
+        rb = {r["mesh"]: r for r in rows if r["method"] == b and r["noise"] == noise and not r["error"]}
+        common = sorted(set(ra) & set(rb))
+        if not common:
+            continue
+        parts = []
+        for k in METRIC_KEYS:
+            wins = sum((ra[m][k] > rb[m][k]) if k in higher else (ra[m][k] < rb[m][k]) for m in common)
+            parts.append(f"{k} {wins}/{len(common)}")
+        lines.append(f"- σ = {noise:g}: {a} better than {b} on " + ", ".join(parts))
+    return "\n".join(lines)
+
+
+def speed_table(rows: list[dict]) -> str:
+    stages = ["read", "validate", "patch", "infer", "merge", "simplify", "simplify+mesh", "mesh", "write", "end_to_end"]
+    out = ["| N → M | method | " + " | ".join(stages) + " |", "|" + "---|" * (len(stages) + 2)]
+    for r in rows:
+        if "skipped" in r:
+            out.append(f"| {r['n']} → {r['n'] // 10} | {r['method']} | skipped: {r['skipped']} |")
+            continue
+        out.append(
+            f"| {r['n']} → {r['n'] // 10} | {r['method']} | "
+            + " | ".join(_fmt(float(r[s])) if s in r else "" for s in stages)
+            + " |"
+        )
+    return "\n".join(out)
+
+
+def run_bench(args) -> None:
+    """Entry of ``pcsnet bench`` (see the CLI for the arguments)."""
+    from pcsnet.baselines import available_baselines
+
+    data = Path(args.data) if args.data else DEFAULT_DATA
+    methods = args.methods or [m for m in DEFAULT_METHODS if m.startswith("pcsnet") or m in available_baselines()]
+    noises = args.noise if args.noise is not None else [0.0, 0.01, 0.02]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    sections = []
+    if not args.skip_quality:
+        if not (data / "manifest.csv").is_file():
+            raise FileNotFoundError(f"no manifest.csv in {data}")
+        rows = quality(data, args.split, methods, noises, args.limit, log=log)
+        (out / f"bench-quality-{args.split}.json").write_text(json.dumps(rows, indent=1, default=float))
+        sections.append(f"### Quality on the `{args.split}` split (150K → 15K, Co3Ne meshes)\n")
+        sections.append(quality_table(rows, methods))
+        if "wlop" in methods:
+            for m in methods:
+                if m.startswith("pcsnet"):
+                    sections.append(f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop"))
+    if not args.skip_speed:
+        sizes = args.speed_sizes or [150_000, 1_000_000]
+        srows = speed(sizes, methods, log=log)
+        (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
+        sections.append("\n### Speed (seconds per stage, torus clouds, 10%)\n")
+        sections.append(speed_table(srows))
+    text = "\n".join(sections) + "\n"
+    target = out / f"bench-{args.split}.md"
+    target.write_text(text)
+    print(text)

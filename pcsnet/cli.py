@@ -1,0 +1,176 @@
+"""``pcsnet`` command line: simplify, serve, bench.
+
+Errors a user can cause end in one line on stderr and exit code 2; nothing is left half
+written (all writes are atomic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from pcsnet.errors import PcsnetError
+from pcsnet.pipeline import METHODS, SimplifyParams
+
+POINT_OUTPUTS = (".ply", ".xyz")
+MESH_OUTPUTS = (".ply", ".obj")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pcsnet", description="PCS-Net point-cloud simplification")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simplify", help="simplify a point cloud (and mesh it)")
+    s.add_argument("input", help="input cloud: .ply .xyz .txt .pts .csv .obj .off .pcd .npy .las .laz")
+    s.add_argument("-o", "--output", required=True, help="output points (.ply or .xyz)")
+    size = s.add_mutually_exclusive_group()
+    size.add_argument("--points", type=int, help="number of output points M")
+    size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
+    s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    s.add_argument("--method", choices=METHODS, default="pcsnet", help="network or a baseline")
+    s.add_argument("--mesh", help="also write a mesh of the output points (.ply or .obj)")
+    s.add_argument("--mesher", choices=["co3ne", "bpa", "poisson"], default="co3ne")
+    s.add_argument("--model", help="ONNX model (default: the shipped models/pcsnet-uniform.onnx)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
+    s.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
+    s.add_argument("--strict", action="store_true", help="refuse NaN/Inf points instead of dropping")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--json", action="store_true", help="print the result's metadata as JSON")
+
+    v = sub.add_parser("serve", help="run the HTTP service")
+    v.add_argument("--host", default="127.0.0.1")
+    v.add_argument("--port", type=int, default=8000)
+
+    b = sub.add_parser("bench", help="speed and quality benchmark against the baselines")
+    b.add_argument("--data", help="shared data folder (default ../shared/data)")
+    b.add_argument("--methods", nargs="+", default=None, help="methods to compare")
+    b.add_argument("--noise", nargs="+", type=float, default=None, help="noise levels (fraction of radius)")
+    b.add_argument("--out", default="docs", help="folder for results.md and raw JSON")
+    b.add_argument("--split", default="test", help="manifest split for the quality table")
+    b.add_argument("--limit", type=int, default=None, help="use only the first N meshes")
+    b.add_argument("--speed-sizes", nargs="*", type=int, default=None, help="input sizes for speed")
+    b.add_argument("--skip-speed", action="store_true")
+    b.add_argument("--skip-quality", action="store_true")
+    return p
+
+
+class _Bar:
+    """tqdm bar over pipeline stages (stage name + fraction), on stderr."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=100, file=sys.stderr, unit="%", leave=False, desc="read")
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if self.bar is None:
+            return
+        weights = {"read": 0, "patch": 5, "simplify": 10, "infer": 10, "merge": 80, "mesh": 90, "done": 100}
+        base = weights.get(stage, self.bar.n)
+        span = {"infer": 70}.get(stage, 0)
+        self.bar.set_description(stage)
+        self.bar.n = min(100, base + span * fraction)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _check_output(path: str, allowed: tuple[str, ...], what: str) -> Path:
+    p = Path(path)
+    if p.suffix.lower() not in allowed:
+        raise PcsnetError(f"{what} must end in {' or '.join(allowed)}: {p.name}")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def cmd_simplify(args: argparse.Namespace) -> int:
+    from pcsnet.io import read_points, write_mesh, write_points
+    from pcsnet.pipeline import simplify
+
+    out = _check_output(args.output, POINT_OUTPUTS, "output")
+    mesh_out = _check_output(args.mesh, MESH_OUTPUTS, "--mesh") if args.mesh else None
+    ratio = args.ratio if args.points is None and args.ratio is not None else None
+    if args.points is None and args.ratio is None:
+        ratio = 0.1
+    params = SimplifyParams(
+        points=args.points, ratio=ratio, method=args.method, mode=args.mode,
+        mesh=mesh_out is not None, mesher=args.mesher, model=args.model, seed=args.seed,
+        threads=args.threads,
+    )
+    params.check()
+    show = not args.quiet and sys.stderr.isatty()
+    bar = _Bar(show)
+    t = time.perf_counter()
+    cloud = read_points(
+        args.input, max_points=args.max_points, min_points=1,
+        on_nonfinite="error" if args.strict else "drop",
+    )
+    read_s = time.perf_counter() - t
+    try:
+        result = simplify(cloud.points, params, bar)
+    finally:
+        bar.close()
+    result.timings["read"] = read_s
+    result.meta["nonfinite_dropped"] = cloud.dropped_nonfinite
+    t = time.perf_counter()
+    write_points(out, result.points)
+    if mesh_out is not None:
+        write_mesh(mesh_out, result.mesh_vertices, result.faces)
+    result.timings["write"] = time.perf_counter() - t
+    if args.json:
+        print(json.dumps({"meta": result.meta, "timings": result.timings}, indent=1, default=str))
+    else:
+        extra = f", {len(result.faces)} faces → {mesh_out}" if mesh_out is not None else ""
+        notes = []
+        if cloud.dropped_nonfinite:
+            notes.append(f"{cloud.dropped_nonfinite} NaN/Inf points dropped")
+        if result.meta.get("duplicates_removed"):
+            notes.append(f"{result.meta['duplicates_removed']} duplicate points removed")
+        note = f" ({'; '.join(notes)})" if notes else ""
+        print(
+            f"{len(cloud.points)} → {len(result.points)} points → {out}{extra} "
+            f"in {result.timings['total'] + read_s + result.timings['write']:.2f} s{note}"
+        )
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service.main import serve
+
+    serve(args.host, args.port)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from pcsnet.bench import run_bench
+
+    run_bench(args)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handlers = {"simplify": cmd_simplify, "serve": cmd_serve, "bench": cmd_bench}
+    try:
+        return handlers[args.command](args)
+    except PcsnetError as err:
+        print(f"pcsnet: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"pcsnet: error: {err.strerror or err}: {err.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pcsnet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

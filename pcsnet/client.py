@@ -1,0 +1,555 @@
+"""``pcsnet-client``: simplify many clouds against a running pcsnet service.
+
+    pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
+                  [--mesh ply|obj] [--concurrency C]
+
+INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
+submitted as a job (POST /v1/jobs), polled and downloaded; outputs that already exist are
+skipped, so a second run resumes an interrupted one. 429/503 answers and connection errors
+are retried with exponential backoff (honouring Retry-After). The exit code is 0 when every
+file is done or skipped, 1 when any failed (each named with a one-line reason), 2 for usage
+errors. ``--local`` runs the same pipeline in this process instead of on a server.
+
+Only httpx and tqdm are needed to talk to a server; ``--local`` imports the core pipeline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import glob
+import os
+import random
+import secrets
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+from tqdm import tqdm
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+# what pcsnet.io reads (kept here so that the client needs neither numpy nor the core)
+POINT_FORMATS = (
+    ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".off", ".pcd", ".npy", ".las", ".laz",
+)  # fmt: skip
+RETRY_STATUSES = (429, 502, 503, 504)
+
+
+class ClientError(Exception):
+    """A file could not be simplified; the message is one readable line."""
+
+    def __init__(self, message: str, *, code: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class Options:
+    """What to ask the server for (the form fields of POST /v1/jobs)."""
+
+    points: int | None = None
+    ratio: float | None = None
+    mode: str = "uniform"
+    method: str = "pcsnet"
+    mesh: str | None = None  # "ply" | "obj": write a mesh instead of points
+    points_format: str = "ply"
+    seed: int = 0
+
+    @property
+    def format(self) -> str:
+        return self.mesh or self.points_format
+
+    def form(self) -> dict[str, str]:
+        data = {
+            "mode": self.mode,
+            "method": self.method,
+            "output": "mesh" if self.mesh else "points",
+            "format": self.format,
+            "seed": str(self.seed),
+        }
+        if self.points is not None:
+            data["points"] = str(self.points)
+        else:
+            data["ratio"] = repr(self.ratio)
+        return data
+
+
+@dataclass
+class Task:
+    """One input file and what became of it."""
+
+    source: Path
+    output: Path
+    status: str = "pending"  # pending | done | skipped | failed
+    error: str | None = None
+    points: int | None = None
+    faces: int | None = None
+    seconds: float | None = None
+
+
+@dataclass
+class Backoff:
+    """Exponential backoff with full jitter; a server's Retry-After wins when given."""
+
+    retries: int = 6
+    base: float = 0.5
+    cap: float = 30.0
+    sleep: Callable[[float], None] = time.sleep
+
+    def wait(self, attempt: int, retry_after: str | None = None) -> None:
+        delay = self.base * 2**attempt * random.uniform(0.5, 1.0)
+        if retry_after is not None:
+            with contextlib.suppress(ValueError):
+                delay = float(retry_after)
+        self.sleep(min(self.cap, max(0.0, delay)))
+
+
+def _reason(response: httpx.Response) -> tuple[str, str | None]:
+    """One line from an error response: the service's {"error": {code, message}} or text."""
+    try:
+        err = response.json()["error"]
+        return f"HTTP {response.status_code} {err['code']}: {err['message']}", err["code"]
+    except (ValueError, KeyError, TypeError):
+        text = " ".join(response.text.split())[:200]
+        return f"HTTP {response.status_code}: {text or response.reason_phrase}", None
+
+
+class ServiceClient:
+    """The job protocol of the service over one shared (thread-safe) httpx.Client."""
+
+    def __init__(
+        self,
+        server: str,
+        *,
+        api_key: str | None = None,
+        backoff: Backoff | None = None,
+        timeout: float = 60.0,
+        poll: float = 0.25,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.server = server.rstrip("/")
+        self.backoff = backoff or Backoff()
+        self.poll = poll
+        self.http = httpx.Client(
+            base_url=self.server,
+            headers=headers,
+            timeout=httpx.Timeout(timeout, connect=min(timeout, 10.0)),
+            transport=transport,
+        )
+
+    def close(self) -> None:
+        self.http.close()
+
+    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """Send with retries on 429/502/503/504 and transport errors; any other error status
+        raises ClientError. ``files`` may be a callable, re-invoked for every attempt."""
+        files = kwargs.pop("files", None)
+        for attempt in range(self.backoff.retries + 1):
+            last = attempt == self.backoff.retries
+            try:
+                with contextlib.ExitStack() as stack:
+                    sent = files(stack) if callable(files) else files
+                    response = self.http.request(method, path, files=sent, **kwargs)
+            except httpx.TransportError as exc:
+                if last:
+                    raise ClientError(
+                        f"cannot reach {self.server}: {_transport_reason(exc)}"
+                    ) from exc
+                self.backoff.wait(attempt)
+                continue
+            if response.status_code in RETRY_STATUSES and not last:
+                reason, code = _reason(response)
+                if code != "model_unavailable":  # a missing model does not come back by waiting
+                    self.backoff.wait(attempt, response.headers.get("retry-after"))
+                    continue
+            if response.is_error:
+                reason, code = _reason(response)
+                raise ClientError(reason, code=code)
+            return response
+        raise AssertionError("unreachable")
+
+    def submit(self, source: Path, options: Options) -> str:
+        def files(stack: contextlib.ExitStack) -> dict[str, Any]:
+            fh = stack.enter_context(source.open("rb"))
+            return {"file": (source.name, fh, "application/octet-stream")}
+
+        return self.request("POST", "/v1/jobs", files=files, data=options.form()).json()["id"]
+
+    def wait(self, job_id: str, on_progress: Callable[[dict], None]) -> dict:
+        """Poll until the job is done (returns its record) or failed (raises ClientError)."""
+        delay = self.poll
+        while True:
+            job = self.request("GET", f"/v1/jobs/{job_id}").json()
+            on_progress(job)
+            if job["status"] == "done":
+                return job
+            if job["status"] == "failed":
+                err = job.get("error") or {}
+                raise ClientError(err.get("message") or "job failed", code=err.get("code"))
+            time.sleep(delay)
+            delay = min(2.0, delay * 1.25)
+
+    def download(self, job_id: str, dest: Path) -> httpx.Headers:
+        """Stream the result to ``dest`` atomically (a hidden sibling renamed when complete)."""
+        for attempt in range(self.backoff.retries + 1):
+            tmp = dest.with_name(f".{dest.name}.{secrets.token_hex(6)}.part")
+            try:
+                with self.http.stream("GET", f"/v1/jobs/{job_id}/result") as response:
+                    if response.status_code in RETRY_STATUSES and attempt < self.backoff.retries:
+                        self.backoff.wait(attempt, response.headers.get("retry-after"))
+                        continue
+                    if response.is_error:
+                        response.read()
+                        raise ClientError(_reason(response)[0])
+                    with tmp.open("wb") as fh:
+                        for chunk in response.iter_bytes(1 << 20):
+                            fh.write(chunk)
+                os.replace(tmp, dest)
+                return response.headers
+            except httpx.TransportError as exc:
+                if attempt == self.backoff.retries:
+                    raise ClientError(f"download failed: {_transport_reason(exc)}") from exc
+                self.backoff.wait(attempt)
+            finally:
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+        raise ClientError("download failed: the server stayed busy")
+
+    def check(self, method: str) -> None:
+        """Fail early, in one line, when the server cannot be reached or cannot serve."""
+        try:
+            self.request("GET", "/healthz")
+        except ClientError as exc:
+            if exc.code == "model_unavailable" and method != "pcsnet":
+                return  # baselines do not need the network
+            raise ClientError(f"server {self.server} is not ready: {exc}") from exc
+
+    def delete(self, job_id: str) -> None:
+        with contextlib.suppress(ClientError):
+            self.request("DELETE", f"/v1/jobs/{job_id}")
+
+
+def _transport_reason(exc: httpx.TransportError) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+# ---------------------------------------------------------------------------- planning
+
+
+def expand_inputs(args: list[str]) -> tuple[list[Path], list[str]]:
+    """Files named, the point-cloud files of directories named, and glob matches (sorted,
+    deduplicated); plus one line per argument that matched nothing."""
+    files: list[Path] = []
+    problems: list[str] = []
+    for arg in args:
+        path = Path(arg)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and _is_cloud(p))
+        elif path.is_file():
+            found = [path]
+        elif glob.has_magic(arg):
+            found = sorted(Path(p) for p in glob.glob(arg, recursive=True) if Path(p).is_file())
+            found = [p for p in found if _is_cloud(p)]
+        else:
+            problems.append(f"{arg}: no such file or directory")
+            continue
+        if not found:
+            problems.append(f"{arg}: no point-cloud files found")
+        files.extend(found)
+    unique: dict[Path, None] = {}
+    for f in files:
+        unique.setdefault(f.resolve(), None)
+    return list(unique), problems
+
+
+def _is_cloud(path: Path) -> bool:
+    return path.suffix.lower() in POINT_FORMATS and not path.name.startswith(".")
+
+
+def plan(files: list[Path], out_dir: Path, options: Options) -> list[Task]:
+    """Output path per input: ``<stem>.simplified.<fmt>`` or ``<stem>.mesh.<fmt>``; inputs
+    with the same stem get ``-2``, ``-3``... in input order (stable across runs)."""
+    kind = "mesh" if options.mesh else "simplified"
+    taken: set[str] = set()
+    tasks = []
+    for src in files:
+        stem, n = src.stem, 1
+        name = f"{stem}.{kind}.{options.format}"
+        while name in taken:
+            n += 1
+            name = f"{stem}-{n}.{kind}.{options.format}"
+        taken.add(name)
+        tasks.append(Task(src, out_dir / name))
+    return tasks
+
+
+# ---------------------------------------------------------------------------- running
+
+
+class _Bars:
+    """One overall bar and one bar per file in flight (tqdm, stderr)."""
+
+    def __init__(self, total: int, slots: int, enabled: bool) -> None:
+        self.enabled = enabled
+        self.overall = tqdm(
+            total=total, desc="total", unit="file", position=0, file=sys.stderr, disable=not enabled
+        )
+        self._free = list(range(slots, 0, -1))
+        self._lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def file(self, name: str) -> Iterator[Callable[[str, float], None]]:
+        with self._lock:
+            position = self._free.pop() if self._free else 1
+        label = name if len(name) <= 28 else name[:27] + "…"
+        bar = tqdm(
+            total=100,
+            desc=f"{label:<28} {'':>8}",
+            position=position,
+            leave=False,
+            file=sys.stderr,
+            disable=not self.enabled,
+            bar_format="{desc} {percentage:3.0f}%|{bar}|",
+        )
+
+        def update(stage: str, fraction: float) -> None:
+            bar.n = round(100 * min(max(fraction, 0.0), 1.0), 1)
+            bar.set_description_str(f"{label:<28} {stage[:8]:>8}", refresh=False)
+            bar.refresh()
+
+        try:
+            yield update
+        finally:
+            bar.close()
+            with self._lock:
+                self._free.append(position)
+            self.overall.update(1)
+
+    def close(self) -> None:
+        self.overall.close()
+
+
+def run_remote(task: Task, client: ServiceClient, options: Options, update) -> None:
+    """Submit, poll, download, delete the job; a job interrupted by a server restart is
+    submitted again (up to the retry count)."""
+    start = time.perf_counter()
+    for attempt in range(client.backoff.retries + 1):
+        update("upload", 0.0)
+        job_id = client.submit(task.source, options)
+        try:
+            job = client.wait(job_id, lambda j: update(j["stage"], j["progress"]))
+        except ClientError as exc:
+            if exc.code == "interrupted" and attempt < client.backoff.retries:
+                continue
+            raise
+        update("download", 1.0)
+        headers = client.download(job_id, task.output)
+        client.delete(job_id)
+        result = job.get("result") or {}
+        task.points = result.get("points") or _int(headers.get("x-points"))
+        task.faces = result.get("faces") or _int(headers.get("x-faces"))
+        task.seconds = time.perf_counter() - start
+        return
+
+
+def _int(value: str | None) -> int | None:
+    return int(value) if value and value.isdigit() else None
+
+
+def run_local(task: Task, options: Options, model: str | None, update) -> None:
+    """The same work in this process: read, pipeline.simplify, write (atomic)."""
+    from pcsnet.errors import PcsnetError
+    from pcsnet.io import read_points, write_mesh, write_points
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    start = time.perf_counter()
+    params = SimplifyParams(
+        points=options.points,
+        ratio=options.ratio,
+        method=options.method,
+        mode=options.mode,
+        mesh=options.mesh is not None,
+        model=model,
+        seed=options.seed,
+    )
+    try:
+        cloud = read_points(task.source)
+        result = simplify(cloud.points, params, update)
+        if options.mesh:
+            write_mesh(task.output, result.mesh_vertices, result.faces)
+        else:
+            write_points(task.output, result.points)
+    except PcsnetError as exc:
+        raise ClientError(str(exc), code=exc.code) from exc
+    task.points = len(result.points)
+    task.faces = None if result.faces is None else len(result.faces)
+    task.seconds = time.perf_counter() - start
+
+
+def process(
+    tasks: list[Task], work: Callable[[Task, Callable], None], concurrency: int, progress: bool
+) -> None:
+    """Run ``work`` over the pending tasks, ``concurrency`` at a time; marks each task."""
+    pending = []
+    for task in tasks:
+        if task.output.is_file() and task.output.stat().st_size > 0:
+            task.status = "skipped"
+        else:
+            pending.append(task)
+    bars = _Bars(len(pending), concurrency, progress)
+
+    def one(task: Task) -> None:
+        with bars.file(task.source.name) as update:
+            try:
+                work(task, update)
+                task.status = "done"
+            except ClientError as exc:
+                task.status, task.error = "failed", str(exc)
+            except OSError as exc:  # local files: unreadable input, unwritable output
+                task.status, task.error = "failed", f"{exc.strerror or exc}: {exc.filename}"
+
+    pool = ThreadPoolExecutor(max(1, concurrency), thread_name_prefix="pcsnet-client")
+    try:
+        for future in [pool.submit(one, task) for task in pending]:
+            future.result()
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)  # files in flight still finish
+        raise
+    finally:
+        pool.shutdown()
+        bars.close()
+
+
+def summary_table(tasks: list[Task]) -> str:
+    """A plain-text table: file, status, points, faces, seconds, output."""
+    rows = [("file", "status", "points", "faces", "seconds", "output")]
+    for t in tasks:
+        rows.append(
+            (
+                str(t.source),
+                t.status,
+                "" if t.points is None else str(t.points),
+                "" if t.faces is None else str(t.faces),
+                "" if t.seconds is None else f"{t.seconds:.2f}",
+                str(t.output) if t.status in ("done", "skipped") else "-",
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+# ---------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="pcsnet-client", description="Batch point-cloud simplification via a pcsnet server"
+    )
+    p.add_argument(
+        "--server",
+        default=os.environ.get("PCSNET_SERVER", DEFAULT_SERVER),
+        help=f"service URL (default: $PCSNET_SERVER or {DEFAULT_SERVER})",
+    )
+    p.add_argument(
+        "--api-key",
+        default=os.environ.get("PCSNET_API_KEY"),
+        help="API key sent as a Bearer token (default: $PCSNET_API_KEY)",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simplify", help="simplify files, directories and globs into OUT_DIR")
+    s.add_argument("inputs", nargs="+", metavar="INPUT", help="files, directories or globs")
+    s.add_argument("-o", "--out", required=True, type=Path, metavar="OUT_DIR")
+    size = s.add_mutually_exclusive_group(required=True)
+    size.add_argument("--points", type=int, help="output points M per file")
+    size.add_argument("--ratio", type=float, help="M / N per file, in (0, 1)")
+    s.add_argument("--mesh", choices=["ply", "obj"], help="write a mesh in this format")
+    s.add_argument("--format", choices=["ply", "xyz"], default="ply", help="points format")
+    s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    s.add_argument("--method", default="pcsnet", help="pcsnet (default) or a baseline name")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--concurrency", type=int, default=4, help="files in flight (default 4)")
+    s.add_argument("--retries", type=int, default=6, help="retries on 429/503/network errors")
+    s.add_argument("--timeout", type=float, default=120.0, help="seconds per HTTP request")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars")
+    s.add_argument("--local", action="store_true", help="run the pipeline here, no server")
+    s.add_argument("--model", help="ONNX model for --local (default: the shipped one)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.points is not None and args.points < 1:
+        print("pcsnet-client: error: --points must be at least 1", file=sys.stderr)
+        return 2
+    if args.ratio is not None and not 0 < args.ratio < 1:
+        print("pcsnet-client: error: --ratio must be in (0, 1)", file=sys.stderr)
+        return 2
+    if args.concurrency < 1:
+        print("pcsnet-client: error: --concurrency must be at least 1", file=sys.stderr)
+        return 2
+    options = Options(
+        points=args.points,
+        ratio=args.ratio,
+        mode=args.mode,
+        method=args.method,
+        mesh=args.mesh,
+        points_format=args.format,
+        seed=args.seed,
+    )
+    files, problems = expand_inputs(args.inputs)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"pcsnet-client: error: cannot create {args.out}: {exc.strerror}", file=sys.stderr)
+        return 1
+    tasks = plan(files, args.out, options)
+    progress = not args.no_progress and sys.stderr.isatty()
+    client = None
+    if args.local:
+        work = lambda task, update: run_local(task, options, args.model, update)  # noqa: E731
+    else:
+        client = ServiceClient(
+            args.server,
+            api_key=args.api_key,
+            backoff=Backoff(retries=max(0, args.retries)),
+            timeout=args.timeout,
+        )
+        work = lambda task, update: run_remote(task, client, options, update)  # noqa: E731
+    try:
+        if client is not None and any(not t.output.is_file() for t in tasks):
+            client.check(options.method)
+        process(tasks, work, args.concurrency, progress)
+    except ClientError as exc:
+        print(f"pcsnet-client: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pcsnet-client: interrupted; finished outputs are kept", file=sys.stderr)
+        return 130
+    finally:
+        if client is not None:
+            client.close()
+    if tasks:
+        print(summary_table(tasks))
+    failed = [t for t in tasks if t.status == "failed"]
+    done = sum(t.status == "done" for t in tasks)
+    skipped = sum(t.status == "skipped" for t in tasks)
+    print(f"{done} done, {skipped} skipped, {len(failed) + len(problems)} failed", file=sys.stderr)
+    for line in problems:
+        print(f"failed: {line}", file=sys.stderr)
+    for t in failed:
+        print(f"failed: {t.source}: {t.error}", file=sys.stderr)
+    return 1 if failed or problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

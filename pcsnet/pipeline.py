@@ -1,0 +1,229 @@
+"""``simplify(points, params) -> Result``: the one pure function that the CLI, the service,
+the batch client, the benchmark and the tests call.
+
+read/validate → unit sphere → seeds (K = ceil(M / m)) → Voronoi cells → n points per cell →
+onnxruntime → patch frame → unit sphere → merge (own-cell filter, near-duplicate removal,
+exact M by FPS trim / farthest fill) → optional mesh → original frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.errors import InputError, ParameterError
+from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+from pcsnet.sampling import as_points, dedupe, exact_count, unit_sphere_frame
+
+Progress = Callable[[str, float], None]
+METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms")
+MIN_POINTS = 32
+
+
+@dataclass
+class SimplifyParams:
+    """What to compute. Exactly one of ``points`` (target count M) and ``ratio`` (M = round(ratio·N))."""
+
+    points: int | None = None
+    ratio: float | None = None
+    method: str = "pcsnet"
+    mode: str = "uniform"
+    mesh: bool = False
+    mesher: str = "co3ne"
+    model: str | Path | None = None
+    seed: int = 0
+    threads: int = 0
+    keep_own_cell: bool = True
+
+    def target(self, n: int) -> int:
+        """M for an input of n points; ParameterError when out of range."""
+        if (self.points is None) == (self.ratio is None):
+            raise ParameterError("give exactly one of points and ratio")
+        if self.ratio is not None:
+            if not 0 < self.ratio < 1:
+                raise ParameterError(f"ratio must be in (0, 1), got {self.ratio}")
+            m = max(1, int(round(self.ratio * n)))
+        else:
+            m = int(self.points)
+        if m < 1:
+            raise ParameterError(f"points must be at least 1, got {m}")
+        if m >= n:
+            raise ParameterError(f"points ({m}) must be fewer than the input's {n} distinct points")
+        return m
+
+    def check(self) -> None:
+        if self.method not in METHODS:
+            raise ParameterError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
+        if self.mode not in ("uniform", "adaptive"):
+            raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
+        if self.mesher not in ("co3ne", "bpa", "poisson"):
+            raise ParameterError(f"mesher must be co3ne, bpa or poisson, got {self.mesher!r}")
+
+
+@dataclass
+class Result:
+    """Simplified points (M, 3) float64 in the input frame, optional mesh faces (F, 3) int64
+    indexing ``mesh_vertices``, seconds per stage and everything needed to reproduce it."""
+
+    points: np.ndarray
+    faces: np.ndarray | None = None
+    mesh_vertices: np.ndarray | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _noop(stage: str, fraction: float) -> None:
+    return None
+
+
+def simplify(points: np.ndarray, params: SimplifyParams, progress: Progress | None = None) -> Result:
+    """Simplify ``points : (N, 3)`` (finite) to exactly M points, optionally meshed.
+
+    Exact duplicates are removed first (and counted in ``meta``). The result is deterministic
+    for a given ``params.seed``.
+    """
+    report = progress or _noop
+    params.check()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    pts = as_points(points)
+    if not np.isfinite(pts).all():
+        raise InputError("points contain NaN or Inf coordinates")
+    keep = dedupe(pts)
+    dropped = len(pts) - len(keep)
+    pts = pts[keep]
+    if len(pts) < MIN_POINTS:
+        raise InputError(f"need at least {MIN_POINTS} distinct points, got {len(pts)}")
+    m_target = params.target(len(pts))
+    frame = unit_sphere_frame(pts)
+    unit = frame.forward(pts)
+    timings["validate"] = time.perf_counter() - t0
+    meta: dict[str, Any] = {
+        "method": params.method,
+        "mode": params.mode,
+        "input_points": int(len(points)),
+        "duplicates_removed": int(dropped),
+        "output_points": m_target,
+        "seed": params.seed,
+    }
+    report("patch", 0.0)
+    if params.method == "pcsnet":
+        out = _network(unit, m_target, params, report, timings, meta)
+    else:
+        from pcsnet.baselines import BASELINES
+
+        t = time.perf_counter()
+        report("simplify", 0.0)
+        out = np.asarray(BASELINES[params.method](unit, m_target, params.seed), dtype=np.float64)
+        timings["simplify"] = time.perf_counter() - t
+    if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
+        raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
+    result = Result(points=frame.inverse(out), timings=timings, meta=meta)
+    if params.mesh:
+        from pcsnet.mesh import reconstruct
+
+        report("mesh", 0.0)
+        t = time.perf_counter()
+        mesh = reconstruct(out, method=params.mesher, seed=params.seed)
+        timings["mesh"] = time.perf_counter() - t
+        result.mesh_vertices = frame.inverse(mesh.vertices)
+        result.faces = np.asarray(mesh.faces, dtype=np.int64)
+        meta["mesh"] = {"method": mesh.method, "faces": int(len(mesh.faces)), **mesh.params}
+        # mesh params are in the unit-sphere frame; record the radius in input units too
+        if "radius" in mesh.params:
+            meta["mesh"]["radius_input_units"] = float(mesh.params["radius"]) * frame.scale
+    timings["total"] = time.perf_counter() - t0
+    report("done", 1.0)
+    return result
+
+
+def _network(
+    unit: np.ndarray,
+    m_target: int,
+    params: SimplifyParams,
+    report: Progress,
+    timings: dict[str, float],
+    meta: dict[str, Any],
+) -> np.ndarray:
+    """PCS-Net path in the unit-sphere frame; returns exactly ``m_target`` points."""
+    from pcsnet.runtime import DEFAULT_MODEL, load_model
+
+    model_path = params.model
+    if model_path is None and params.mode == "adaptive":
+        model_path = DEFAULT_MODEL.with_name("pcsnet-adaptive.onnx")
+        if not model_path.is_file():
+            raise ParameterError("adaptive mode is not available: no adaptive model is installed")
+    model = load_model(model_path, params.threads)
+    n, m = model.n, model.m
+    t = time.perf_counter()
+    k = min(math.ceil(m_target / m), len(unit))
+    seeds = fps_seeds(unit, k, params.seed)
+    labels = voronoi_assign(unit, unit[seeds])
+    batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
+    timings["patch"] = time.perf_counter() - t
+    t = time.perf_counter()
+    step = model.batch_size()
+    outs = []
+    for lo in range(0, k, step):
+        outs.append(model.run(batch[lo : lo + step])[0])
+        report("infer", min(1.0, (lo + step) / k))
+    q = np.concatenate(outs).astype(np.float64)
+    timings["infer"] = time.perf_counter() - t
+    t = time.perf_counter()
+    scale = np.array([f.scale for f in frames])[:, None, None]
+    center = np.stack([f.center for f in frames])[:, None, :]
+    cand = (q * scale + center).reshape(-1, 3)
+    owner = np.repeat(np.arange(k), m)
+    report("merge", 0.0)
+    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, spacing_hint=None)
+    timings["merge"] = time.perf_counter() - t
+    meta.update(
+        {
+            "patches": int(k),
+            "patch_points": n,
+            "patch_outputs": m,
+            "model": {k2: model.meta.get(k2) for k2 in ("mode", "n", "m", "temperature", "hard_selection")},
+            "model_file": model.path.name,
+            "providers": model.meta.get("providers"),
+            "merge": stats,
+        }
+    )
+    return merged
+
+
+def merge_patches(
+    unit: np.ndarray,
+    cand: np.ndarray,
+    owner: np.ndarray,
+    seed_points: np.ndarray,
+    m_target: int,
+    params: SimplifyParams,
+    spacing_hint: float | None = None,
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Merge per-patch outputs ``cand : (K·m, 3)`` (``owner`` = patch of each) into exactly
+    ``m_target`` points: drop points that left their own Voronoi cell (a neighbouring patch
+    covers that ground), drop near-duplicates (closer than 0.25× the median output spacing),
+    then trim by FPS or fill by farthest input points. Returns the points and counts."""
+    stats: dict[str, int] = {"candidates": int(len(cand))}
+    if params.keep_own_cell and len(seed_points) > 1:
+        nearest = cKDTree(seed_points).query(cand, k=1, workers=-1)[1]
+        inside = nearest == owner
+        stats["outside_own_cell"] = int((~inside).sum())
+        cand = cand[inside]
+    if len(cand) > 1:
+        spacing = spacing_hint or float(np.median(cKDTree(cand).query(cand, k=2)[0][:, 1]))
+        keep = dedupe(cand, tol=0.25 * spacing)
+        stats["near_duplicates"] = int(len(cand) - len(keep))
+        cand = cand[keep]
+    stats["after_filter"] = int(len(cand))
+    out = exact_count(unit, cand, m_target, params.seed)
+    stats["trimmed"] = max(0, int(len(cand) - m_target))
+    stats["filled"] = max(0, int(m_target - len(cand)))
+    return out, stats

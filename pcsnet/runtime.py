@@ -1,0 +1,108 @@
+"""onnxruntime session for the per-patch network: one per process, shared (``run`` is
+thread-safe), CUDA provider when onnxruntime-gpu provides it, CPU otherwise."""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pcsnet.errors import DependencyError, ModelError
+
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+DEFAULT_MODEL = MODELS_DIR / "pcsnet-uniform.onnx"
+
+# The network's kNN holds a (B, n, n) distance matrix and (B, n, k, C) edge tensors; batches
+# are capped so that these stay near this many bytes.
+BATCH_BYTES = 256 * 2**20
+
+
+@dataclass
+class PatchModel:
+    """A loaded ONNX model and its metadata (n, m, mode, ...)."""
+
+    path: Path
+    session: object
+    meta: dict
+
+    @property
+    def n(self) -> int:
+        return int(self.meta["n"])
+
+    @property
+    def m(self) -> int:
+        return int(self.meta["m"])
+
+    def batch_size(self) -> int:
+        """Patches per run call so that the n×n and n×k×C intermediates stay ~BATCH_BYTES."""
+        cfg = self.meta.get("model_config", {})
+        k, width = int(cfg.get("k", 16)), 64
+        per_patch = 4 * self.n * (self.n + k * width) * 2
+        return max(1, min(64, BATCH_BYTES // per_patch))
+
+    def run(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``patches : (B, n, 3)`` float32 in patch frames → ``(Q' : (B, m, 3) float32,
+        selected : (B, m) int64)``, run in bounded batches."""
+        if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
+            raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
+        step = self.batch_size()
+        qs, sel = [], []
+        for lo in range(0, len(patches), step):
+            q, s = self.session.run(None, {"points": patches[lo : lo + step].astype(np.float32)})
+            qs.append(q)
+            sel.append(s)
+        return np.concatenate(qs), np.concatenate(sel)
+
+
+_CACHE: dict[tuple[str, int], PatchModel] = {}
+_LOCK = threading.Lock()
+
+
+def load_model(path: str | Path | None = None, threads: int = 0) -> PatchModel:
+    """Load (once per process and path) the ONNX model; ``threads`` = intra-op threads
+    (0: onnxruntime's default). Raises ModelError with one readable line when the file is
+    missing, corrupt or lacks the metadata."""
+    p = Path(path) if path else DEFAULT_MODEL
+    key = (str(p.resolve()), threads)
+    with _LOCK:
+        if key in _CACHE:
+            return _CACHE[key]
+        try:
+            import onnxruntime as ort
+        except ImportError as err:  # pragma: no cover - runtime dependency
+            raise DependencyError("onnxruntime is not installed: pip install onnxruntime") from err
+        if not p.is_file():
+            raise ModelError(f"model file not found: {p}")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        providers = [
+            pr for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")
+            if pr in ort.get_available_providers()
+        ]
+        try:
+            sess = ort.InferenceSession(str(p), sess_options=opts, providers=providers)
+        except Exception as err:  # onnxruntime raises its own untyped errors on a bad file
+            raise ModelError(f"cannot load model {p.name}: {str(err).splitlines()[0]}") from err
+        raw = sess.get_modelmeta().custom_metadata_map
+        try:
+            meta = {k: _decode(v) for k, v in raw.items()}
+            int(meta["n"]), int(meta["m"])
+        except (KeyError, ValueError) as err:
+            raise ModelError(f"model {p.name} lacks PCS-Net metadata (n, m)") from err
+        meta["providers"] = sess.get_providers()
+        model = PatchModel(path=p, session=sess, meta=meta)
+        _CACHE[key] = model
+        return model
+
+
+def _decode(value: str):
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value

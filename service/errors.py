@@ -1,0 +1,104 @@
+"""Every error leaves the service as ``{"error": {"code": ..., "message": ...}}``.
+
+Core errors (pcsnet.errors) map to a status by class; FastAPI's own validation errors and
+Starlette's HTTP errors (404, 405, body parse errors) are rewritten into the same shape; a bug
+(any other exception) becomes a 500 in service.request_log, which knows the request id.
+"""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from pcsnet.errors import (
+    DependencyError,
+    InputError,
+    ModelError,
+    ParameterError,
+    PcsnetError,
+    TooLargeError,
+    UnsupportedFormatError,
+)
+
+STATUS_OF = {
+    InputError: 400,
+    UnsupportedFormatError: 415,
+    TooLargeError: 413,
+    ParameterError: 422,
+    DependencyError: 422,
+    ModelError: 503,
+}
+_CODE_OF_STATUS = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "too_large",
+    415: "unsupported_format",
+    422: "bad_parameter",
+    429: "queue_full",
+    503: "unavailable",
+}
+
+
+class ApiError(Exception):
+    """An error the service answers itself, with its status, code and optional headers."""
+
+    def __init__(
+        self, status: int, code: str, message: str, headers: dict[str, str] | None = None
+    ) -> None:
+        super().__init__(message)
+        self.status, self.code, self.message, self.headers = status, code, message, headers
+
+
+def error_response(
+    status: int, code: str, message: str, headers: dict[str, str] | None = None
+) -> JSONResponse:
+    body = {"error": {"code": code, "message": message}}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def status_of(exc: PcsnetError) -> int:
+    for cls in type(exc).__mro__:
+        if cls in STATUS_OF:
+            return STATUS_OF[cls]
+    return 500
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = [str(x) for x in err.get("loc", ()) if x not in ("body", "query", "path", "header")]
+        parts.append(f"{'.'.join(loc) or 'request'}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts) or "invalid request"
+
+
+async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+    return error_response(exc.status, exc.code, exc.message, exc.headers)
+
+
+async def _pcsnet_error(request: Request, exc: PcsnetError) -> JSONResponse:
+    return error_response(status_of(exc), exc.code, str(exc))
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    return error_response(422, "bad_parameter", _validation_message(exc))
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    code = _CODE_OF_STATUS.get(exc.status_code, "error")
+    message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+    if exc.status_code == 404 and message == "Not Found":
+        message = f"no route {request.method} {request.url.path}"
+    return error_response(exc.status_code, code, message, getattr(exc, "headers", None))
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(PcsnetError, _pcsnet_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)

@@ -1,0 +1,232 @@
+"""Asynchronous jobs: accept (input stored, row written, work queued), run in the worker
+pool with stage/progress written to the store, delete, recover after a restart, expire."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import shutil
+import threading
+import time
+from concurrent.futures import Future
+from pathlib import Path
+
+import numpy as np
+from fastapi import UploadFile
+
+from pcsnet.errors import PcsnetError
+from service import compute
+from service.compute import SimplifyRequest
+from service.pool import WorkerPool
+from service.settings import Settings
+from service.store import JOB_ID, Job, JobStore, new_job_id
+from service.uploads import point_extension, save_upload
+
+log = logging.getLogger("pcsnet.service")
+
+# Share of the overall progress each pipeline stage covers ("simplify" is a baseline's
+# single stage; the pipeline's own "done" means its part is over and writing begins).
+STAGE_SPAN = {
+    "read": (0.0, 0.05),
+    "patch": (0.05, 0.15),
+    "simplify": (0.05, 0.75),
+    "infer": (0.15, 0.75),
+    "merge": (0.75, 0.85),
+    "mesh": (0.85, 0.95),
+    "write": (0.95, 1.0),
+}
+INPUT = "points.npy"  # the parsed upload, kept until the job ends
+INTERRUPTED = "the server stopped while this job was running; submit it again"
+
+
+def _save_points(path: Path, points: np.ndarray) -> None:
+    """``points : (N, 3) float64`` to .npy (no pickle), atomically and durably."""
+    tmp = path.with_name(f".{path.name}.part")
+    with tmp.open("wb") as fh:
+        np.save(fh, np.ascontiguousarray(points, dtype=np.float64), allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class _Cancelled(Exception):
+    """The job was deleted while it ran."""
+
+
+class _Stopping(Exception):
+    """The server is shutting down; the job goes back to the queue."""
+
+
+class JobManager:
+    """Owns ``DATA_DIR/jobs/`` and the job rows; work runs in the shared WorkerPool."""
+
+    def __init__(self, settings: Settings, store: JobStore, pool: WorkerPool) -> None:
+        self.settings, self.store, self.pool = settings, store, pool
+        self.root = settings.data_dir / "jobs"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._futures: dict[str, Future] = {}
+        self._cancelled: set[str] = set()
+        self._stopping = threading.Event()
+
+    def job_dir(self, job_id: str) -> Path:
+        if not JOB_ID.match(job_id):  # ids reach here validated; this guards the path anyway
+            raise ValueError(f"not a job id: {job_id!r}")
+        return self.root / job_id
+
+    def result_path(self, job: Job) -> Path:
+        return self.job_dir(job.id) / f"result.{SimplifyRequest.from_json(job.request).format}"
+
+    # ------------------------------------------------------------------ requests
+
+    async def create(self, upload: UploadFile, req: SimplifyRequest) -> Job:
+        """Store and parse the upload, then queue the job. Everything a client can get wrong
+        is answered now (415, 413, 400, 422, or 429 when full), not as a failed job later."""
+        ext = point_extension(upload.filename)
+        params = req.params(self.settings)
+        self.pool.reserve()
+        job_id = new_job_id()
+        folder = self.job_dir(job_id)
+        try:
+            folder.mkdir()
+            raw = folder / f"upload{ext}"
+            await save_upload(upload, raw, self.settings.max_upload_bytes)
+            parse = self.pool.prepare(compute.read_upload, raw, self.settings)
+            points, read_s = await asyncio.wrap_future(parse)
+            params.target(len(points))
+            await asyncio.wrap_future(self.pool.prepare(_save_points, folder / INPUT, points))
+            raw.unlink()
+            self.store.create(job_id, req.to_json(), ext.lstrip("."), read_s)
+        except BaseException:
+            self.pool.release()
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        self._submit(job_id)
+        log.info("job queued", extra={"event": "job_queued", "job_id": job_id})
+        return self.store.get(job_id)
+
+    def delete(self, job_id: str) -> bool:
+        """Forget a job in any state; a running one stops at its next progress report."""
+        if self.store.get(job_id) is None or not self.store.delete(job_id):
+            return False
+        self._cancelled.add(job_id)
+        future = self._futures.get(job_id)
+        if future is not None and future.cancel():
+            self._cancelled.discard(job_id)
+        shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        log.info("job deleted", extra={"event": "job_deleted", "job_id": job_id})
+        return True
+
+    # ------------------------------------------------------------------ work
+
+    def _submit(self, job_id: str) -> None:
+        future = self.pool.submit(self._run, job_id)
+        self._futures[job_id] = future
+        future.add_done_callback(lambda _: self._futures.pop(job_id, None))
+
+    def _run(self, job_id: str) -> None:
+        """Worker thread: one job from queued to done or failed."""
+        if not self.store.start(job_id):
+            self._cancelled.discard(job_id)
+            return
+        job = self.store.get(job_id)
+        if job is None:
+            return
+        folder = self.job_dir(job_id)
+        try:
+            req = SimplifyRequest.from_json(job.request)
+            report = self._reporter(job_id)
+            report("read", 0.0)
+            t = time.perf_counter()
+            points = np.load(folder / INPUT, allow_pickle=False)
+            timings = {"read": job.read_seconds, "load": time.perf_counter() - t}
+            outcome = compute.run_points(points, req, self.settings, report, timings)
+            report("write", 0.0)
+            compute.write(outcome, req, self.result_path(job))
+            summary = outcome.summary()
+            self.store.finish(job_id, summary, self.settings.job_ttl)
+            log.info("job done", extra={"event": "job_done", "job_id": job_id, **summary})
+        except _Cancelled:
+            return
+        except _Stopping:
+            self.store.requeue(job_id)
+            return
+        except PcsnetError as exc:
+            self.store.fail(job_id, exc.code, str(exc), self.settings.job_ttl)
+            extra = {"event": "job_failed", "job_id": job_id, "error": str(exc)}
+            log.info("job failed", extra=extra)
+        except Exception as exc:  # a bug: keep the trace in the log, a short reason in the job
+            log.exception("job crashed", extra={"event": "job_failed", "job_id": job_id})
+            reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+            self.store.fail(job_id, "internal", f"internal error: {reason}", self.settings.job_ttl)
+        finally:
+            self._cancelled.discard(job_id)
+        with contextlib.suppress(OSError):  # the input is no longer needed once finished
+            os.unlink(folder / INPUT)
+
+    def _reporter(self, job_id: str):
+        """The pipeline's progress callback: overall progress in [0, 1], written when the
+        stage changes or the progress moved by a percent; aborts a deleted job."""
+        last = {"stage": "", "progress": -1.0}
+
+        def report(stage: str, fraction: float) -> None:
+            if job_id in self._cancelled:
+                raise _Cancelled
+            if self._stopping.is_set():
+                raise _Stopping
+            stage = "write" if stage == "done" else stage
+            lo, hi = STAGE_SPAN.get(stage, (last["progress"], last["progress"]))
+            overall = max(last["progress"], lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
+            if stage != last["stage"] or overall - last["progress"] >= 0.01:
+                self.store.progress(job_id, stage, overall)
+                last.update(stage=stage, progress=overall)
+
+        return report
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def recover(self) -> None:
+        """At start-up: jobs that were running are failed with a reason (a job that brought
+        the process down must not run again), queued ones are queued again, folders without
+        a row are removed."""
+        ttl = self.settings.job_ttl
+        for job_id in self.store.ids_with_status("running"):
+            self.store.fail(job_id, "interrupted", INTERRUPTED, ttl)
+            (self.job_dir(job_id) / INPUT).unlink(missing_ok=True)
+            log.warning("job interrupted", extra={"event": "job_failed", "job_id": job_id})
+        for job_id in self.store.ids_with_status("queued"):
+            job = self.store.get(job_id)
+            if job is None or not (self.job_dir(job_id) / INPUT).is_file():
+                self.store.fail(job_id, "interrupted", "the job's input was lost", ttl)
+                continue
+            self.pool.reserve(force=True)
+            self._submit(job_id)
+            log.info("job requeued", extra={"event": "job_requeued", "job_id": job_id})
+        known = self.store.all_ids()
+        for entry in self.root.iterdir():
+            if entry.name not in known:
+                shutil.rmtree(entry, ignore_errors=True)
+
+    def sweep(self, now: float | None = None) -> int:
+        """Delete expired jobs (rows, then files); returns how many."""
+        ids = self.store.pop_expired(time.time() if now is None else now)
+        for job_id in ids:
+            shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        if ids:
+            log.info("jobs expired", extra={"event": "jobs_expired", "count": len(ids)})
+        return len(ids)
+
+    async def sweep_forever(self) -> None:
+        while True:
+            await asyncio.sleep(self.settings.cleanup_interval)
+            try:
+                await asyncio.to_thread(self.sweep)
+            except Exception:  # a failed sweep must not end the loop; the next one retries
+                log.exception("sweep failed", extra={"event": "error"})
+
+    def stop(self) -> None:
+        """Shutdown: waiting jobs stay queued, running ones go back to the queue at their
+        next progress report; both run after the next start."""
+        self._stopping.set()
+        self.pool.shutdown()

@@ -1,0 +1,48 @@
+"""Service settings, read once from ``PCSNET_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from pcsnet.runtime import DEFAULT_MODEL
+
+
+class Settings(BaseSettings):
+    """Every knob of the service. ``PCSNET_<NAME>`` sets ``<name>`` (e.g. ``PCSNET_MAX_QUEUE``)."""
+
+    model_config = SettingsConfigDict(env_prefix="PCSNET_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    model_path: Path = DEFAULT_MODEL
+    adaptive_model_path: Path | None = Field(
+        None, description="model for mode=adaptive; default: pcsnet-adaptive.onnx beside model_path"
+    )
+    data_dir: Path = Path("pcsnet-data")
+    db_path: Path | None = Field(None, description="job database; default: DATA_DIR/jobs.sqlite3")
+    max_upload_bytes: int = Field(256 * 2**20, ge=1)
+    max_points: int = Field(2_000_000, ge=1, description="most points an input file may hold")
+    workers: int = Field(2, ge=1, description="simplifications that run at the same time")
+    max_queue: int = Field(16, ge=0, description="requests that may wait for a worker")
+    job_ttl: float = Field(86400.0, gt=0, description="seconds a finished job is kept")
+    cleanup_interval: float = Field(60.0, gt=0, description="seconds between sweeps")
+    retry_after: int = Field(5, ge=1, description="Retry-After seconds when the queue is full")
+    threads: int = Field(0, ge=0, description="onnxruntime intra-op threads (0: its default)")
+    api_key: SecretStr | None = None
+    log_level: str = "info"
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value: object) -> object:
+        return None if value in ("", None) else value
+
+    @property
+    def database(self) -> Path:
+        return self.db_path or self.data_dir / "jobs.sqlite3"
+
+    @property
+    def adaptive_model(self) -> Path:
+        return self.adaptive_model_path or self.model_path.with_name("pcsnet-adaptive.onnx")

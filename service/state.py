@@ -1,0 +1,82 @@
+"""What the app holds while it runs, built and torn down by the lifespan: the settings, the
+job store, the worker pool, the job manager and the one onnxruntime session."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import shutil
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import FastAPI, Request
+
+from pcsnet.errors import PcsnetError
+from pcsnet.runtime import PatchModel, load_model
+from service.errors import ApiError
+from service.jobs import JobManager
+from service.pool import WorkerPool
+from service.settings import Settings
+from service.store import JobStore
+
+log = logging.getLogger("pcsnet.service")
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    store: JobStore
+    pool: WorkerPool
+    jobs: JobManager
+    model: PatchModel | None = None
+    model_error: str | None = None
+
+    @property
+    def uploads(self):
+        return self.settings.data_dir / "uploads"
+
+    def require_model(self, method: str) -> None:
+        """503 when the request needs the network and it did not load."""
+        if method == "pcsnet" and self.model is None:
+            raise ApiError(503, "model_unavailable", f"model not loaded: {self.model_error}")
+
+
+def get_state(request: Request) -> ServiceState:
+    return request.app.state.service
+
+
+def _load_model(settings: Settings) -> PatchModel:
+    """Load the session once and run one patch through it, so the first request does not
+    pay for onnxruntime's allocations."""
+    model = load_model(settings.model_path, settings.threads)
+    model.run(np.zeros((1, model.n, 3), dtype=np.float32))
+    return model
+
+
+@contextlib.asynccontextmanager
+async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    uploads = settings.data_dir / "uploads"
+    shutil.rmtree(uploads, ignore_errors=True)  # synchronous uploads never outlive a process
+    uploads.mkdir()
+    store = JobStore(settings.database)
+    pool = WorkerPool(settings.workers, settings.max_queue, settings.retry_after)
+    state = ServiceState(settings, store, pool, JobManager(settings, store, pool))
+    try:
+        state.model = await asyncio.to_thread(_load_model, settings)
+        log.info("model loaded", extra={"event": "model_loaded", "model": str(settings.model_path)})
+    except PcsnetError as exc:  # keep serving: /healthz says 503 why, baselines still work
+        state.model_error = str(exc)
+        log.error("model not loaded", extra={"event": "model_error", "error": str(exc)})
+    state.jobs.recover()
+    state.jobs.sweep()
+    app.state.service = state
+    sweeper = asyncio.create_task(state.jobs.sweep_forever())
+    try:
+        yield
+    finally:
+        sweeper.cancel()
+        await asyncio.to_thread(state.jobs.stop)
+        store.close()

@@ -1,0 +1,235 @@
+"""The batch client: end to end against the live server (conftest.py), retry logic against
+a scripted transport, and the command-line contract (exit codes, one-line reasons)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from pcsnet import client as pc
+from pcsnet.io import POINT_READ_FORMATS, points_to_bytes, read_mesh, read_points
+
+
+def test_client_formats_match_the_core():
+    assert pc.POINT_FORMATS == POINT_READ_FORMATS
+
+
+@pytest.fixture
+def clouds(tmp_path: Path, torus) -> Path:
+    """A folder of three small clouds in three formats, plus a file the client ignores."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "a.ply").write_bytes(points_to_bytes(torus(3000, seed=1), "ply"))
+    np.savetxt(folder / "b.xyz", torus(3000, seed=2))
+    np.save(folder / "c.npy", torus(3000, seed=3))
+    (folder / "notes.md").write_text("not a cloud")
+    return folder
+
+
+def run_client(capsys, *argv: str) -> tuple[int, str, str]:
+    code = pc.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_batch_end_to_end_and_resume(live_server, clouds, tmp_path, capsys):
+    out_dir = tmp_path / "out"
+    args = ["--server", live_server.url, "simplify", str(clouds), "-o", str(out_dir)]
+    args += ["--points", "300", "--concurrency", "3"]
+    code, out, err = run_client(capsys, *args)
+    assert code == 0, err
+    names = sorted(p.name for p in out_dir.iterdir())
+    assert names == ["a.simplified.ply", "b.simplified.ply", "c.simplified.ply"]
+    for name in names:
+        assert read_points(out_dir / name).points.shape == (300, 3)
+    assert out.count(" done ") == 3 and "3 done, 0 skipped, 0 failed" in err
+    mtimes = {p: p.stat().st_mtime_ns for p in out_dir.iterdir()}
+
+    # a second run resumes: everything is there already
+    code, out, err = run_client(capsys, *args)
+    assert code == 0 and "0 done, 3 skipped, 0 failed" in err
+    assert {p: p.stat().st_mtime_ns for p in out_dir.iterdir()} == mtimes
+
+    # a bad file fails alone, named, with one line of reason and no trace
+    (clouds / "broken.xyz").write_text("1 2 nope\n")
+    code, out, err = run_client(capsys, *args)
+    assert code == 1
+    failed = [line for line in err.splitlines() if line.startswith("failed:")]
+    assert len(failed) == 1 and "broken.xyz" in failed[0] and "HTTP 400 bad_input" in failed[0]
+    assert "Traceback" not in err and "0 done, 3 skipped, 1 failed" in err
+    assert not any(p.name.startswith(".") for p in out_dir.iterdir())  # no partial files
+
+
+def test_glob_mesh_and_ratio(live_server, clouds, tmp_path, capsys):
+    out_dir = tmp_path / "meshes"
+    pattern = str(clouds / "*.xyz")
+    args = ["--server", live_server.url, "simplify", pattern, str(clouds / "a.ply")]
+    args += ["-o", str(out_dir), "--ratio", "0.1", "--mesh", "obj"]
+    code, out, err = run_client(capsys, *args)
+    assert code == 0, err
+    assert sorted(p.name for p in out_dir.iterdir()) == ["a.mesh.obj", "b.mesh.obj"]
+    vertices, faces = read_mesh(out_dir / "b.mesh.obj")
+    assert len(faces) > 0 and len(vertices) >= 300
+
+
+def test_api_key_from_environment(start_server, clouds, tmp_path, capsys, monkeypatch):
+    server = start_server(api_key="k3y")
+    args = ["--server", server.url, "simplify", str(clouds / "a.ply"), "-o", str(tmp_path)]
+    args += ["--points", "100", "--retries", "0"]
+    code, _, err = run_client(capsys, *args)
+    assert code == 1 and "401" in err
+    monkeypatch.setenv("PCSNET_API_KEY", "k3y")
+    code, _, err = run_client(capsys, *args)
+    assert code == 0, err
+
+
+def test_unreachable_server_is_one_line(tmp_path, clouds, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = ["--server", f"http://127.0.0.1:{port}", "simplify", str(clouds), "-o", str(tmp_path)]
+    code, _, err = run_client(capsys, *args, "--points", "10", "--retries", "0")
+    assert code == 1
+    assert "cannot reach" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
+def test_missing_inputs_fail_by_name(tmp_path, capsys):
+    missing = str(tmp_path / "nope.ply")
+    code, _, err = run_client(capsys, "simplify", missing, "-o", str(tmp_path), "--points", "10")
+    assert code == 1 and "nope.ply: no such file or directory" in err
+
+
+def test_usage_errors_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        pc.main(["simplify", "x.ply", "-o", str(tmp_path), "--points", "3", "--ratio", "0.1"])
+    assert info.value.code == 2
+    assert pc.main(["simplify", "x.ply", "-o", str(tmp_path), "--ratio", "2"]) == 2
+
+
+def test_local_mode(service_model, clouds, tmp_path, capsys):
+    args = ["simplify", str(clouds / "c.npy"), "-o", str(tmp_path), "--points", "200"]
+    code, _, err = run_client(capsys, *args, "--local", "--model", str(service_model))
+    assert code == 0, err
+    assert read_points(tmp_path / "c.simplified.ply").points.shape == (200, 3)
+
+
+def test_plan_names_are_unique_and_stable(tmp_path):
+    files = [tmp_path / "x" / "cloud.ply", tmp_path / "y" / "cloud.xyz", tmp_path / "z.ply"]
+    tasks = pc.plan(files, tmp_path / "out", pc.Options(points=5, mesh="obj"))
+    assert [t.output.name for t in tasks] == ["cloud.mesh.obj", "cloud-2.mesh.obj", "z.mesh.obj"]
+
+
+def test_console_script_is_installed():
+    script = Path(sys.executable).with_name("pcsnet-client")
+    if not script.exists():
+        pytest.skip("pcsnet-client is not installed in this environment")
+    done = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "simplify" in done.stdout
+
+
+# ------------------------------------------------------------------ retries, scripted
+
+
+class Script:
+    """A fake service: each route answers from its own list of responses, in order."""
+
+    def __init__(self, routes: dict[tuple[str, str], list]) -> None:
+        self.routes, self.calls = routes, []
+
+    def __call__(self, request: httpx.Request) -> httpx.Response:
+        key = (request.method, request.url.path)
+        self.calls.append(key)
+        answer = self.routes[key].pop(0) if len(self.routes[key]) > 1 else self.routes[key][0]
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+
+def _job(status: str, progress: float = 0.0, error=None) -> httpx.Response:
+    body = {"id": "a" * 32, "status": status, "progress": progress, "stage": "infer"}
+    return httpx.Response(200, json=body | {"error": error, "result": {"points": 5}})
+
+
+def _busy(status: int = 429) -> httpx.Response:
+    body = {"error": {"code": "queue_full", "message": "busy"}}
+    return httpx.Response(status, json=body, headers={"Retry-After": "3"})
+
+
+def test_retries_honour_retry_after_and_connection_errors(tmp_path):
+    job = "/v1/jobs/" + "a" * 32
+    script = Script(
+        {
+            ("POST", "/v1/jobs"): [_busy(), httpx.ConnectError("refused"), _job("queued")],
+            ("GET", job): [_busy(503), _job("running", 0.5), _job("done", 1.0)],
+            ("GET", job + "/result"): [httpx.Response(200, content=b"ply-bytes")],
+            ("DELETE", job): [httpx.Response(204)],
+        }
+    )
+    sleeps: list[float] = []
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=3, sleep=sleeps.append), poll=0,
+        transport=httpx.MockTransport(script),
+    )  # fmt: skip
+    src = tmp_path / "a.ply"
+    src.write_bytes(b"whatever")
+    task = pc.Task(src, tmp_path / "a.simplified.ply")
+    seen = []
+    pc.run_remote(task, client, pc.Options(points=5), lambda s, f: seen.append((s, f)))
+    assert task.output.read_bytes() == b"ply-bytes" and task.points == 5
+    assert sleeps[0] == 3.0 and sleeps[2] == 3.0  # Retry-After wins over the backoff
+    assert 0 < sleeps[1] <= 1.0  # connection error: jittered exponential backoff
+    assert ("infer", 0.5) in seen and script.calls[-1] == ("DELETE", job)
+
+
+def test_retries_give_up_with_the_servers_reason(tmp_path):
+    script = Script({("POST", "/v1/jobs"): [_busy()]})
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=2, sleep=lambda s: None),
+        transport=httpx.MockTransport(script),
+    )  # fmt: skip
+    src = tmp_path / "a.ply"
+    src.write_bytes(b"x")
+    with pytest.raises(pc.ClientError, match="HTTP 429 queue_full: busy"):
+        client.submit(src, pc.Options(points=5))
+    assert len(script.calls) == 3
+
+
+def test_interrupted_job_is_submitted_again(tmp_path):
+    job = "/v1/jobs/" + "a" * 32
+    interrupted = {"code": "interrupted", "message": "the server stopped"}
+    script = Script(
+        {
+            ("POST", "/v1/jobs"): [_job("queued")],
+            ("GET", job): [_job("failed", error=interrupted), _job("done", 1.0)],
+            ("GET", job + "/result"): [httpx.Response(200, content=b"ok")],
+            ("DELETE", job): [httpx.Response(204)],
+        }
+    )
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=2, sleep=lambda s: None), poll=0,
+        transport=httpx.MockTransport(script),
+    )  # fmt: skip
+    src = tmp_path / "a.ply"
+    src.write_bytes(b"x")
+    task = pc.Task(src, tmp_path / "out.ply")
+    pc.run_remote(task, client, pc.Options(points=5), lambda s, f: None)
+    assert script.calls.count(("POST", "/v1/jobs")) == 2 and task.output.read_bytes() == b"ok"
+
+
+def test_summary_table_lists_every_file():
+    tasks = [
+        pc.Task(Path("a.ply"), Path("o/a.simplified.ply"), "done", None, 300, None, 0.5),
+        pc.Task(Path("b.xyz"), Path("o/b.simplified.ply"), "failed", "HTTP 400 bad_input: x"),
+    ]
+    table = pc.summary_table(tasks).splitlines()
+    assert table[0].split() == ["file", "status", "points", "faces", "seconds", "output"]
+    assert table[2].split() == ["a.ply", "done", "300", "0.50", "o/a.simplified.ply"]
+    assert table[3].split() == ["b.xyz", "failed", "-"]
+    assert "\x1b" not in "\n".join(table)  # plain text, no colour codes
