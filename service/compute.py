@@ -45,6 +45,8 @@ class SimplifyRequest:
 
     def params(self, settings: Settings) -> SimplifyParams:
         """Core parameters; the model is the service's (uniform) or the adaptive one."""
+        if self.points is not None and self.points > settings.max_points:
+            raise ParameterError(f"points must be at most {settings.max_points}")
         model = settings.model_path
         if self.method == "pcsnet" and self.mode == "adaptive":
             model = settings.adaptive_model
@@ -58,7 +60,7 @@ class SimplifyRequest:
             mesh=self.output == "mesh",
             model=model,
             seed=self.seed,
-            threads=settings.threads,
+            threads=settings.onnx_threads,
         )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator
@@ -30,7 +31,9 @@ class Settings(BaseSettings):
     job_ttl: float = Field(86400.0, gt=0, description="seconds a finished job is kept")
     cleanup_interval: float = Field(60.0, gt=0, description="seconds between sweeps")
     retry_after: int = Field(5, ge=1, description="Retry-After seconds when the queue is full")
-    threads: int = Field(0, ge=0, description="onnxruntime intra-op threads (0: its default)")
+    threads: int = Field(
+        0, ge=0, description="onnxruntime intra-op threads per run (0: CPU cores / workers)"
+    )
     api_key: SecretStr | None = None
     log_level: str = "info"
 
@@ -42,6 +45,12 @@ class Settings(BaseSettings):
     @property
     def database(self) -> Path:
         return self.db_path or self.data_dir / "jobs.sqlite3"
+
+    @property
+    def onnx_threads(self) -> int:
+        """Threads per onnxruntime run: ``threads``, or the cores shared among the workers
+        (more would oversubscribe the CPU when every worker runs at once)."""
+        return self.threads or max(1, (os.cpu_count() or 1) // self.workers)
 
     @property
     def adaptive_model(self) -> Path:

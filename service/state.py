@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import FastAPI, Request
 
-from pcsnet.errors import PcsnetError
+from pcsnet.errors import ModelError, PcsnetError
 from pcsnet.runtime import PatchModel, load_model
 from service.errors import ApiError
 from service.jobs import JobManager
@@ -49,9 +49,14 @@ def get_state(request: Request) -> ServiceState:
 
 def _load_model(settings: Settings) -> PatchModel:
     """Load the session once and run one patch through it, so the first request does not
-    pay for onnxruntime's allocations."""
-    model = load_model(settings.model_path, settings.threads)
-    model.run(np.zeros((1, model.n, 3), dtype=np.float32))
+    pay for onnxruntime's allocations (and a model that cannot run is caught now)."""
+    model = load_model(settings.model_path, settings.onnx_threads)
+    patch = np.random.default_rng(0).normal(size=(1, model.n, 3)).astype(np.float32)
+    try:
+        model.run(patch)
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ModelError(f"model {model.path.name} does not run: {first}") from exc
     return model
 
 

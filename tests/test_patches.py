@@ -32,7 +32,9 @@ def test_cells_partition_all_points(torus_cloud):
 def test_extract_patches_shapes_frames_and_inverse(torus_cloud):
     si = patches.fps_seeds(torus_cloud, 12, seed=0)
     labels = patches.voronoi_assign(torus_cloud, torus_cloud[si])
-    batch, frames, index = patches.extract_patches(torus_cloud, torus_cloud[si], labels, 256, seed=5)
+    batch, frames, index = patches.extract_patches(
+        torus_cloud, torus_cloud[si], labels, 256, seed=5
+    )
     assert batch.shape == (12, 256, 3) and batch.dtype == np.float32
     norms = np.linalg.norm(batch, axis=2)
     np.testing.assert_allclose(norms.max(axis=1), 1.0, rtol=1e-5)

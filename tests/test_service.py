@@ -407,3 +407,30 @@ def test_finished_jobs_expire(keyed_server, cloud):
         assert not folder.exists()
         assert_error(c.get(f"/v1/jobs/{job_id}"), 404, "not_found")
         assert_error(c.get(f"/v1/jobs/{job_id}/result"), 404, "not_found")
+
+
+def test_graceful_stop_requeues_jobs(start_server, tmp_path, torus):
+    """SIGTERM: the running job stops at its next stage and goes back to the queue, the
+    waiting one stays queued; after the restart both finish."""
+    data = tmp_path / "data"
+    limits = {"workers": 1, "max_queue": 1, "max_upload_bytes": 8_000_000}
+    server = start_server(data_dir=data, **limits)
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        big = npy_bytes(torus(60_000, seed=6))
+        long_id = c.post("/v1/jobs", files={"file": ("b.npy", big)}, data={"points": "6000"})
+        long_id = long_id.json()["id"]
+        assert wait_job(c, long_id, until=("running", "done"))[-1]["status"] == "running"
+        small = points_to_bytes(torus(3000), "ply")
+        r = c.post("/v1/jobs", files={"file": ("a.ply", small)}, data={"points": "300"})
+        waiting_id = r.json()["id"]
+        assert r.json()["status"] == "queued"
+    server.stop()
+    assert server.proc.returncode in (0, -15)  # uvicorn re-raises SIGTERM; -9 would be a kill
+
+    server = start_server(data_dir=data, **limits)
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        for job_id, count in ((long_id, 6000), (waiting_id, 300)):
+            final = wait_job(c, job_id)[-1]
+            assert final["status"] == "done", final
+            assert final["result"]["points"] == count
+    server.stop()

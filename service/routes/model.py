@@ -40,4 +40,12 @@ def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, 
         "metadata": model.meta,
         "card": card_path.read_text(encoding="utf-8") if card_path.is_file() else None,
         "adaptive_available": state.settings.adaptive_model.is_file(),
+        "limits": {
+            "max_upload_bytes": state.settings.max_upload_bytes,
+            "max_points": state.settings.max_points,
+            "workers": state.settings.workers,
+            "max_queue": state.settings.max_queue,
+            "onnx_threads": state.settings.onnx_threads,
+            "job_ttl_s": state.settings.job_ttl,
+        },
     }

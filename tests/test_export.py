@@ -1,0 +1,106 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+
+from model_export.export import export, load_checkpoint  # noqa: E402
+from training.model import ModelConfig, PCSNet  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ModelConfig(n=96, m=12, k=8, base=8, growth=6, layers=2, blocks=2, compress=12, head=32)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    net = PCSNet(TINY)
+    # perturb away from the init so that the parity check sees realistic logits
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    torch.save({"model": net.state_dict(), "model_config": TINY.to_dict(), "step": 0}, path)
+    return path
+
+
+def real_patches(n, count=6):
+    """Patches of a torus cut like the pipeline cuts them."""
+    from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+
+    u, v = np.random.default_rng(0).uniform(0, 2 * np.pi, (2, 4000))
+    pts = np.c_[
+        (1 + 0.3 * np.cos(v)) * np.cos(u), (1 + 0.3 * np.cos(v)) * np.sin(u), 0.3 * np.sin(v)
+    ]
+    seeds = fps_seeds(pts, count, 0)
+    labels = voronoi_assign(pts, pts[seeds])
+    return extract_patches(pts, pts[seeds], labels, n, 0)[0]
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_export_parity_and_dynamic_batch(checkpoint, tmp_path, hard):
+    out = tmp_path / "m.onnx"
+    meta = export(checkpoint, out, hard=hard, real_patches=real_patches(TINY.n))
+    assert meta["parity_max_abs"]["random"] <= 1e-4 and meta["parity_max_abs"]["real"] <= 1e-4
+    assert not (tmp_path / "m.onnx.data").exists()  # one self-contained file
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    net, _ = load_checkpoint(checkpoint)
+    for b in (1, 5):
+        x = real_patches(TINY.n, 6)[:b].astype(np.float32)
+        q, sel = sess.run(None, {"points": x})
+        assert q.shape == (b, TINY.m, 3) and sel.shape == (b, TINY.m)
+        with torch.no_grad():
+            want, _, s = net(torch.from_numpy(x), 0.1, hard=hard)
+        np.testing.assert_allclose(q, want.numpy(), atol=1e-4)
+        assert np.array_equal(sel, s.argmax(-1).numpy())
+    props = {p.key: p.value for p in __import__("onnx").load(str(out)).metadata_props}
+    assert json.loads(props["n"]) == TINY.n and json.loads(props["m"]) == TINY.m
+    assert props["mode"] == "uniform" and json.loads(props["hard_selection"]) is hard
+    for key in ("temperature", "opset", "normalization", "model_config", "format_version"):
+        assert key in props
+
+
+def test_runtime_reads_the_export(checkpoint, tmp_path):
+    from pcsnet.runtime import load_model
+
+    out = tmp_path / "r.onnx"
+    export(checkpoint, out)
+    model = load_model(out, threads=1)
+    assert (model.n, model.m) == (TINY.n, TINY.m)
+    q, sel = model.run(real_patches(TINY.n, 3))
+    assert q.shape == (3, TINY.m, 3)
+
+
+def test_runtime_rejects_missing_and_corrupt_models(tmp_path):
+    from pcsnet.errors import ModelError
+    from pcsnet.runtime import load_model
+
+    with pytest.raises(ModelError, match="not found"):
+        load_model(tmp_path / "none.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="cannot load"):
+        load_model(bad)
+
+
+SHIPPED = ROOT / "models" / "pcsnet-uniform.onnx"
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model")
+def test_shipped_model_matches_shipped_weights():
+    weights = SHIPPED.with_suffix(".pt")
+    sess = ort.InferenceSession(str(SHIPPED), providers=["CPUExecutionProvider"])
+    props = {
+        k: json.loads(v) if v[:1] in "[{0123456789tf" else v
+        for k, v in sess.get_modelmeta().custom_metadata_map.items()
+    }
+    assert props["mode"] == "uniform"
+    if weights.is_file():
+        net, _ = load_checkpoint(weights)
+        x = real_patches(net.cfg.n, 4).astype(np.float32)
+        with torch.no_grad():
+            want = net(torch.from_numpy(x), props["temperature"], hard=props["hard_selection"])[0]
+        np.testing.assert_allclose(sess.run(None, {"points": x})[0], want.numpy(), atol=1e-4)
