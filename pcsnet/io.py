@@ -144,6 +144,7 @@ def read_points_bytes(
     _check_read_params(max_points, min_points, on_nonfinite)
     name = Path(filename).name
     ext = _extension(name, POINT_READ_FORMATS)
+    data = data if isinstance(data, bytes) else bytes(data)
     try:
         if len(data) == 0:
             raise InputError("file is empty")
@@ -174,6 +175,7 @@ def read_mesh_bytes(
     _check_read_params(max_vertices, 0, "drop")
     name = Path(filename).name
     ext = _extension(name, MESH_READ_FORMATS)
+    data = data if isinstance(data, bytes) else bytes(data)
     try:
         if len(data) == 0:
             raise InputError("file is empty")
@@ -233,7 +235,7 @@ def points_to_bytes(
     ascii: bool = False,
 ) -> bytes:
     """Encode points (N, 3) float (normals (N, 3) optional) as "ply" or "xyz" file bytes."""
-    ext = _extension("x." + fmt.lower().lstrip("."), POINT_WRITE_FORMATS)
+    ext = _format_name(fmt, POINT_WRITE_FORMATS)
     pts, nrm = _check_points(points, normals)
     buf = io.BytesIO()
     _encode_points(buf, pts, nrm, ext, ascii)
@@ -244,7 +246,7 @@ def mesh_to_bytes(
     vertices: np.ndarray, faces: np.ndarray, fmt: str, *, ascii: bool = False
 ) -> bytes:
     """Encode vertices (V, 3) float and faces (F, 3) int as "ply" or "obj" file bytes."""
-    ext = _extension("x." + fmt.lower().lstrip("."), MESH_WRITE_FORMATS)
+    ext = _format_name(fmt, MESH_WRITE_FORMATS)
     verts, tris = _check_mesh(vertices, faces)
     buf = io.BytesIO()
     _encode_mesh(buf, verts, tris, ext, ascii)
@@ -269,6 +271,15 @@ def _extension(name: str, allowed: tuple[str, ...]) -> str:
         shown = repr(ext) if ext else "no extension"
         raise UnsupportedFormatError(
             f"{name}: unsupported format ({shown}); supported: {', '.join(allowed)}"
+        )
+    return ext
+
+
+def _format_name(fmt: str, allowed: tuple[str, ...]) -> str:
+    ext = "." + fmt.lower().lstrip(".")
+    if ext not in allowed:
+        raise UnsupportedFormatError(
+            f"unsupported output format {fmt!r}; supported: {', '.join(allowed)}"
         )
     return ext
 
@@ -378,7 +389,10 @@ def _unit_normals(cols: np.ndarray) -> np.ndarray | None:
 def _fan_triangulate(flat: np.ndarray, counts: np.ndarray, n_vertices: int) -> np.ndarray:
     """CSR polygons (flat indices, per-face corner counts) → (F, 3) int64 triangle fans."""
     counts = np.asarray(counts, dtype=np.int64)
-    flat = np.asarray(flat, dtype=np.int64)
+    flat = np.asarray(flat)
+    if flat.dtype.kind == "f" and not np.all(flat == np.round(flat)):
+        raise InputError("face indices must be integers")
+    flat = flat.astype(np.int64)
     if counts.size and counts.min() < 3:
         bad = int(np.flatnonzero(counts < 3)[0])
         raise InputError(f"face {bad} has {int(counts[bad])} vertices; faces need at least 3")
@@ -860,7 +874,7 @@ def _off_faces(lines: list[str]) -> tuple[np.ndarray, np.ndarray]:
         k = table[0, 0]
         if np.all(table[:, 0] == k) and k == int(k) and 1 + k <= table.shape[1]:
             k = int(k)
-            flat = table[:, 1 : 1 + k].astype(np.int64).reshape(-1)
+            flat = table[:, 1 : 1 + k].reshape(-1)  # floats: integrality is checked later
             return flat, np.full(len(lines), k, dtype=np.int64)
     except InputError:
         pass  # ragged rows (mixed polygons or per-face colours): parse line by line
@@ -998,9 +1012,18 @@ def _read_las(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
         import laspy
     except ImportError as exc:
         raise DependencyError("reading LAS/LAZ needs laspy: pip install 'pcsnet[las]'") from exc
+    _check_las_header(data)
     try:
         with laspy.open(io.BytesIO(data)) as reader:
-            _check_max(int(reader.header.point_count), limit)
+            header = reader.header
+            n = int(header.point_count)
+            _check_max(n, limit)
+            need, avail = n * header.point_format.size, len(data) - header.offset_to_point_data
+            if not header.are_points_compressed and need > avail:
+                raise InputError(
+                    f"truncated LAS body: header declares {n} points ({need} bytes) "
+                    f"but only {max(avail, 0)} bytes follow"
+                )
             las = reader.read()
     except PcsnetError:
         raise
@@ -1014,6 +1037,18 @@ def _read_las(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
         raise InputError(f"malformed LAS file ({_one_line(exc)})") from exc
     points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
     return _Raw(points.astype(np.float64))
+
+
+def _check_las_header(data: bytes) -> None:
+    """Bound the record counts laspy would loop over, so a corrupt header fails fast."""
+    if len(data) < 227 or not data.startswith(b"LASF"):
+        raise InputError("not a LAS file (missing 'LASF' signature or header too short)")
+    (n_vlrs,) = struct.unpack_from("<I", data, 100)
+    n_evlrs = struct.unpack_from("<I", data, 243)[0] if len(data) >= 247 else 0
+    if n_vlrs * 54 > len(data) or n_evlrs * 60 > len(data):
+        raise InputError(
+            f"LAS header declares {n_vlrs} VLRs and {n_evlrs} EVLRs, more than the file holds"
+        )
 
 
 _POINT_READERS: dict[str, Callable[[bytes, bool, int | None], _Raw]] = {

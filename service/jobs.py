@@ -157,6 +157,8 @@ class JobManager:
             extra = {"event": "job_failed", "job_id": job_id, "error": str(exc)}
             log.info("job failed", extra=extra)
         except Exception as exc:  # a bug: keep the trace in the log, a short reason in the job
+            if job_id in self._cancelled:  # deleted meanwhile: its folder vanished under us
+                return
             log.exception("job crashed", extra={"event": "job_failed", "job_id": job_id})
             reason = " ".join(str(exc).split())[:200] or type(exc).__name__
             self.store.fail(job_id, "internal", f"internal error: {reason}", self.settings.job_ttl)

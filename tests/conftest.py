@@ -75,7 +75,8 @@ class ServerProcess:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout: float = 60.0) -> ServerProcess:
+    def start(self, timeout: float = 60.0, healthy: bool = True) -> ServerProcess:
+        """Start and wait until /healthz answers 200 (``healthy=False``: answers at all)."""
         self.port = _free_port()
         if self.via_uvicorn:
             cmd = ["-m", "uvicorn", "service.main:app", "--host", "127.0.0.1"]
@@ -93,7 +94,8 @@ class ServerProcess:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
             try:
-                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
+                status = httpx.get(f"{self.url}/healthz", timeout=2).status_code
+                if status == 200 or not healthy:
                     return self
             except httpx.TransportError:
                 pass
@@ -126,12 +128,16 @@ class ServerProcess:
 def start_server(
     service_model: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Callable[..., ServerProcess]]:
-    """``start_server(data_dir=None, via_uvicorn=False, **settings)``: a healthy server;
-    settings are given by name (``max_queue=0`` sets PCSNET_MAX_QUEUE). Stopped at the end."""
+    """``start_server(data_dir=None, via_uvicorn=False, healthy=True, **settings)``: a
+    started server, healthy unless told otherwise; settings are given by name
+    (``max_queue=0`` sets PCSNET_MAX_QUEUE). All are stopped at the end."""
     servers: list[ServerProcess] = []
 
     def start(
-        data_dir: Path | None = None, via_uvicorn: bool = False, **settings: object
+        data_dir: Path | None = None,
+        via_uvicorn: bool = False,
+        healthy: bool = True,
+        **settings: object,
     ) -> ServerProcess:
         data_dir = data_dir or tmp_path_factory.mktemp("data")
         env = {
@@ -144,7 +150,7 @@ def start_server(
         log_path = data_dir.parent / f"{data_dir.name}-server.log"
         server = ServerProcess(env, log_path, via_uvicorn)
         servers.append(server)
-        return server.start()
+        return server.start(healthy=healthy)
 
     yield start
     for server in servers:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import struct
 import sys
 import time
@@ -392,6 +393,24 @@ def test_las_round_trip(tmp_path):
     _raises(InputError, pio.read_points, tmp_path / "bad.las")
 
 
+def test_las_truncated_and_laz_without_backend(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.x, las.y, las.z = np.random.default_rng(4).uniform(0, 1, (20, 3)).T
+    buf = io.BytesIO()
+    las.write(buf)
+    data = buf.getvalue()
+    assert "truncated" in _raises(InputError, pio.read_points_bytes, data[:-40], "a.las")
+    many_vlrs = bytearray(data)
+    many_vlrs[100:104] = struct.pack("<I", 2**32 - 1)
+    _raises(InputError, pio.read_points_bytes, bytes(many_vlrs), "a.las")
+    if not laspy.LazBackend.detect_available():
+        compressed = bytearray(data)
+        compressed[104] |= 0x80  # point format id with the LAZ compression bit
+        message = _raises(DependencyError, pio.read_points_bytes, bytes(compressed), "a.laz")
+        assert "pip install" in message
+
+
 def test_missing_laspy_is_a_dependency_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "laspy", None)
     message = _raises(DependencyError, pio.read_points_bytes, b"LASF....", "a.laz")
@@ -504,6 +523,8 @@ def test_point_count_limits(tmp_path):
     _raises(ParameterError, pio.read_points, path, on_nonfinite="keep")
     _raises(ParameterError, pio.read_points, path, min_points=-1)
     _raises(ParameterError, pio.read_points, path, max_points=0)
+    view = memoryview(pio.points_to_bytes(points, "xyz"))
+    assert len(pio.read_points_bytes(view, "a.xyz")) == 10
 
 
 @pytest.mark.parametrize(
@@ -579,6 +600,8 @@ def test_mesh_specific_errors(tmp_path):
     (tmp_path / "d.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\nnan 1 0\n3 0 1 2\n")
     _raises(InputError, pio.read_mesh, tmp_path / "d.off")
     _raises(TooLargeError, pio.read_mesh, tmp_path / "d.off", max_vertices=2)
+    (tmp_path / "e.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1.5 2\n")
+    assert "integers" in _raises(InputError, pio.read_mesh, tmp_path / "e.off")
 
 
 def test_corrupted_files_raise_only_project_errors(tmp_path):

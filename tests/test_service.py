@@ -79,6 +79,8 @@ def test_health_and_model_card(client, service_model: Path):
     assert int(card["metadata"]["n"]) > 0 and int(card["metadata"]["m"]) > 0
     assert card["card"] is None or isinstance(card["card"], str)
     assert client.get("/docs").status_code == 200  # OpenAPI UI
+    paths = set(client.get("/openapi.json").json()["paths"])
+    assert {"/v1/simplify", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/model", "/healthz"} <= paths
 
 
 def test_simplify_points_exact_count(client, cloud):
@@ -433,4 +435,17 @@ def test_graceful_stop_requeues_jobs(start_server, tmp_path, torus):
             final = wait_job(c, job_id)[-1]
             assert final["status"] == "done", final
             assert final["result"]["points"] == count
+    server.stop()
+
+
+def test_without_a_model_health_is_503_and_baselines_still_work(start_server, tmp_path, cloud):
+    server = start_server(healthy=False, model_path=tmp_path / "missing.onnx")
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        err = assert_error(c.get("/healthz"), 503, "model_unavailable")
+        assert "missing.onnx" in err["message"]
+        files = {"file": ("t.ply", cloud)}
+        r = c.post("/v1/simplify", files=files, data={"points": "300"})
+        assert_error(r, 503, "model_unavailable")
+        r = c.post("/v1/simplify", files=files, data={"points": "300", "method": "fps"})
+        assert r.status_code == 200 and r.headers["x-points"] == "300"
     server.stop()

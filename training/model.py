@@ -34,7 +34,12 @@ class ModelConfig:
 
 
 def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)`` (itself first)."""
+    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)`` (itself first).
+
+    Distances are computed in float64: the |a|² − 2a·b + |b|² form loses digits to
+    cancellation in float32, and near-ties then break differently in torch and onnxruntime.
+    """
+    x = x.double()
     sq = (x * x).sum(-1)
     d = sq.unsqueeze(2) - 2.0 * torch.bmm(x, x.transpose(1, 2)) + sq.unsqueeze(1)
     return torch.topk(d, k, dim=-1, largest=False, sorted=True).indices
