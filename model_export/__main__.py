@@ -27,8 +27,12 @@ def main(argv: list[str] | None = None) -> int:
 
             net, state = load_checkpoint(args.checkpoint)
             torch.save(
-                {"model": net.state_dict(), "model_config": net.cfg.to_dict(),
-                 "config": state.get("config"), "step": state.get("step")},
+                {
+                    "model": net.state_dict(),
+                    "model_config": net.cfg.to_dict(),
+                    "config": state.get("config"),
+                    "step": state.get("step"),
+                },
                 args.weights_out,
             )
     except (OSError, RuntimeError, KeyError) as err:

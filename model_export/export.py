@@ -49,7 +49,9 @@ def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
     return net, state
 
 
-def parity(net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray) -> float:
+def parity(
+    net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray
+) -> float:
     """Max abs difference of Q' between onnxruntime and torch on ``patches : (B, n, 3)``."""
     import onnxruntime as ort
 

@@ -34,7 +34,9 @@ HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
 def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams:
     if method.startswith("pcsnet"):
         model = method.split("@", 1)[1] if "@" in method else None
-        return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, threads=0)
+        return SimplifyParams(
+            points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, threads=0
+        )
     return SimplifyParams(points=m, method=method, seed=seed, mesh=mesh and method != "ms")
 
 
@@ -139,7 +141,10 @@ def speed(sizes: list[int], methods: list[str], log=print) -> list[dict]:
                 row = {"n": n, "method": method, "read": read_s, "write": write_s, **timings}
                 row["end_to_end"] = read_s + timings["total"] + write_s
                 rows.append(row)
-                log(f"speed n={n} {method}: {row['end_to_end']:.2f}s {json.dumps({k: round(v, 3) for k, v in timings.items()})}")
+                log(
+                    f"speed n={n} {method}: {row['end_to_end']:.2f}s "
+                    + json.dumps({k: round(v, 3) for k, v in timings.items()})
+                )
     return rows
 
 
@@ -164,7 +169,9 @@ def quality_table(rows: list[dict], methods: list[str]) -> str:
         sel = [r for r in rows if r["noise"] == noise]
         n_mesh = len({r["mesh"] for r in sel})
         inp = np.mean([r["input_p2f"] for r in sel])
-        out.append(f"\n#### σ = {noise:g} ({n_mesh} meshes; p2f of the noisy input: {_fmt(float(inp))})\n")
+        out.append(
+            f"\n#### σ = {noise:g} ({n_mesh} meshes; p2f of the noisy input: {_fmt(float(inp))})\n"
+        )
         cols = METRIC_KEYS + ["spacing_cv", "components", "seconds", "failed"]
         out.append("| method | " + " | ".join(cols) + " |")
         out.append("|" + "---|" * (len(cols) + 1))
@@ -186,21 +193,42 @@ def wins_losses(rows: list[dict], a: str, b: str) -> str:
     lines = []
     higher = {"G", "theta_avg"}
     for noise in sorted({r["noise"] for r in rows}):
-        ra = {r["mesh"]: r for r in rows if r["method"] == a and r["noise"] == noise and not r["error"]}
-        rb = {r["mesh"]: r for r in rows if r["method"] == b and r["noise"] == noise and not r["error"]}
+        ra = {
+            r["mesh"]: r
+            for r in rows
+            if r["method"] == a and r["noise"] == noise and not r["error"]
+        }
+        rb = {
+            r["mesh"]: r
+            for r in rows
+            if r["method"] == b and r["noise"] == noise and not r["error"]
+        }
         common = sorted(set(ra) & set(rb))
         if not common:
             continue
         parts = []
         for k in METRIC_KEYS:
-            wins = sum((ra[m][k] > rb[m][k]) if k in higher else (ra[m][k] < rb[m][k]) for m in common)
+            wins = sum(
+                (ra[m][k] > rb[m][k]) if k in higher else (ra[m][k] < rb[m][k]) for m in common
+            )
             parts.append(f"{k} {wins}/{len(common)}")
         lines.append(f"- σ = {noise:g}: {a} better than {b} on " + ", ".join(parts))
     return "\n".join(lines)
 
 
 def speed_table(rows: list[dict]) -> str:
-    stages = ["read", "validate", "patch", "infer", "merge", "simplify", "simplify+mesh", "mesh", "write", "end_to_end"]
+    stages = [
+        "read",
+        "validate",
+        "patch",
+        "infer",
+        "merge",
+        "simplify",
+        "simplify+mesh",
+        "mesh",
+        "write",
+        "end_to_end",
+    ]
     out = ["| N → M | method | " + " | ".join(stages) + " |", "|" + "---|" * (len(stages) + 2)]
     for r in rows:
         if "skipped" in r:
@@ -219,7 +247,9 @@ def run_bench(args) -> None:
     from pcsnet.baselines import available_baselines
 
     data = Path(args.data) if args.data else DEFAULT_DATA
-    methods = args.methods or [m for m in DEFAULT_METHODS if m.startswith("pcsnet") or m in available_baselines()]
+    methods = args.methods or [
+        m for m in DEFAULT_METHODS if m.startswith("pcsnet") or m in available_baselines()
+    ]
     noises = args.noise if args.noise is not None else [0.0, 0.01, 0.02]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -232,13 +262,17 @@ def run_bench(args) -> None:
         if not (data / "manifest.csv").is_file():
             raise FileNotFoundError(f"no manifest.csv in {data}")
         rows = quality(data, args.split, methods, noises, args.limit, log=log)
-        (out / f"bench-quality-{args.split}.json").write_text(json.dumps(rows, indent=1, default=float))
+        (out / f"bench-quality-{args.split}.json").write_text(
+            json.dumps(rows, indent=1, default=float)
+        )
         sections.append(f"### Quality on the `{args.split}` split (150K → 15K, Co3Ne meshes)\n")
         sections.append(quality_table(rows, methods))
         if "wlop" in methods:
             for m in methods:
                 if m.startswith("pcsnet"):
-                    sections.append(f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop"))
+                    sections.append(
+                        f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop")
+                    )
     if not args.skip_speed:
         sizes = args.speed_sizes or [150_000, 1_000_000]
         srows = speed(sizes, methods, log=log)

@@ -24,7 +24,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simplify", help="simplify a point cloud (and mesh it)")
-    s.add_argument("input", help="input cloud: .ply .xyz .txt .pts .csv .obj .off .pcd .npy .las .laz")
+    s.add_argument(
+        "input", help="input cloud: .ply .xyz .txt .pts .csv .obj .off .pcd .npy .las .laz"
+    )
     s.add_argument("-o", "--output", required=True, help="output points (.ply or .xyz)")
     size = s.add_mutually_exclusive_group()
     size.add_argument("--points", type=int, help="number of output points M")
@@ -37,18 +39,22 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     s.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
-    s.add_argument("--strict", action="store_true", help="refuse NaN/Inf points instead of dropping")
+    s.add_argument(
+        "--strict", action="store_true", help="refuse NaN/Inf points instead of dropping"
+    )
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--json", action="store_true", help="print the result's metadata as JSON")
 
     v = sub.add_parser("serve", help="run the HTTP service")
-    v.add_argument("--host", default="127.0.0.1")
-    v.add_argument("--port", type=int, default=8000)
+    v.add_argument("--host", default=None, help="default $PCSNET_HOST or 127.0.0.1")
+    v.add_argument("--port", type=int, default=None, help="default $PCSNET_PORT or 8000")
 
     b = sub.add_parser("bench", help="speed and quality benchmark against the baselines")
     b.add_argument("--data", help="shared data folder (default ../shared/data)")
     b.add_argument("--methods", nargs="+", default=None, help="methods to compare")
-    b.add_argument("--noise", nargs="+", type=float, default=None, help="noise levels (fraction of radius)")
+    b.add_argument(
+        "--noise", nargs="+", type=float, default=None, help="noise levels (fraction of radius)"
+    )
     b.add_argument("--out", default="docs", help="folder for results.md and raw JSON")
     b.add_argument("--split", default="test", help="manifest split for the quality table")
     b.add_argument("--limit", type=int, default=None, help="use only the first N meshes")
@@ -71,7 +77,15 @@ class _Bar:
     def __call__(self, stage: str, fraction: float) -> None:
         if self.bar is None:
             return
-        weights = {"read": 0, "patch": 5, "simplify": 10, "infer": 10, "merge": 80, "mesh": 90, "done": 100}
+        weights = {
+            "read": 0,
+            "patch": 5,
+            "simplify": 10,
+            "infer": 10,
+            "merge": 80,
+            "mesh": 90,
+            "done": 100,
+        }
         base = weights.get(stage, self.bar.n)
         span = {"infer": 70}.get(stage, 0)
         self.bar.set_description(stage)
@@ -101,8 +115,14 @@ def cmd_simplify(args: argparse.Namespace) -> int:
     if args.points is None and args.ratio is None:
         ratio = 0.1
     params = SimplifyParams(
-        points=args.points, ratio=ratio, method=args.method, mode=args.mode,
-        mesh=mesh_out is not None, mesher=args.mesher, model=args.model, seed=args.seed,
+        points=args.points,
+        ratio=ratio,
+        method=args.method,
+        mode=args.mode,
+        mesh=mesh_out is not None,
+        mesher=args.mesher,
+        model=args.model,
+        seed=args.seed,
         threads=args.threads,
     )
     params.check()
@@ -110,7 +130,9 @@ def cmd_simplify(args: argparse.Namespace) -> int:
     bar = _Bar(show)
     t = time.perf_counter()
     cloud = read_points(
-        args.input, max_points=args.max_points, min_points=1,
+        args.input,
+        max_points=args.max_points,
+        min_points=1,
         on_nonfinite="error" if args.strict else "drop",
     )
     read_s = time.perf_counter() - t
@@ -165,7 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pcsnet: error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        print(f"pcsnet: error: {err.strerror or err}: {err.filename or ''}".rstrip(": "), file=sys.stderr)
+        print(
+            f"pcsnet: error: {err.strerror or err}: {err.filename or ''}".rstrip(": "),
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print("pcsnet: interrupted", file=sys.stderr)

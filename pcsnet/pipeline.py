@@ -29,7 +29,8 @@ MIN_POINTS = 32
 
 @dataclass
 class SimplifyParams:
-    """What to compute. Exactly one of ``points`` (target count M) and ``ratio`` (M = round(ratio·N))."""
+    """What to compute. Exactly one of ``points`` (target count M) and ``ratio``
+    (M = round(ratio·N))."""
 
     points: int | None = None
     ratio: float | None = None
@@ -60,7 +61,9 @@ class SimplifyParams:
 
     def check(self) -> None:
         if self.method not in METHODS:
-            raise ParameterError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
+            raise ParameterError(
+                f"unknown method {self.method!r}; choose from {', '.join(METHODS)}"
+            )
         if self.mode not in ("uniform", "adaptive"):
             raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
         if self.mesher not in ("co3ne", "bpa", "poisson"):
@@ -83,7 +86,9 @@ def _noop(stage: str, fraction: float) -> None:
     return None
 
 
-def simplify(points: np.ndarray, params: SimplifyParams, progress: Progress | None = None) -> Result:
+def simplify(
+    points: np.ndarray, params: SimplifyParams, progress: Progress | None = None
+) -> Result:
     """Simplify ``points : (N, 3)`` (finite) to exactly M points, optionally meshed.
 
     Exact duplicates are removed first (and counted in ``meta``). The result is deterministic
@@ -182,14 +187,18 @@ def _network(
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, spacing_hint=None)
+    merged, stats = merge_patches(
+        unit, cand, owner, unit[seeds], m_target, params, spacing_hint=None
+    )
     timings["merge"] = time.perf_counter() - t
     meta.update(
         {
             "patches": int(k),
             "patch_points": n,
             "patch_outputs": m,
-            "model": {k2: model.meta.get(k2) for k2 in ("mode", "n", "m", "temperature", "hard_selection")},
+            "model": {
+                k2: model.meta.get(k2) for k2 in ("mode", "n", "m", "temperature", "hard_selection")
+            },
             "model_file": model.path.name,
             "providers": model.meta.get("providers"),
             "merge": stats,

@@ -4,6 +4,7 @@ thread-safe), CUDA provider when onnxruntime-gpu provides it, CPU otherwise."""
 from __future__ import annotations
 
 import json
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,8 @@ import numpy as np
 from pcsnet.errors import DependencyError, ModelError
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-DEFAULT_MODEL = MODELS_DIR / "pcsnet-uniform.onnx"
+# PCSNET_MODEL_PATH points an installed copy (e.g. a container) at its model
+DEFAULT_MODEL = Path(os.environ.get("PCSNET_MODEL_PATH") or MODELS_DIR / "pcsnet-uniform.onnx")
 
 # The network's kNN holds a (B, n, n) distance matrix and (B, n, k, C) edge tensors; batches
 # are capped so that these stay near this many bytes.
@@ -82,7 +84,8 @@ def load_model(path: str | Path | None = None, threads: int = 0) -> PatchModel:
             opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         providers = [
-            pr for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")
+            pr
+            for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")
             if pr in ort.get_available_providers()
         ]
         try:

@@ -204,10 +204,34 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     pool = pts
     if len(pts) > FILL_POOL:
         pool = pts[np.random.default_rng(seed).choice(len(pts), FILL_POOL, replace=False)]
-    dist = cKDTree(cand).query(pool, k=1, workers=-1)[0] ** 2
-    extra = np.empty(need, dtype=np.int64)
-    for i in range(need):
+    return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
+
+
+def greedy_fill(kept: np.ndarray, pool: np.ndarray, count: int) -> np.ndarray:
+    """Indices ``(count,) int64`` into ``pool : (P, 3)`` chosen one at a time, each the pool
+    point farthest from ``kept : (C, 3)`` and from those chosen before it (FPS continued from
+    a start set). Only the pool points inside the chosen point's ball of influence are
+    updated, so each step costs an argmax plus a small KD-tree ball query."""
+    dist = cKDTree(kept).query(pool, k=1, workers=-1)[0]
+    tree = cKDTree(pool)
+    out = np.empty(count, dtype=np.int64)
+    for i in range(count):
         j = int(np.argmax(dist))
-        extra[i] = j
+        out[i] = j
+        near = np.asarray(tree.query_ball_point(pool[j], dist[j]), dtype=np.int64)
+        if len(near):
+            d = np.sqrt(((pool[near] - pool[j]) ** 2).sum(axis=1))
+            dist[near] = np.minimum(dist[near], d)
+        dist[j] = 0.0
+    return out
+
+
+def greedy_fill_naive(kept: np.ndarray, pool: np.ndarray, count: int) -> np.ndarray:
+    """O(P·count) twin of :func:`greedy_fill`."""
+    dist = cKDTree(kept).query(pool, k=1)[0] ** 2
+    out = np.empty(count, dtype=np.int64)
+    for i in range(count):
+        j = int(np.argmax(dist))
+        out[i] = j
         dist = np.minimum(dist, ((pool - pool[j]) ** 2).sum(axis=1))
-    return np.concatenate([cand, pool[extra]], axis=0)
+    return out

@@ -94,3 +94,10 @@ def test_spacing_cv_orders_regular_below_random():
     rnd = np.random.default_rng(0).random((900, 3)) * [30, 30, 0]
     assert sampling.spacing_cv(g) < 1e-9
     assert sampling.spacing_cv(rnd) > 0.3
+
+
+def test_greedy_fill_matches_naive(cloud):
+    kept, pool = cloud[:300], cloud[300:]
+    fast = sampling.greedy_fill(kept, pool, 150)
+    slow = sampling.greedy_fill_naive(kept, pool, 150)
+    assert np.array_equal(fast, slow)

@@ -26,7 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, PcsnetError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(json.dumps({k: summary[k] for k in ("name", "steps", "train_seconds", "final")}, indent=1))
+    print(
+        json.dumps({k: summary[k] for k in ("name", "steps", "train_seconds", "final")}, indent=1)
+    )
     return 0
 
 

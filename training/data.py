@@ -160,7 +160,11 @@ def build_patches(cfg: DataConfig, split: str, cache_dir: Path, progress=None) -
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     arrays = dict(
-        clean=ps.clean, scale=ps.scale, center=ps.center, mesh_id=ps.mesh_id, names=np.array(ps.names)
+        clean=ps.clean,
+        scale=ps.scale,
+        center=ps.center,
+        mesh_id=ps.mesh_id,
+        names=np.array(ps.names),
     )
     if ps.saliency is not None:
         arrays["saliency"] = ps.saliency

@@ -9,7 +9,7 @@ import torch
 
 
 def sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Pairwise squared distances ``(B, A, Bn)`` between ``a : (B, A, 3)`` and ``b : (B, Bn, 3)``."""
+    """Pairwise squared distances ``(B, A, Bn)`` of ``a : (B, A, 3)`` and ``b : (B, Bn, 3)``."""
     return ((a.unsqueeze(2) - b.unsqueeze(1)) ** 2).sum(-1)
 
 
@@ -18,7 +18,9 @@ def reconstruction_loss(q: torch.Tensor, clean: torch.Tensor) -> torch.Tensor:
     return sq_dist(q, clean).amin(dim=2).mean()
 
 
-def spread_loss(q: torch.Tensor, clean: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+def spread_loss(
+    q: torch.Tensor, clean: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
     """L_sp (Eq. 11): mean over the clean input of the squared distance to the nearest point of
     Q'. With ``weight : (B, n)`` (smoothed saliency ŝ) it is the saliency loss L_s (Eq. 13)."""
     d = sq_dist(clean, q).amin(dim=2)

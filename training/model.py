@@ -136,7 +136,9 @@ class PCSNet(nn.Module):
         self.offset = mlp([2 * c, 128, 128, 64, 3])
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
 
-    def sampling_matrix(self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool) -> torch.Tensor:
+    def sampling_matrix(
+        self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool
+    ) -> torch.Tensor:
         glob = feat.amax(dim=1, keepdim=True).expand_as(feat)
         logits = self.score(torch.cat([feat, glob], dim=-1)).transpose(1, 2)  # (B, m, n)
         if hard:

@@ -113,7 +113,9 @@ class Validator:
         self.scenes = [_surface_query(v, f) for _, v, f in meshes]
         self.m = cfg.model.m
         fps_idx = [farthest_point_sampling(p, self.m, 0) for p in self.noisy]
-        self.reference = self.score(np.stack([p[i] for p, i in zip(self.noisy, fps_idx, strict=True)]))
+        self.reference = self.score(
+            np.stack([p[i] for p, i in zip(self.noisy, fps_idx, strict=True)])
+        )
 
     def score(self, q: np.ndarray) -> dict[str, float]:
         """Metrics of output patches ``q : (P, m, 3)`` in patch frames."""
@@ -160,9 +162,7 @@ def _surface_query(vertices: np.ndarray, faces: np.ndarray):
 
     v = unit_sphere_frame(vertices).forward(vertices).astype(np.float32)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(v), o3d.core.Tensor(np.asarray(faces, dtype=np.uint32))
-    )
+    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
 
     def query(points: np.ndarray) -> np.ndarray:
         return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
@@ -183,7 +183,11 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     rc = cfg.run
     if rc.threads:
         torch.set_num_threads(rc.threads)
-    out = ROOT / rc.out_dir / rc.name if not Path(rc.out_dir).is_absolute() else Path(rc.out_dir) / rc.name
+    out = (
+        ROOT / rc.out_dir / rc.name
+        if not Path(rc.out_dir).is_absolute()
+        else Path(rc.out_dir) / rc.name
+    )
     cache = ROOT / rc.cache_dir if not Path(rc.cache_dir).is_absolute() else Path(rc.cache_dir)
     out.mkdir(parents=True, exist_ok=True)
     commit = git_commit()  # the code the run starts from
@@ -237,7 +241,9 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         }
 
     log_path = out / "log.csv"
-    pbar = None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}", unit="step")
+    pbar = (
+        None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}", unit="step")
+    )
     last_ckpt = time.time()
     running: dict[str, float] = {}
     seg_start = time.time()
@@ -249,7 +255,9 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         for g in opt.param_groups:
             g["lr"] = lr
         pick = rng.integers(0, len(train_set.clean), rc.batch_size)
-        noisy, target = augment(train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng)
+        noisy, target = augment(
+            train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng
+        )
         x = torch.from_numpy(noisy).to(device)
         y = torch.from_numpy(target).to(device)
         w = None
@@ -273,8 +281,13 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             seg_start = time.time()
             metrics = validator.run(net, temperature(step / rc.steps), device)
             cnt = running.pop("n")
-            row = {"epoch": len(epoch_rows) + 1, "step": step, "seconds": round(elapsed, 1),
-                   "temperature": round(t, 4), "lr": lr}
+            row = {
+                "epoch": len(epoch_rows) + 1,
+                "step": step,
+                "seconds": round(elapsed, 1),
+                "temperature": round(t, 4),
+                "lr": lr,
+            }
             row.update({k: v / cnt for k, v in running.items()})
             row.update({"val_" + k: v for k, v in metrics.items()})
             epoch_rows.append(row)
