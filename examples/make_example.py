@@ -1,4 +1,5 @@
-"""Builds examples/torus_scan.ply: 40K noisy, non-uniform samples of a torus, made in code so the example is reproducible: ``python examples/make_example.py``."""
+"""Builds examples/torus_scan.ply: about 40K noisy, non-uniform samples of a torus, made in
+code so the example is reproducible: ``python examples/make_example.py``."""
 
 from pathlib import Path
 
