@@ -15,6 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temperature", type=float, default=0.1)
     p.add_argument("--hard", action="store_true", help="one-hot argmax of S instead of softmax")
     p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
+    p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
     args = p.parse_args(argv)
     from model_export.export import export, load_checkpoint
 
@@ -35,6 +36,13 @@ def main(argv: list[str] | None = None) -> int:
                 },
                 args.weights_out,
             )
+        if args.card:
+            from pathlib import Path
+
+            from model_export.card import write_card
+
+            title = f"PCS-Net {args.mode} model"
+            write_card(Path(args.out).with_suffix(".md"), Path(args.checkpoint).parent, meta, title)
     except (OSError, RuntimeError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

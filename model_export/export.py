@@ -49,6 +49,17 @@ def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
     return net, state
 
 
+def flops_per_patch(net: PCSNet) -> int:
+    """Floating-point operations of one forward pass on one patch (matmuls, 2 per MAC), as
+    torch's FLOP counter sees them; the kNN top-k, gathers and max-pools are not counted."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.randn(1, net.cfg.n, 3)
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        net(x, 0.1)
+    return int(counter.get_total_flops())
+
+
 def parity(
     net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray
 ) -> float:
@@ -105,6 +116,7 @@ def export(
         "model_config": cfg.to_dict(),
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
+        "flops_per_patch": flops_per_patch(net),
         "training_steps": state.get("step"),
     }
     meta.update(extra_meta or {})

@@ -1,0 +1,93 @@
+"""Model card (markdown) for an exported model, from the training run's summary.json and
+log.csv and the export metadata."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+
+def _split_hash(data_dir: str, split: str) -> str:
+    from training.data import split_files, split_hash
+
+    try:
+        return split_hash(split_files(data_dir, split))
+    except OSError:
+        return "unavailable"
+
+
+def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
+    """Write ``card`` and return its text."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with open(run_dir / "log.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cfg = summary["config"]
+    data_dir = cfg["data"]["data_dir"]
+    final = summary["final"]
+    ref = summary.get("fps_reference", {})
+    lines = [
+        f"# {title}",
+        "",
+        f"- file: `{card.with_suffix('.onnx').name}` ({meta['bytes']} bytes, sha256 `{meta['sha256']}`)",
+        f"- mode: {meta['mode']}; patch: n = {meta['n']} inputs → m = {meta['m']} outputs",
+        f"- inference: T-Softmax at t = {meta['temperature']}, "
+        f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
+        f"- parameters: {meta['parameters']}; {meta['flops_per_patch'] / 1e6:.1f} MFLOP per patch "
+        "(matmuls; kNN top-k, gathers and pools not counted)",
+        f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "
+        + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
+        f"- trained from commit `{summary['commit']}` with "
+        f"`python -m training train --config training/configs/{cfg['run']['name']}.toml`",
+        f"- steps: {summary['steps']} (batch {cfg['run']['batch_size']}), training wall time "
+        f"{summary['train_seconds'] / 60:.1f} min + {summary['prep_seconds']:.0f} s data prep, "
+        f"{summary['device']}, {summary['threads']} thread(s)",
+        "",
+        "## Data",
+        "",
+        *(["- synthetic shapes made in code (smoke run), not the shared data"]
+          if cfg["data"].get("synthetic") else []),
+        f"- train: the {len(summary['train_meshes'])} `train` meshes of the shared data manifest "
+        f"(split hash `{_split_hash(data_dir, 'train')}`), {summary['train_patches']} patches",
+        f"- val: the {len(summary['val_meshes'])} `val` meshes (split hash "
+        f"`{_split_hash(data_dir, 'val')}`), {summary['val_patches']} patches, "
+        f"{cfg['data']['val_noise']:g} noise, fixed seed",
+        f"- each mesh: unit sphere, {cfg['data']['points_per_mesh']} random surface samples, "
+        f"{cfg['data']['patches_per_mesh']} FPS seeds + Voronoi cells, {cfg['data']['n']} random "
+        f"points per cell; input noise σ ~ U[0, {cfg['data']['noise_max']:g}] of the radius, random "
+        "rotation, targets clean",
+        "",
+        "## Final losses and validation (patch level, last epoch)",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+    ]
+    for k in ("loss", "l_r", "l_sp", "l_rep"):
+        lines.append(f"| train {k} | {final[k]:.4e} |")
+    for k in ("chamfer", "p2f", "spacing_cv"):
+        lines.append(
+            f"| val {k}: soft S / hard argmax / FPS of the noisy patch | {final['val_' + k]:.4e} / "
+            f"{final['val_hard_' + k]:.4e} / {ref.get(k, float('nan')):.4e} |"
+        )
+    lines += [
+        "",
+        "Chamfer: squared, symmetric, unit-sphere frame of the mesh; p2f: mean distance of the "
+        "output to the GT mesh; spacing_cv: std/mean of the nearest-neighbour spacing inside "
+        "each output patch.",
+        "",
+        "## Training log (per epoch)",
+        "",
+        "| epoch | step | min | t | loss | val chamfer | val p2f | val cv | hard p2f | hard cv |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['epoch']} | {r['step']} | {float(r['seconds']) / 60:.1f} | {float(r['temperature']):.2f} "
+            f"| {float(r['loss']):.3e} | {float(r['val_chamfer']):.3e} | {float(r['val_p2f']):.4f} "
+            f"| {float(r['val_spacing_cv']):.3f} | {float(r['val_hard_p2f']):.4f} "
+            f"| {float(r['val_hard_spacing_cv']):.3f} |"
+        )
+    lines += ["", "## Configuration", "", "```json", json.dumps(cfg, indent=1), "```", ""]
+    text = "\n".join(lines)
+    card.write_text(text)
+    return text
