@@ -29,7 +29,8 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
     lines = [
         f"# {title}",
         "",
-        f"- file: `{card.with_suffix('.onnx').name}` ({meta['bytes']} bytes, sha256 `{meta['sha256']}`)",
+        f"- file: `{card.with_suffix('.onnx').name}` ({meta['bytes']} bytes, "
+        f"sha256 `{meta['sha256']}`)",
         f"- mode: {meta['mode']}; patch: n = {meta['n']} inputs → m = {meta['m']} outputs",
         f"- inference: T-Softmax at t = {meta['temperature']}, "
         f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
@@ -45,8 +46,11 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         "",
         "## Data",
         "",
-        *(["- synthetic shapes made in code (smoke run), not the shared data"]
-          if cfg["data"].get("synthetic") else []),
+        *(
+            ["- synthetic shapes made in code (smoke run), not the shared data"]
+            if cfg["data"].get("synthetic")
+            else []
+        ),
         f"- train: the {len(summary['train_meshes'])} `train` meshes of the shared data manifest "
         f"(split hash `{_split_hash(data_dir, 'train')}`), {summary['train_patches']} patches",
         f"- val: the {len(summary['val_meshes'])} `val` meshes (split hash "
@@ -54,8 +58,8 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"{cfg['data']['val_noise']:g} noise, fixed seed",
         f"- each mesh: unit sphere, {cfg['data']['points_per_mesh']} random surface samples, "
         f"{cfg['data']['patches_per_mesh']} FPS seeds + Voronoi cells, {cfg['data']['n']} random "
-        f"points per cell; input noise σ ~ U[0, {cfg['data']['noise_max']:g}] of the radius, random "
-        "rotation, targets clean",
+        f"points per cell; input noise σ ~ U[0, {cfg['data']['noise_max']:g}] of the radius, "
+        "random rotation, targets clean",
         "",
         "## Final losses and validation (patch level, last epoch)",
         "",
@@ -82,7 +86,8 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r['epoch']} | {r['step']} | {float(r['seconds']) / 60:.1f} | {float(r['temperature']):.2f} "
+            f"| {r['epoch']} | {r['step']} | {float(r['seconds']) / 60:.1f} "
+            f"| {float(r['temperature']):.2f} "
             f"| {float(r['loss']):.3e} | {float(r['val_chamfer']):.3e} | {float(r['val_p2f']):.4f} "
             f"| {float(r['val_spacing_cv']):.3f} | {float(r['val_hard_p2f']):.4f} "
             f"| {float(r['val_hard_spacing_cv']):.3f} |"
