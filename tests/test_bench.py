@@ -1,0 +1,46 @@
+import numpy as np
+import trimesh
+
+from pcsnet import bench
+from pcsnet.io import write_mesh
+
+
+def fake_data(tmp_path):
+    (tmp_path / "meshes").mkdir()
+    rows = ["file,kind,split"]
+    for name, mesh in [("a__sphere", trimesh.creation.icosphere(3)), ("b__box", trimesh.creation.box())]:
+        write_mesh(tmp_path / "meshes" / f"{name}.ply", mesh.vertices * 3 + 5, mesh.faces)
+        rows.append(f"meshes/{name}.ply,mesh,test")
+    (tmp_path / "manifest.csv").write_text("\n".join(rows) + "\n")
+    return tmp_path
+
+
+def test_quality_rows_tables_and_failures(tmp_path):
+    data = fake_data(tmp_path)
+    rows = bench.quality(data, "test", ["fps", "random", "nosuch"], [0.0, 0.01], None,
+                         n_input=4000, log=lambda m: None)
+    assert len(rows) == 2 * 2 * 3
+    ok = [r for r in rows if r["method"] != "nosuch"]
+    assert all(not r["error"] and np.isfinite(r["chamfer"]) for r in ok)
+    # a method that fails is reported as failed, with its reason, not dropped
+    bad = [r for r in rows if r["method"] == "nosuch"]
+    assert all("unknown method" in r["error"] for r in bad)
+    # noise raises the distance of the input to the surface
+    p0 = [r["input_p2f"] for r in rows if r["noise"] == 0.0]
+    p1 = [r["input_p2f"] for r in rows if r["noise"] == 0.01]
+    assert max(p0) < 1e-3 < min(p1)
+    # FPS is more regular than random subsampling
+    cv = {m: np.mean([r["spacing_cv"] for r in ok if r["method"] == m]) for m in ("fps", "random")}
+    assert cv["fps"] < cv["random"]
+    table = bench.quality_table(rows, ["fps", "random", "nosuch"])
+    assert "| fps |" in table and "σ = 0.01" in table
+    assert "| nosuch | – |" in table and table.count("| 2 |") >= 2  # failed count shown
+    assert "fps better than random" in bench.wins_losses(rows, "fps", "random")
+
+
+def test_speed_rows(tmp_path):
+    rows = bench.speed([3000], ["fps", "random"], log=lambda m: None)
+    assert [r["method"] for r in rows] == ["fps", "random"]
+    for r in rows:
+        assert r["end_to_end"] >= r["total"] > 0 and r["read"] > 0
+    assert "3000 → 300" in bench.speed_table(rows)
