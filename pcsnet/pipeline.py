@@ -42,6 +42,7 @@ class SimplifyParams:
     seed: int = 0
     threads: int = 0
     keep_own_cell: bool = True
+    oversample: float = 1.0  # patches = ceil(oversample·M / m); the merge trims the surplus by FPS
 
     def target(self, n: int) -> int:
         """M for an input of n points; ParameterError when out of range."""
@@ -66,6 +67,8 @@ class SimplifyParams:
             )
         if self.mode not in ("uniform", "adaptive"):
             raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
+        if not 1.0 <= self.oversample <= 4.0:
+            raise ParameterError(f"oversample must be in [1, 4], got {self.oversample}")
         if self.mesher not in ("co3ne", "bpa", "poisson"):
             raise ParameterError(f"mesher must be co3ne, bpa or poisson, got {self.mesher!r}")
 
@@ -168,7 +171,7 @@ def _network(
     model = load_model(model_path, params.threads)
     n, m = model.n, model.m
     t = time.perf_counter()
-    k = min(math.ceil(m_target / m), len(unit))
+    k = min(math.ceil(params.oversample * m_target / m), len(unit))
     seeds = fps_seeds(unit, k, params.seed)
     labels = voronoi_assign(unit, unit[seeds])
     batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
