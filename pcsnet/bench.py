@@ -68,8 +68,10 @@ def quality(
     n_input: int = 150_000,
     ratio: float = 0.1,
     log=print,
+    on_row=None,
 ) -> list[dict]:
-    """One row per (mesh, noise, method) with the six metrics, health and seconds."""
+    """One row per (mesh, noise, method) with the six metrics, health and seconds;
+    ``on_row(rows)`` is called after each row (the CLI saves partial results with it)."""
     from pcsnet.io import read_mesh
     from pcsnet.metrics import evaluate, point_to_face
 
@@ -97,6 +99,8 @@ def quality(
                     row.update(spacing_cv=float("nan"), seconds=float("nan"), error=str(err)[:200])
                 row.update(mesh=f.stem, noise=noise, method=method, input_p2f=input_p2f)
                 rows.append(row)
+                if on_row is not None:
+                    on_row(rows)
                 log(
                     f"[{fi + 1}/{len(files)}] {f.stem} σ={noise:g} {method:>8}: "
                     f"p2f {row['p2f']:.5f} Dc {row['chamfer']:.3e} G {row['G']:.3f} "
