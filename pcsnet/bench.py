@@ -93,6 +93,7 @@ def quality(
                     row = {k: ev[k] for k in METRIC_KEYS + HEALTH_KEYS}
                     row["spacing_cv"] = spacing_cv(pts)
                     row["seconds"] = timings.get("total", float("nan"))
+                    row["timings"] = {k: round(v, 4) for k, v in timings.items()}
                     row["error"] = ""
                 except Exception as err:  # a failing method is a result, not a crash
                     row = {k: float("nan") for k in METRIC_KEYS + HEALTH_KEYS}
