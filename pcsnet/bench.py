@@ -32,12 +32,17 @@ HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
 
 
 def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams:
-    if method.startswith("pcsnet"):
-        model = method.split("@", 1)[1] if "@" in method else None
-        return SimplifyParams(
-            points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, threads=0
-        )
-    return SimplifyParams(points=m, method=method, seed=seed, mesh=mesh and method != "ms")
+    """``pcsnet`` or ``pcsnet@MODEL.onnx``, optionally followed by pipeline settings such as
+    ``,oversample=1.5``; or a baseline name."""
+    name, *options = method.split(",")
+    extra: dict = {}
+    for opt in options:
+        key, value = opt.split("=", 1)
+        extra[key] = float(value) if key == "oversample" else value.lower() == "true"
+    if name.startswith("pcsnet"):
+        model = name.split("@", 1)[1] if "@" in name else None
+        return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, **extra)
+    return SimplifyParams(points=m, method=name, seed=seed, mesh=mesh and name != "ms")
 
 
 def run_method(method: str, cloud: np.ndarray, m: int, seed: int, mesh: bool = True):

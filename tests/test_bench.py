@@ -44,3 +44,9 @@ def test_speed_rows(tmp_path):
     for r in rows:
         assert r["end_to_end"] >= r["total"] > 0 and r["read"] > 0
     assert "3000 → 300" in bench.speed_table(rows)
+
+
+def test_method_names_carry_model_and_options():
+    p = bench._method_params("pcsnet@/x/m.onnx,oversample=1.5,keep_own_cell=false", 100, 0, True)
+    assert p.model == "/x/m.onnx" and p.oversample == 1.5 and p.keep_own_cell is False
+    assert bench._method_params("ms", 100, 0, True).mesh is False  # MS brings its own mesh
