@@ -7,6 +7,25 @@ import json
 import sys
 
 
+def example_patches(checkpoint: str, count: int = 16):
+    """Patches of the shipped example scan, cut as the pipeline cuts them, for the parity
+    check on real data."""
+    from pathlib import Path
+
+    import torch
+
+    from pcsnet.io import read_points
+    from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+    from pcsnet.sampling import unit_sphere_frame
+
+    n = torch.load(checkpoint, map_location="cpu", weights_only=False)["model_config"]["n"]
+    cloud = read_points(Path(__file__).resolve().parents[1] / "examples" / "torus_scan.ply").points
+    unit = unit_sphere_frame(cloud).forward(cloud)
+    seeds = fps_seeds(unit, count, 0)
+    labels = voronoi_assign(unit, unit[seeds])
+    return extract_patches(unit, unit[seeds], labels, n, 0)[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
     p.add_argument("--checkpoint", required=True, help="training checkpoint or shipped .pt")
@@ -21,7 +40,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         meta = export(
-            args.checkpoint, args.out, mode=args.mode, temperature=args.temperature, hard=args.hard
+            args.checkpoint,
+            args.out,
+            mode=args.mode,
+            temperature=args.temperature,
+            hard=args.hard,
+            real_patches=example_patches(args.checkpoint),
         )
         if args.weights_out:
             import torch

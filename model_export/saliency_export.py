@@ -1,0 +1,244 @@
+"""Export the saliency network (paper Fig. 6) to ONNX with a dynamic batch dimension, check
+parity against torch and write the metadata that ``pcsnet.adaptive.predict_saliency`` reads.
+
+Graph: ``points : (B, n, 3) float32`` in the patch frame → ``saliency : (B, n) float32``, the
+normalized target y = log1p(ŝ / s_ref); ŝ = s_ref · expm1(y) with ``s_ref`` from the metadata.
+
+``python -m model_export.saliency_export --checkpoint training/checkpoints/saliency/last.pt
+--out models/pcsnet-saliency.onnx [--weights-out models/pcsnet-saliency.pt] [--card]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from training.model import ModelConfig
+from training.saliency_train import SaliencyNet
+
+OPSET = 17
+FORMAT_VERSION = "1"
+PARITY_TOL = 1e-4
+
+
+def load_saliency_checkpoint(path: str | Path) -> tuple[SaliencyNet, dict]:
+    """Network and raw checkpoint dict from a saliency training checkpoint or weights file
+    (``{"model": state_dict, "model_config": {...}, "target": {...}}``)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if "target" not in state:
+        raise KeyError(f"{path} is not a saliency checkpoint (no 'target' entry)")
+    net = SaliencyNet(ModelConfig(**state["model_config"]))
+    net.load_state_dict(state["model"])
+    net.eval()
+    return net, state
+
+
+def torus_patches(n: int, count: int = 6, seed: int = 0) -> np.ndarray:
+    """``(count, n, 3) float32`` patches of a torus cut the way predict_saliency cuts clouds."""
+    from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+
+    u, v = np.random.default_rng(seed).uniform(0, 2 * np.pi, (2, max(4000, 2 * n * count)))
+    pts = np.c_[
+        (1 + 0.3 * np.cos(v)) * np.cos(u), (1 + 0.3 * np.cos(v)) * np.sin(u), 0.3 * np.sin(v)
+    ]
+    seeds = fps_seeds(pts, count, seed)
+    labels = voronoi_assign(pts, pts[seeds])
+    return extract_patches(pts, pts[seeds], labels, n, seed)[0]
+
+
+def parity(net: SaliencyNet, onnx_path: Path, patches: np.ndarray) -> float:
+    """Max abs difference of y between onnxruntime and torch on ``patches : (B, n, 3)``."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    x = patches.astype(np.float32)
+    got = sess.run(None, {"points": x})[0]
+    with torch.no_grad():
+        want = net(torch.from_numpy(x)).numpy()
+    return float(np.abs(got - want).max())
+
+
+def export_saliency(
+    checkpoint: str | Path, out: str | Path, real_patches: np.ndarray | None = None
+) -> dict:
+    """Write ``out`` (one self-contained .onnx file) and return its metadata, including the
+    parity error on random and real patches. Raises RuntimeError if parity > 1e-4."""
+    net, state = load_saliency_checkpoint(checkpoint)
+    cfg = net.cfg
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    example = torch.randn(2, cfg.n, 3)
+    example = example / example.norm(dim=-1).amax(dim=1, keepdim=True)[..., None]
+    torch.onnx.export(
+        net,
+        (example,),
+        str(tmp),
+        input_names=["points"],
+        output_names=["saliency"],
+        dynamic_axes={"points": {0: "batch"}, "saliency": {0: "batch"}},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    train_cfg = state.get("config", {})
+    epochs = state.get("epochs") or []
+    final = epochs[-1] if epochs else {}
+    target = state["target"]
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "kind": "saliency",
+        "n": cfg.n,
+        "s_ref": target["s_ref"],
+        "target_normalization": target["normalization"],
+        "output": "saliency (B, n): y = log1p(s_hat / s_ref); s_hat = s_ref * expm1(y), "
+        "unit-sphere units of the cloud",
+        "saliency_definition": f"Eq. 14-15, k = {target.get('saliency_k', 20)}, "
+        f"h = {target.get('saliency_h', 0.01)} in the unit-sphere frame, clean 150K cloud",
+        "patches_per_mesh": train_cfg.get("data", {}).get("patches_per_mesh"),
+        "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
+        "opset": OPSET,
+        "model_config": cfg.to_dict(),
+        "training_config": train_cfg,
+        "parameters": sum(p.numel() for p in net.parameters()),
+        "training_steps": state.get("step"),
+        "val_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
+    }
+    rng = np.random.default_rng(0)
+    rand = rng.normal(size=(8, cfg.n, 3))
+    rand /= np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
+    real = real_patches if real_patches is not None else torus_patches(cfg.n)
+    errors = {"random": parity(net, tmp, rand), "real": parity(net, tmp, real)}
+    meta["parity_max_abs"] = errors
+    if max(errors.values()) > PARITY_TOL:
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(f"ONNX parity check failed: max abs difference {errors}")
+    model = onnx.load(str(tmp))
+    model.metadata_props.clear()
+    for k, v in meta.items():
+        entry = model.metadata_props.add()
+        entry.key = k
+        entry.value = v if isinstance(v, str) else json.dumps(v)
+    onnx.save(model, str(tmp))
+    os.replace(tmp, out)
+    meta["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
+    meta["bytes"] = out.stat().st_size
+    return meta
+
+
+def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
+    """Model card (markdown) from the run's summary.json and log.csv and the export
+    metadata; returns its text."""
+    import csv
+
+    from training.data import split_files, split_hash
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with open(run_dir / "log.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cfg = summary["config"]
+    data = cfg["data"]
+
+    def hashed(split: str) -> str:
+        try:
+            return split_hash(split_files(data["data_dir"], split))
+        except OSError:
+            return "unavailable"
+
+    final = summary["final"]
+    ref = summary.get("reference", {})
+    lines = [
+        "# PCS-Net saliency network",
+        "",
+        f"- file: `{card.with_suffix('.onnx').name}` ({meta['bytes']} bytes, "
+        f"sha256 `{meta['sha256']}`)",
+        f"- graph: points (B, {meta['n']}, 3) float32, patch frame → saliency (B, {meta['n']}) "
+        "float32; dynamic batch",
+        f"- output: y = {meta['target_normalization']} with s_ref = {meta['s_ref']:.6e} (the "
+        "median ŝ of the train patch points, unit-sphere units); ŝ = s_ref · expm1(y)",
+        f"- target: smoothed geometric saliency ŝ, {meta['saliency_definition']}",
+        "- architecture: f(·) of PCS-Net + shared MLP [128, 128, 64, 1] (paper Fig. 6); "
+        f"{meta['parameters']} parameters",
+        f"- ONNX opset {meta['opset']}; parity vs torch (max abs): "
+        + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
+        f"- trained from commit `{summary['commit']}` with "
+        "`python -m training saliency --config training/configs/saliency.toml`",
+        f"- steps: {summary['steps']} (batch {cfg['run']['batch_size']}), training wall time "
+        f"{summary['train_seconds'] / 60:.1f} min + {summary['prep_seconds']:.0f} s data prep, "
+        f"{summary['device']}, {summary['threads']} thread(s); trained from scratch",
+        "",
+        "## Data",
+        "",
+        f"- train: the {len(summary['train_meshes'])} `train` meshes of the shared data "
+        f"manifest (split hash `{hashed('train')}`), {summary['train_patches']} patches",
+        f"- val: the {len(summary['val_meshes'])} `val` meshes (split hash `{hashed('val')}`), "
+        f"{summary['val_patches']} patches, {data['val_noise']:g} noise, fixed seed",
+        f"- each mesh: unit sphere, {data['points_per_mesh']} random surface samples, ŝ on the "
+        f"clean cloud, {data['patches_per_mesh']} FPS seeds + Voronoi cells, {data['n']} "
+        f"random points per cell; input noise σ ~ U[0, {data['noise_max']:g}] of the radius, "
+        "random rotation",
+        "",
+        "## Validation (last epoch)",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+        f"| train MSE of y (last epoch's mean) | {final['train_mse']:.4e} |",
+        f"| val MSE of y | {final['val_mse']:.4e} |",
+        f"| val MSE of y predicting the train mean (reference) | "
+        f"{ref.get('mse_constant_train_mean', float('nan')):.4e} |",
+        f"| val Spearman ρ, predicted vs geometric ŝ, all val points | "
+        f"{final['val_spearman']:.4f} |",
+        f"| val Spearman ρ, mean over patches | {final['val_spearman_patch']:.4f} |",
+        "| val Spearman ρ of ŝ recomputed on the noisy patch itself (reference) | "
+        f"{ref.get('spearman_geometric_on_noisy_patch', float('nan')):.4f} |",
+        "",
+        "## Training log (per epoch)",
+        "",
+        "| epoch | step | min | train mse | val mse | val spearman | per-patch spearman |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['epoch']} | {r['step']} | {float(r['seconds']) / 60:.1f} "
+            f"| {float(r['train_mse']):.3e} | {float(r['val_mse']):.3e} "
+            f"| {float(r['val_spearman']):.4f} | {float(r['val_spearman_patch']):.4f} |"
+        )
+    lines += ["", "## Configuration", "", "```json", json.dumps(cfg, indent=1), "```", ""]
+    text = "\n".join(lines)
+    card.write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m model_export.saliency_export", description=__doc__)
+    p.add_argument("--checkpoint", required=True, help="saliency checkpoint or shipped .pt")
+    p.add_argument("--out", required=True, help="output .onnx path")
+    p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
+    p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
+    args = p.parse_args(argv)
+    try:
+        meta = export_saliency(args.checkpoint, args.out)
+        if args.weights_out:
+            net, state = load_saliency_checkpoint(args.checkpoint)
+            keep = ("config", "step", "target", "epochs", "kind")
+            weights = {"model": net.state_dict(), "model_config": net.cfg.to_dict()}
+            torch.save({**weights, **{k: state.get(k) for k in keep}}, args.weights_out)
+        if args.card:
+            card = Path(args.out).with_suffix(".md")
+            write_saliency_card(card, Path(args.checkpoint).parent, meta)
+    except (OSError, RuntimeError, KeyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: meta[k] for k in ("n", "s_ref", "parity_max_abs", "bytes", "sha256")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
