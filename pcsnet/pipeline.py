@@ -42,7 +42,9 @@ class SimplifyParams:
     seed: int = 0
     threads: int = 0
     keep_own_cell: bool = True
-    oversample: float = 1.0  # patches = ceil(oversample·M / m); the merge trims the surplus by FPS
+    # patches = ceil(oversample·M / m); the merge trims the surplus by FPS. 1.5 was chosen on the
+    # val split: it halves the share of thin triangles for a 10% rise in p2f (docs/results.md)
+    oversample: float = 1.5
 
     def target(self, n: int) -> int:
         """M for an input of n points; ParameterError when out of range."""
