@@ -83,6 +83,9 @@ def load_model(path: str | Path | None = None, threads: int = 0) -> PatchModel:
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # idle intra-op threads sleep instead of spinning: on a shared or busy CPU spinning
+        # threads steal the cores the other workers need
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = [
             pr
             for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")

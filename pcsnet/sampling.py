@@ -166,8 +166,12 @@ def dedupe(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """
     pts = as_points(points)
     if tol <= 0:
-        _, first = np.unique(pts, axis=0, return_index=True)
-        return np.sort(first).astype(np.int64)
+        # a stable lexicographic sort puts equal rows together, lowest index first
+        order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+        ordered = pts[order]
+        new = np.ones(len(pts), dtype=bool)
+        new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+        return np.sort(order[new]).astype(np.int64)
     pairs = cKDTree(pts).query_pairs(tol, output_type="ndarray")
     keep = np.ones(len(pts), dtype=bool)
     if len(pairs):
