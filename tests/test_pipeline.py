@@ -58,8 +58,8 @@ def test_original_frame_is_kept(cloud, service_model):
 def test_patched_run_agrees_with_one_patch_run(torus, service_model):
     m = load_model(service_model).m
     small = torus(1500, seed=7) + np.random.default_rng(1).normal(0, 0.003, (1500, 3))
-    one = run(small, service_model, points=m)  # K = 1: a single patch
-    many = run(small, service_model, points=4 * m)  # K = 4 patches
+    one = run(small, service_model, points=m, oversample=1.0)  # K = 1: a single patch
+    many = run(small, service_model, points=4 * m, oversample=1.0)  # K = 4 patches
     assert one.meta["patches"] == 1 and many.meta["patches"] == 4
     d_one, d_many = torus_distance(one.points), torus_distance(many.points)
     # the patched run stays as close to the surface as the single-patch run
@@ -80,7 +80,8 @@ def test_seams_are_as_uniform_as_patch_interiors(cloud, service_model):
     seeds = ref[fps_seeds(ref, k, 0)]
     d2 = cKDTree(seeds).query(unit, k=2)[0]
     spacing = cKDTree(unit).query(unit, k=2)[0][:, 1]
-    border = (d2[:, 1] - d2[:, 0]) < 0.5 * np.median(spacing)
+    # within about half a spacing of the bisector between the two nearest seeds
+    border = (d2[:, 1] - d2[:, 0]) < np.median(spacing)
     assert 0.05 < border.mean() < 0.8
     ratio = spacing[border].mean() / spacing[~border].mean()
     assert 0.75 < ratio < 1.33, ratio
