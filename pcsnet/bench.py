@@ -271,10 +271,12 @@ def run_bench(args) -> None:
     if not args.skip_quality:
         if not (data / "manifest.csv").is_file():
             raise FileNotFoundError(f"no manifest.csv in {data}")
-        rows = quality(data, args.split, methods, noises, args.limit, log=log)
-        (out / f"bench-quality-{args.split}.json").write_text(
-            json.dumps(rows, indent=1, default=float)
-        )
+        raw = out / f"bench-quality-{args.split}.json"
+
+        def save(rows: list[dict]) -> None:
+            raw.write_text(json.dumps(rows, indent=1, default=float))
+
+        rows = quality(data, args.split, methods, noises, args.limit, log=log, on_row=save)
         sections.append(f"### Quality on the `{args.split}` split (150K → 15K, Co3Ne meshes)\n")
         sections.append(quality_table(rows, methods))
         if "wlop" in methods:
