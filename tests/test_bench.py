@@ -17,9 +17,12 @@ def fake_data(tmp_path):
 
 def test_quality_rows_tables_and_failures(tmp_path):
     data = fake_data(tmp_path)
-    rows = bench.quality(data, "test", ["fps", "random", "nosuch"], [0.0, 0.01], None,
-                         n_input=4000, log=lambda m: None)
-    assert len(rows) == 2 * 2 * 3
+seen = []
+    rows = bench.quality(
+        data, "test", ["fps", "random", "nosuch"], [0.0, 0.01], None, n_input=4000,
+        log=lambda m: None, on_row=lambda r: seen.append(len(r)),
+    )
+    assert len(rows) == 2 * 2 * 3 and seen == list(range(1, 13))  # saved after every row
     ok = [r for r in rows if r["method"] != "nosuch"]
     assert all(not r["error"] and np.isfinite(r["chamfer"]) for r in ok)
     # a method that fails is reported as failed, with its reason, not dropped
