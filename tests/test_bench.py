@@ -8,7 +8,10 @@ from pcsnet.io import write_mesh
 def fake_data(tmp_path):
     (tmp_path / "meshes").mkdir()
     rows = ["file,kind,split"]
-    for name, mesh in [("a__sphere", trimesh.creation.icosphere(3)), ("b__box", trimesh.creation.box())]:
+    for name, mesh in [
+        ("a__sphere", trimesh.creation.icosphere(3)),
+        ("b__box", trimesh.creation.box()),
+    ]:
         write_mesh(tmp_path / "meshes" / f"{name}.ply", mesh.vertices * 3 + 5, mesh.faces)
         rows.append(f"meshes/{name}.ply,mesh,test")
     (tmp_path / "manifest.csv").write_text("\n".join(rows) + "\n")
@@ -17,10 +20,16 @@ def fake_data(tmp_path):
 
 def test_quality_rows_tables_and_failures(tmp_path):
     data = fake_data(tmp_path)
-seen = []
+    seen = []
     rows = bench.quality(
-        data, "test", ["fps", "random", "nosuch"], [0.0, 0.01], None, n_input=4000,
-        log=lambda m: None, on_row=lambda r: seen.append(len(r)),
+        data,
+        "test",
+        ["fps", "random", "nosuch"],
+        [0.0, 0.01],
+        None,
+        n_input=4000,
+        log=lambda m: None,
+        on_row=lambda r: seen.append(len(r)),
     )
     assert len(rows) == 2 * 2 * 3 and seen == list(range(1, 13))  # saved after every row
     ok = [r for r in rows if r["method"] != "nosuch"]
