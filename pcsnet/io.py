@@ -954,7 +954,9 @@ def _read_pcd(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
         for i, f in enumerate(fields):
             code = _PCD_TYPES.get((types[i], sizes[i]))
             if code is None:
-                raise InputError(f"PCD header: unknown type {types[i]}{sizes[i]} for {f!r}")
+                raise InputError(
+                    f"PCD header: unknown type {types[i][:20] + str(sizes[i])!r} for {f!r}"
+                )
             parts.append(
                 (f"p{i}", "<" + code, (counts[i],)) if counts[i] > 1 else (f"p{i}", "<" + code)
             )
@@ -991,8 +993,10 @@ def _read_npy(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
     except (ValueError, OSError, SyntaxError, tokenize.TokenError) as exc:
         raise InputError(f"not a valid .npy file ({_one_line(exc)})") from exc
-    if dtype.hasobject or dtype.kind not in "iuf" or len(shape) != 2 or shape[1] < 3:
-        raise InputError(f"expected a numeric (N, 3) array, got shape {shape} dtype {dtype}")
+    bad_shape = len(shape) != 2 or shape[1] < 3 or shape[0] < 0  # (-1, 3) would read "all"
+    if dtype.hasobject or dtype.kind not in "iuf" or bad_shape:
+        got = f"shape {str(shape)[:60]} dtype {str(dtype)[:60]}"  # the header may be long
+        raise InputError(f"expected a numeric (N, 3) array, got {got}")
     _check_max(shape[0], limit)
     count = shape[0] * shape[1]
     need, remaining = count * dtype.itemsize, len(data) - fh.tell()

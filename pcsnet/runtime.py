@@ -63,45 +63,51 @@ _CACHE: dict[tuple[str, int], PatchModel] = {}
 _LOCK = threading.Lock()
 
 
+def open_session(path: Path, threads: int = 0, what: str = "model") -> tuple[object, dict]:
+    """onnxruntime session and decoded metadata of the ONNX file ``path``; ``threads`` =
+    intra-op threads (0: onnxruntime's default). Raises ModelError with one readable line when
+    the file is missing or corrupt."""
+    try:
+        import onnxruntime as ort
+    except ImportError as err:  # pragma: no cover - runtime dependency
+        raise DependencyError("onnxruntime is not installed: pip install onnxruntime") from err
+    if not path.is_file():
+        raise ModelError(f"{what} file not found: {path}")
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # idle intra-op threads sleep instead of spinning: on a shared or busy CPU spinning
+    # threads steal the cores the other workers need
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    providers = [
+        pr
+        for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")
+        if pr in ort.get_available_providers()
+    ]
+    try:
+        sess = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+    except Exception as err:  # onnxruntime raises its own untyped errors on a bad file
+        raise ModelError(f"cannot load model {path.name}: {str(err).splitlines()[0]}") from err
+    meta = {k: _decode(v) for k, v in sess.get_modelmeta().custom_metadata_map.items()}
+    meta["providers"] = sess.get_providers()
+    return sess, meta
+
+
 def load_model(path: str | Path | None = None, threads: int = 0) -> PatchModel:
-    """Load (once per process and path) the ONNX model; ``threads`` = intra-op threads
-    (0: onnxruntime's default). Raises ModelError with one readable line when the file is
-    missing, corrupt or lacks the metadata."""
+    """Load (once per process and path) the PCS-Net ONNX model; see :func:`open_session`.
+    Raises ModelError when the file lacks the PCS-Net metadata."""
     p = Path(path) if path else DEFAULT_MODEL
     key = (str(p.resolve()), threads)
     with _LOCK:
         if key in _CACHE:
             return _CACHE[key]
+        sess, meta = open_session(p, threads)
         try:
-            import onnxruntime as ort
-        except ImportError as err:  # pragma: no cover - runtime dependency
-            raise DependencyError("onnxruntime is not installed: pip install onnxruntime") from err
-        if not p.is_file():
-            raise ModelError(f"model file not found: {p}")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-            opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # idle intra-op threads sleep instead of spinning: on a shared or busy CPU spinning
-        # threads steal the cores the other workers need
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        providers = [
-            pr
-            for pr in ("CUDAExecutionProvider", "CPUExecutionProvider")
-            if pr in ort.get_available_providers()
-        ]
-        try:
-            sess = ort.InferenceSession(str(p), sess_options=opts, providers=providers)
-        except Exception as err:  # onnxruntime raises its own untyped errors on a bad file
-            raise ModelError(f"cannot load model {p.name}: {str(err).splitlines()[0]}") from err
-        raw = sess.get_modelmeta().custom_metadata_map
-        try:
-            meta = {k: _decode(v) for k, v in raw.items()}
             int(meta["n"]), int(meta["m"])
-        except (KeyError, ValueError) as err:
+        except (KeyError, ValueError, TypeError) as err:
             raise ModelError(f"model {p.name} lacks PCS-Net metadata (n, m)") from err
-        meta["providers"] = sess.get_providers()
         model = PatchModel(path=p, session=sess, meta=meta)
         _CACHE[key] = model
         return model

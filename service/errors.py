@@ -7,9 +7,13 @@ Starlette's HTTP errors (404, 405, body parse errors) are rewritten into the sam
 
 from __future__ import annotations
 
+import errno
+import sqlite3
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from pcsnet.errors import (
@@ -42,6 +46,28 @@ _CODE_OF_STATUS = {
     422: "bad_parameter",
     429: "queue_full",
     503: "unavailable",
+    507: "insufficient_storage",
+}
+DISK_FULL_MESSAGE = "the server is out of disk space and could not store the request; retry later"
+
+
+class ErrorDetail(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    code: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """The one error shape: ``{"error": {"code": ..., "message": ...}}``."""
+
+    model_config = ConfigDict(extra="forbid")
+    error: ErrorDetail
+
+
+# documented on every route (FastAPI's default 422 schema is not what the service answers)
+ERROR_RESPONSES: dict[int | str, dict] = {
+    "4XX": {"model": ErrorBody, "description": "client error"},
+    "5XX": {"model": ErrorBody, "description": "server error or overload"},
 }
 
 
@@ -67,6 +93,15 @@ def status_of(exc: PcsnetError) -> int:
         if cls in STATUS_OF:
             return STATUS_OF[cls]
     return 500
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """ENOSPC/EDQUOT from a write, or SQLite's "database or disk is full"."""
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    if isinstance(exc, sqlite3.OperationalError):
+        return getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+    return False
 
 
 def _validation_message(exc: RequestValidationError) -> str:
@@ -97,8 +132,17 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResp
     return error_response(exc.status_code, code, message, getattr(exc, "headers", None))
 
 
+async def _storage_error(request: Request, exc: Exception) -> JSONResponse:
+    if not is_disk_full(exc):
+        raise exc  # any other I/O error is a bug: request_log answers 500 with the request id
+    retry = str(request.app.state.service.settings.retry_after)
+    return error_response(507, "insufficient_storage", DISK_FULL_MESSAGE, {"Retry-After": retry})
+
+
 def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(PcsnetError, _pcsnet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(OSError, _storage_error)
+    app.add_exception_handler(sqlite3.OperationalError, _storage_error)

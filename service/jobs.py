@@ -19,6 +19,7 @@ from fastapi import UploadFile
 from pcsnet.errors import PcsnetError
 from service import compute
 from service.compute import SimplifyRequest
+from service.errors import is_disk_full
 from service.pool import WorkerPool
 from service.settings import Settings
 from service.store import JOB_ID, Job, JobStore, new_job_id
@@ -39,6 +40,7 @@ STAGE_SPAN = {
 }
 INPUT = "points.npy"  # the parsed upload, kept until the job ends
 INTERRUPTED = "the server stopped while this job was running; submit it again"
+DISK_FULL_JOB = "the server ran out of disk space while writing the result; submit it again later"
 
 
 def _save_points(path: Path, points: np.ndarray) -> None:
@@ -95,6 +97,7 @@ class JobManager:
             parse = self.pool.prepare(compute.read_upload, raw, self.settings)
             points, read_s = await asyncio.wrap_future(parse)
             params.target(len(points))
+            compute.check_extent(points)
             await asyncio.wrap_future(self.pool.prepare(_save_points, folder / INPUT, points))
             raw.unlink()
             self.store.create(job_id, req.to_json(), ext.lstrip("."), read_s)
@@ -159,9 +162,14 @@ class JobManager:
         except Exception as exc:  # a bug: keep the trace in the log, a short reason in the job
             if job_id in self._cancelled:  # deleted meanwhile: its folder vanished under us
                 return
-            log.exception("job crashed", extra={"event": "job_failed", "job_id": job_id})
-            reason = " ".join(str(exc).split())[:200] or type(exc).__name__
-            self.store.fail(job_id, "internal", f"internal error: {reason}", self.settings.job_ttl)
+            if is_disk_full(exc):  # not a bug, and the server's paths stay out of the reason
+                log.error("disk full", extra={"event": "job_failed", "job_id": job_id})
+                code, message = "insufficient_storage", DISK_FULL_JOB
+            else:
+                log.exception("job crashed", extra={"event": "job_failed", "job_id": job_id})
+                reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+                code, message = "internal", f"internal error: {reason}"
+            self.store.fail(job_id, code, message, self.settings.job_ttl)
         finally:
             self._cancelled.discard(job_id)
         with contextlib.suppress(OSError):  # the input is no longer needed once finished
@@ -190,12 +198,13 @@ class JobManager:
 
     def recover(self) -> None:
         """At start-up: jobs that were running are failed with a reason (a job that brought
-        the process down must not run again), queued ones are queued again, folders without
-        a row are removed."""
+        the process down must not run again) and their files removed, queued ones are queued
+        again, folders without a row are removed."""
         ttl = self.settings.job_ttl
         for job_id in self.store.ids_with_status("running"):
             self.store.fail(job_id, "interrupted", INTERRUPTED, ttl)
-            (self.job_dir(job_id) / INPUT).unlink(missing_ok=True)
+            # its input, and any temporary file of a result that was being written
+            shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
             log.warning("job interrupted", extra={"event": "job_failed", "job_id": job_id})
         for job_id in self.store.ids_with_status("queued"):
             job = self.store.get(job_id)

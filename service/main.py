@@ -3,17 +3,19 @@
 
 from __future__ import annotations
 
+import sys
 from functools import partial
 
 import uvicorn
 from fastapi import Depends, FastAPI
 
-from service.auth import require_api_key
-from service.errors import install_error_handlers
+from pcsnet.errors import PcsnetError
+from service.auth import ApiKeyMiddleware, require_api_key
+from service.errors import ERROR_RESPONSES, install_error_handlers
 from service.request_log import RequestLogMiddleware, configure_logging
 from service.routes import health, jobs, model, simplify
 from service.settings import Settings
-from service.state import lifespan
+from service.state import lifespan, load_service_model
 from service.uploads import FORM_OVERHEAD, BodyLimitMiddleware
 
 
@@ -27,17 +29,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_upload_bytes + FORM_OVERHEAD)
+    app.add_middleware(ApiKeyMiddleware, key=settings.api_key)  # before any body is read
     app.add_middleware(RequestLogMiddleware)  # added last, so outermost: sees every answer
-    app.include_router(health.router)
+    app.include_router(health.router, responses=ERROR_RESPONSES)
     for resource in (simplify, jobs, model):
-        app.include_router(resource.router, prefix="/v1", dependencies=[Depends(require_api_key)])
+        app.include_router(
+            resource.router,
+            prefix="/v1",
+            dependencies=[Depends(require_api_key)],
+            responses=ERROR_RESPONSES,
+        )
     return app
 
 
 def serve(host: str | None = None, port: int | None = None) -> None:
-    """Run the service in this process (blocking); host/port override PCSNET_HOST/PORT."""
+    """Run the service in this process (blocking); host/port override PCSNET_HOST/PORT.
+    A missing or unusable model ends the process at once: one line on stderr, exit code 2."""
     given = {"host": host, "port": port}
     settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    try:
+        load_service_model(settings)  # cached: the lifespan's own load is then free
+    except PcsnetError as exc:
+        print(f"pcsnet serve: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     uvicorn.run(
         create_app(settings),
         host=settings.host,

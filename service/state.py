@@ -47,7 +47,7 @@ def get_state(request: Request) -> ServiceState:
     return request.app.state.service
 
 
-def _load_model(settings: Settings) -> PatchModel:
+def load_service_model(settings: Settings) -> PatchModel:
     """Load the session once and run one patch through it, so the first request does not
     pay for onnxruntime's allocations (and a model that cannot run is caught now)."""
     model = load_model(settings.model_path, settings.onnx_threads)
@@ -70,11 +70,12 @@ async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
     pool = WorkerPool(settings.workers, settings.max_queue, settings.retry_after)
     state = ServiceState(settings, store, pool, JobManager(settings, store, pool))
     try:
-        state.model = await asyncio.to_thread(_load_model, settings)
-        log.info("model loaded", extra={"event": "model_loaded", "model": str(settings.model_path)})
-    except PcsnetError as exc:  # keep serving: /healthz says 503 why, baselines still work
-        state.model_error = str(exc)
+        state.model = await asyncio.to_thread(load_service_model, settings)
+    except PcsnetError as exc:  # no model, no service: the start-up fails (serve() says why)
         log.error("model not loaded", extra={"event": "model_error", "error": str(exc)})
+        store.close()
+        raise
+    log.info("model loaded", extra={"event": "model_loaded", "model": str(settings.model_path)})
     state.jobs.recover()
     state.jobs.sweep()
     app.state.service = state

@@ -97,7 +97,8 @@ async def save_upload(upload: UploadFile, dest: Path, max_bytes: int) -> int:
         fh.close()
         os.replace(tmp, dest)
     except BaseException:
-        fh.close()
+        with contextlib.suppress(OSError):  # closing flushes, which fails again on a full disk
+            fh.close()
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise

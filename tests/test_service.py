@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import re
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -438,14 +441,15 @@ def test_graceful_stop_requeues_jobs(start_server, tmp_path, torus):
     server.stop()
 
 
-def test_without_a_model_health_is_503_and_baselines_still_work(start_server, tmp_path, cloud):
-    server = start_server(healthy=False, model_path=tmp_path / "missing.onnx")
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        err = assert_error(c.get("/healthz"), 503, "model_unavailable")
-        assert "missing.onnx" in err["message"]
-        files = {"file": ("t.ply", cloud)}
-        r = c.post("/v1/simplify", files=files, data={"points": "300"})
-        assert_error(r, 503, "model_unavailable")
-        r = c.post("/v1/simplify", files=files, data={"points": "300", "method": "fps"})
-        assert r.status_code == 200 and r.headers["x-points"] == "300"
-    server.stop()
+def test_without_a_model_the_server_does_not_start(tmp_path):
+    """No model, no service: ``serve()`` exits at once with one readable line (the fault tests
+    cover garbage files and ``pcsnet serve``)."""
+    env = {**os.environ, "PCSNET_MODEL_PATH": str(tmp_path / "missing.onnx")}
+    env["PCSNET_DATA_DIR"] = str(tmp_path / "data")
+    code = "from service.main import serve; serve('127.0.0.1', 0)"
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 2, done
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "missing.onnx" in lines[0] and "Traceback" not in done.stderr

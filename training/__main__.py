@@ -1,4 +1,5 @@
-"""``python -m training train --config training/configs/<name>.toml [--resume] [--device cuda]``."""
+"""``python -m training train --config training/configs/<name>.toml [--resume] [--device cuda]``
+and ``python -m training saliency --config training/configs/saliency.toml [--resume]``."""
 
 from __future__ import annotations
 
@@ -12,17 +13,28 @@ from pcsnet.errors import PcsnetError
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    tr = sub.add_parser("train", help="train PCS-Net from a TOML config")
-    tr.add_argument("--config", required=True)
-    tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    tr.add_argument("--device", default="cpu", help="cpu or cuda")
-    tr.add_argument("--quiet", action="store_true", help="no progress bars")
+    for name, text in (
+        ("train", "train PCS-Net from a TOML config"),
+        ("saliency", "train the saliency network (paper Fig. 6) from a TOML config"),
+    ):
+        tr = sub.add_parser(name, help=text)
+        tr.add_argument("--config", required=True)
+        tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+        tr.add_argument("--device", default="cpu", help="cpu or cuda")
+        tr.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    from training.train import load_config, train
 
     try:
-        cfg = load_config(args.config)
-        summary = train(cfg, resume=args.resume, device=args.device, quiet=args.quiet)
+        if args.command == "saliency":
+            from training.saliency_train import load_saliency_config, train_saliency
+
+            cfg = load_saliency_config(args.config)
+            summary = train_saliency(cfg, resume=args.resume, device=args.device, quiet=args.quiet)
+        else:
+            from training.train import load_config, train
+
+            cfg = load_config(args.config)
+            summary = train(cfg, resume=args.resume, device=args.device, quiet=args.quiet)
     except (OSError, ValueError, PcsnetError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -1,5 +1,7 @@
 """Training patches: mesh → unit sphere → random surface samples → FPS seeds + Voronoi cells
-→ n random points per cell, stored clean in each patch frame and cached as npz.
+(``patching = "adaptive"``: saliency-weighted Poisson-disk seeds + weighted Voronoi cells,
+paper section 3.4) → n random points per cell, stored clean in each patch frame and cached
+as npz.
 
 Noise and rotation are added on the fly (``augment``), so the cache holds clean targets only.
 """
@@ -14,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pcsnet.adaptive import RADIUS_LAW, adaptive_cells, adaptive_seeds
 from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
 from pcsnet.saliency import saliency
 from pcsnet.sampling import sample_surface, unit_sphere_frame
@@ -37,6 +40,26 @@ class DataConfig:
     val_patches_per_mesh: int = 24
     noise_max: float = 0.02  # input-only Gaussian noise std, in units of the mesh radius
     val_noise: float = 0.01
+    # "fps": FPS seeds + Voronoi cells; "adaptive": seeds by saliency-weighted Poisson disk
+    # (pcsnet.adaptive, from the geometric ŝ of the clean cloud) + weighted Voronoi cells
+    patching: str = "fps"
+
+    def __post_init__(self) -> None:
+        if self.patching not in PATCHINGS:
+            raise ValueError(f"data.patching must be one of {PATCHINGS}, got {self.patching!r}")
+
+    def to_dict(self) -> dict:
+        """The fields as a dict; fields added after the uniform model was trained are left out
+        while they hold their default, so older configs, caches and checkpoints still match."""
+        d = asdict(self)
+        for name, default in _LATER_FIELDS.items():
+            if d[name] == default:
+                del d[name]
+        return d
+
+
+PATCHINGS = ("fps", "adaptive")
+_LATER_FIELDS = {"patching": "fps"}
 
 
 @dataclass
@@ -103,14 +126,23 @@ def mesh_patches(
 
     Returns clean ``(K, n, 3)`` in patch frames, scales ``(K,)``, centres ``(K, 3)`` and the
     smoothed saliency of the patch points ``(K, n)`` (computed on the whole cloud before
-    cutting, so borders see the same values) when ``cfg.with_saliency``.
+    cutting, so borders see the same values) when ``cfg.with_saliency``. Adaptive patching
+    places about ``cfg.patches_per_mesh`` seeds (a few more or fewer, see
+    :func:`pcsnet.adaptive.adaptive_seeds`), so K may differ slightly from ``n_patches``.
     """
     frame = unit_sphere_frame(vertices)
     v = frame.forward(vertices)
     pts, _ = sample_surface(v, faces, cfg.points_per_mesh, seed)
-    sal = saliency(pts) if cfg.with_saliency else None
-    seeds = fps_seeds(pts, cfg.patches_per_mesh, seed)
-    labels = voronoi_assign(pts, pts[seeds])
+    adaptive = cfg.patching == "adaptive"
+    sal = saliency(pts) if cfg.with_saliency or adaptive else None
+    if adaptive:
+        seeds, radii = adaptive_seeds(pts, sal, cfg.patches_per_mesh, seed)
+        labels = adaptive_cells(pts, pts[seeds], radii)
+    else:
+        seeds = fps_seeds(pts, cfg.patches_per_mesh, seed)
+        labels = voronoi_assign(pts, pts[seeds])
+    if not cfg.with_saliency:
+        sal = None
     batch, frames, index = extract_patches(pts, pts[seeds], labels, cfg.n, seed)
     keep = np.random.default_rng(seed).permutation(len(seeds))[:n_patches]
     scale = np.array([frames[i].scale for i in keep], dtype=np.float32)
@@ -121,9 +153,10 @@ def mesh_patches(
 
 def cache_key(cfg: DataConfig, split: str, files_hash: str) -> str:
     """Hash of the data and of every field that changes the patches."""
-    blob = json.dumps(
-        {"cfg": asdict(cfg), "split": split, "data": files_hash, "v": CACHE_VERSION}, sort_keys=True
-    )
+    entry = {"cfg": cfg.to_dict(), "split": split, "data": files_hash, "v": CACHE_VERSION}
+    if cfg.patching == "adaptive":
+        entry["radius_law"] = RADIUS_LAW
+    blob = json.dumps(entry, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

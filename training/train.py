@@ -43,6 +43,8 @@ class RunConfig:
     threads: int = 0  # 0: all cores
     out_dir: str = "training/checkpoints"
     cache_dir: str = "training/cache"
+    # fine-tuning: model weights (not the optimizer) loaded from this checkpoint at step 0
+    init_from: str = ""
 
 
 @dataclass
@@ -61,7 +63,13 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
 
     def to_dict(self) -> dict:
-        return {k: asdict(getattr(self, k)) for k in ("run", "model", "data", "loss")}
+        """All sections as dicts. Fields added after the uniform model was trained are left
+        out while they hold their default, so its checkpoints still resume."""
+        out = {k: asdict(getattr(self, k)) for k in ("run", "model", "loss")}
+        if not out["run"]["init_from"]:
+            del out["run"]["init_from"]
+        out["data"] = self.data.to_dict()
+        return {k: out[k] for k in ("run", "model", "data", "loss")}
 
 
 def _fill(cls, values: dict):
@@ -191,6 +199,8 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     cache = ROOT / rc.cache_dir if not Path(rc.cache_dir).is_absolute() else Path(rc.cache_dir)
     out.mkdir(parents=True, exist_ok=True)
     commit = git_commit()  # the code the run starts from
+    if rc.init_from and not resume and not _resolve(rc.init_from).is_file():
+        raise ValueError(f"init_from checkpoint not found: {_resolve(rc.init_from)}")
     t_prep = time.time()
     bar = None if quiet else tqdm(desc="cutting patches", unit="mesh", leave=False)
 
@@ -210,6 +220,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
 
     torch.manual_seed(rc.seed)
     net = PCSNet(cfg.model).to(device)
+    init_info: dict | None = None
     opt = torch.optim.Adam(net.parameters(), lr=rc.lr)
     step, elapsed, epoch_rows = 0, 0.0, []
     rng = np.random.default_rng(rc.seed)
@@ -221,11 +232,15 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step, elapsed, epoch_rows = state["step"], state["elapsed"], state["epochs"]
+        init_info = state.get("init_from")
         rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
-    elif not resume:
-        for stale in ("log.csv", "summary.json"):
-            (out / stale).unlink(missing_ok=True)
+    else:
+        if not resume:
+            for stale in ("log.csv", "summary.json"):
+                (out / stale).unlink(missing_ok=True)
+        if rc.init_from:
+            init_info = init_weights(net, cfg.model, rc.init_from, device)
 
     def snapshot() -> dict:
         return {
@@ -238,6 +253,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             "torch_rng": torch.get_rng_state(),
             "config": cfg.to_dict(),
             "model_config": cfg.model.to_dict(),
+            **({"init_from": init_info} if init_info else {}),
         }
 
     log_path = out / "log.csv"
@@ -322,8 +338,32 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         "device": device,
         "threads": torch.get_num_threads(),
     }
+    if init_info:
+        summary["init_from"] = init_info
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def init_weights(net: PCSNet, model_cfg: ModelConfig, path: str, device: str) -> dict:
+    """Load the model weights of checkpoint ``path`` (relative to the repository root unless
+    absolute) into ``net`` for fine-tuning; the network sizes must match. Returns where the
+    weights came from (path, step, name of that run) for the summary."""
+    p = _resolve(path)
+    if not p.is_file():
+        raise ValueError(f"init_from checkpoint not found: {p}")
+    state = torch.load(p, map_location=device, weights_only=False)
+    if state.get("model_config") != model_cfg.to_dict():
+        raise ValueError(f"init_from checkpoint {p} has other model sizes than [model]")
+    net.load_state_dict(state["model"])
+    return {
+        "path": path,
+        "step": state.get("step"),
+        "run": (state.get("config") or {}).get("run", {}).get("name"),
+    }
+
+
+def _resolve(path: str) -> Path:
+    return Path(path) if Path(path).is_absolute() else ROOT / path
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:

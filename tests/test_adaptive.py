@@ -1,0 +1,279 @@
+"""Adaptive mode: radius law, saliency-weighted seeds and cells, the saliency network's
+export and prediction, and the adaptive training config."""
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from pcsnet import adaptive
+from pcsnet.errors import ModelError
+from pcsnet.patches import voronoi_assign, voronoi_assign_weighted
+from pcsnet.saliency import saliency
+from pcsnet.sampling import sample_surface, unit_sphere_frame
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def box():
+    """(20000, 3) area-uniform samples of a unit cube in its unit-sphere frame, their
+    geometric saliency and the half side length."""
+    mesh = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    pts = sample_surface(mesh.vertices, mesh.faces, 20000, seed=0)[0]
+    frame = unit_sphere_frame(pts)
+    unit = frame.forward(pts)
+    return unit, saliency(unit), 0.5 / frame.scale
+
+
+def edge_distance(unit: np.ndarray, half: float) -> np.ndarray:
+    """Distance of cube surface points to the nearest cube edge."""
+    a = np.abs(unit)
+    face_axis = np.argmax(a, axis=1)
+    inplane = np.where(np.arange(3)[None, :] == face_axis[:, None], -np.inf, a)
+    return half - inplane.max(axis=1)
+
+
+def test_radius_factor_law():
+    s = np.array([0.0, 0.25, 1.0, 4.0, 64.0])
+    f = adaptive.radius_factor(s)
+    rel = s / s.mean()
+    want = np.clip(np.maximum(rel, 1e-300) ** -adaptive.RADIUS_GAMMA, *adaptive.RADIUS_CLIP)
+    np.testing.assert_allclose(f, want)
+    assert np.all(np.diff(f) <= 0) and f[0] == 2.0 and f[-1] == 0.5
+    np.testing.assert_allclose(adaptive.radius_factor(1e-6 * s), f)  # only ŝ / mean ŝ counts
+    np.testing.assert_array_equal(adaptive.radius_factor(np.zeros(4)), np.ones(4))
+    with pytest.raises(ValueError, match="finite"):
+        adaptive.radius_factor(np.array([1.0, np.nan]))
+
+
+def test_adaptive_seeds_are_denser_near_box_edges(box):
+    unit, sal, half = box
+    idx, radii = adaptive.adaptive_seeds(unit, sal, 150, seed=0)
+    near = edge_distance(unit, half) < 0.1
+    # points are area-uniform, so seeds per point is seeds per unit area
+    density_edge = near[idx].sum() / near.sum()
+    density_face = (~near[idx]).sum() / (~near).sum()
+    assert density_edge > 2.0 * density_face
+    assert np.median(radii[near[idx]]) < np.median(radii[~near[idx]])
+    # a constant saliency gives no preference (the same placement with uniform radii)
+    flat_idx, flat_r = adaptive.adaptive_seeds(unit, np.ones(len(unit)), 150, seed=0)
+    flat_edge = near[flat_idx].sum() / near.sum()
+    flat_face = (~near[flat_idx]).sum() / (~near).sum()
+    assert flat_edge < 1.5 * flat_face
+    assert np.ptp(flat_r) < 1e-12
+
+
+@pytest.mark.parametrize("k", [20, 150])
+def test_adaptive_seed_count_close_to_k_and_deterministic(box, k):
+    unit, sal, _ = box
+    idx, radii = adaptive.adaptive_seeds(unit, sal, k, seed=3)
+    assert idx.dtype == np.int64 and radii.dtype == np.float64
+    assert idx.shape == radii.shape and abs(len(idx) - k) <= max(2, k // 50)
+    assert len(np.unique(idx)) == len(idx) and idx.min() >= 0 and idx.max() < len(unit)
+    # radii follow the law: r0 · radius_factor at the seeds, with one r0
+    ratio = radii / adaptive.radius_factor(sal)[idx]
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+    # Poisson-disk property: no two seeds closer than the smaller of their radii
+    p = unit[idx]
+    d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))
+    np.fill_diagonal(d, np.inf)
+    assert np.all(d >= np.minimum(radii[:, None], radii[None]) - 1e-12)
+    again = adaptive.adaptive_seeds(unit, sal, k, seed=3)
+    assert np.array_equal(idx, again[0]) and np.array_equal(radii, again[1])
+    assert not np.array_equal(idx, adaptive.adaptive_seeds(unit, sal, k, seed=4)[0])
+
+
+def test_adaptive_seeds_validate_inputs(box):
+    unit, sal, _ = box
+    with pytest.raises(ValueError, match="number of seeds"):
+        adaptive.adaptive_seeds(unit, sal, 0, 0)
+    with pytest.raises(ValueError, match="saliency must have shape"):
+        adaptive.adaptive_seeds(unit, sal[:10], 5, 0)
+    idx, radii = adaptive.adaptive_seeds(unit[:50], sal[:50], 50, 0)  # every point a seed
+    assert np.array_equal(idx, np.arange(50)) and np.all(radii > 0)
+
+
+def test_adaptive_cells_give_salient_seeds_small_cells(box):
+    unit, sal, half = box
+    idx, radii = adaptive.adaptive_seeds(unit, sal, 60, seed=0)
+    labels = adaptive.adaptive_cells(unit, unit[idx], radii)
+    assert labels.shape == (len(unit),) and labels.dtype == np.int64
+    np.testing.assert_array_equal(labels, voronoi_assign_weighted(unit, unit[idx], radii))
+    # weighted cells fit the disks: points lie within ~their seed's radius, closer (in units
+    # of that radius) than with nearest-seed cells
+    rel = np.linalg.norm(unit - unit[idx][labels], axis=1) / radii[labels]
+    plain = voronoi_assign(unit, unit[idx])
+    rel_plain = np.linalg.norm(unit - unit[idx][plain], axis=1) / radii[plain]
+    assert rel.max() < 2.5 and np.percentile(rel, 99) < np.percentile(rel_plain, 99)
+    sizes = np.bincount(labels, minlength=len(idx))
+    small, big = radii < 1.5 * radii.min(), radii > 3.0 * radii.min()
+    assert small.any() and big.any() and sizes[small].mean() < sizes[big].mean()
+
+
+# --- saliency network: smoke training, export, prediction ----------------------------------
+
+
+@pytest.fixture(scope="module")
+def saliency_model(tmp_path_factory):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from model_export.saliency_export import export_saliency
+    from training.saliency_train import load_saliency_config, train_saliency
+
+    tmp = tmp_path_factory.mktemp("sal")
+    cfg = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
+    cfg.run.out_dir = str(tmp / "ck")
+    cfg.run.cache_dir = str(tmp / "cache")
+    summary = train_saliency(cfg, quiet=True)
+    ckpt = tmp / "ck" / "smoke_saliency" / "last.pt"
+    out = tmp / "saliency.onnx"
+    meta = export_saliency(ckpt, out)
+    return out, ckpt, meta, summary
+
+
+def test_saliency_training_logs_and_reports_metrics(saliency_model):
+    _, ckpt, _, summary = saliency_model
+    lines = (ckpt.parent / "log.csv").read_text().splitlines()
+    assert len(lines) == 3 and "val_spearman" in lines[0] and "val_mse" in lines[0]
+    assert summary["steps"] == 6 and np.isfinite(summary["final"]["val_mse"])
+    assert -1.0 <= summary["final"]["val_spearman"] <= 1.0
+    assert summary["target"]["normalization"] == "log1p(s_hat / s_ref)"
+    assert summary["target"]["s_ref"] > 0
+
+
+def test_saliency_export_parity_dynamic_batch_and_metadata(saliency_model):
+    import onnxruntime as ort
+    import torch
+
+    from model_export.saliency_export import load_saliency_checkpoint, torus_patches
+
+    out, ckpt, meta, summary = saliency_model
+    assert max(meta["parity_max_abs"].values()) <= 1e-4
+    net, _ = load_saliency_checkpoint(ckpt)
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    x = torus_patches(net.cfg.n, 5, seed=1)
+    for b in (1, 5):
+        got = sess.run(None, {"points": x[:b]})[0]
+        with torch.no_grad():
+            want = net(torch.from_numpy(x[:b])).numpy()
+        assert got.shape == (b, net.cfg.n)
+        np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+    props = {p.key: p.value for p in __import__("onnx").load(str(out)).metadata_props}
+    assert props["kind"] == "saliency" and json.loads(props["n"]) == net.cfg.n
+    assert json.loads(props["s_ref"]) == pytest.approx(summary["target"]["s_ref"])
+    assert "val_spearman" in json.loads(props["val_metrics"])
+
+
+def test_predict_saliency_on_a_cloud(saliency_model, box):
+    out = saliency_model[0]
+    unit = box[0][:6000]
+    s = adaptive.predict_saliency(unit, out, seed=0, threads=1)
+    assert s.shape == (len(unit),) and s.dtype == np.float64
+    assert np.isfinite(s).all() and s.min() >= 0.0
+    np.testing.assert_array_equal(s, adaptive.predict_saliency(unit, out, seed=0, threads=1))
+    # a cloud smaller than one patch is padded and still gets a value per point
+    assert adaptive.predict_saliency(unit[:100], out, seed=0).shape == (100,)
+    idx, radii = adaptive.adaptive_seeds(unit, s, 30, seed=0)
+    assert abs(len(idx) - 30) <= 2
+
+
+def test_predict_saliency_rejects_missing_and_wrong_models(tmp_path, box):
+    with pytest.raises(ModelError, match="not found"):
+        adaptive.predict_saliency(box[0][:500], tmp_path / "none.onnx", seed=0)
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="cannot load"):
+        adaptive.predict_saliency(box[0][:500], bad, seed=0)
+
+
+# --- adaptive training data and config -----------------------------------------------------
+
+
+def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
+    pytest.importorskip("torch")
+    from training.data import CACHE_VERSION, cache_key
+    from training.train import load_config
+
+    cfg = load_config(ROOT / "training/configs/uniform.toml")
+    d = cfg.to_dict()
+    assert "patching" not in d["data"] and "init_from" not in d["run"]
+    legacy = {k: v for k, v in asdict(cfg.data).items() if k != "patching"}
+    blob = json.dumps(
+        {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True
+    )
+    assert cache_key(cfg.data, "train", "h") == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    ada = load_config(ROOT / "training/configs/adaptive.toml")
+    assert ada.data.patching == "adaptive" and ada.loss.saliency_weighted
+    assert cache_key(ada.data, "train", "h") != cache_key(cfg.data, "train", "h")
+    assert (ada.model.n, ada.model.m) == (cfg.model.n, cfg.model.m)
+
+
+UNIFORM_CKPT = ROOT / "training/checkpoints/uniform/last.pt"
+
+
+@pytest.mark.skipif(not UNIFORM_CKPT.is_file(), reason="no uniform checkpoint")
+def test_uniform_checkpoint_still_resumes_with_the_current_config():
+    torch = pytest.importorskip("torch")
+    from training.train import load_config
+
+    state = torch.load(UNIFORM_CKPT, map_location="cpu", weights_only=False)
+    assert state["config"] == load_config(ROOT / "training/configs/uniform.toml").to_dict()
+
+
+def test_adaptive_smoke_run_fine_tunes_from_init_checkpoint(tmp_path):
+    torch = pytest.importorskip("torch")
+    from training.model import PCSNet
+    from training.train import init_weights, load_config, train
+
+    cfg = load_config(ROOT / "training/configs/smoke_adaptive.toml")
+    cfg.run.out_dir = str(tmp_path / "ck")
+    cfg.run.cache_dir = str(tmp_path / "cache")
+    torch.manual_seed(5)
+    origin = PCSNet(cfg.model)
+    init = tmp_path / "origin.pt"
+    torch.save({"model": origin.state_dict(), "model_config": cfg.model.to_dict(), "step": 7}, init)
+    # init_weights loads the weights; other sizes are refused
+    net = PCSNet(cfg.model)
+    assert init_weights(net, cfg.model, str(init), "cpu")["step"] == 7
+    for a, b in zip(net.state_dict().values(), origin.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    other = type(cfg.model)(**{**cfg.model.to_dict(), "m": 8})
+    with pytest.raises(ValueError, match="other model sizes"):
+        init_weights(PCSNet(other), other, str(init), "cpu")
+
+    cfg.run.init_from = str(init)
+    cfg.run.steps = 4
+    cfg.run.steps_per_epoch = 2
+    summary = train(cfg, quiet=True)
+    assert summary["init_from"]["step"] == 7
+    assert summary["config"]["data"]["patching"] == "adaptive"
+    assert summary["steps"] == 4 and np.isfinite(summary["final"]["val_p2f"])
+    assert abs(summary["train_patches"] - 3 * cfg.data.patches_per_mesh) <= 6
+    assert len((tmp_path / "ck" / "smoke_adaptive" / "log.csv").read_text().splitlines()) == 3
+    with pytest.raises(ValueError, match="init_from checkpoint not found"):
+        cfg.run.init_from = str(tmp_path / "missing.pt")
+        train(cfg, quiet=True)
+
+
+def test_adaptive_patches_are_smaller_where_saliency_is_high():
+    from training.data import DataConfig, mesh_patches, synthetic_meshes
+
+    name, v, f = synthetic_meshes()[2]  # the box
+    assert name == "box"
+    cfg = DataConfig(synthetic=True, points_per_mesh=5000, patches_per_mesh=16, n=128)
+    ada = DataConfig(**{**asdict(cfg), "patching": "adaptive", "with_saliency": True})
+    _, scale_fps, _, _ = mesh_patches(v, f, cfg, 16, seed=0)
+    _, scale_ada, _, sal = mesh_patches(v, f, ada, 16, seed=0)
+    assert sal is not None and sal.shape == (len(scale_ada), 128)
+    # salient patches (edges, corners) are smaller than the flat ones
+    mean_sal = sal.mean(axis=1)
+    hi = mean_sal > np.median(mean_sal)
+    assert scale_ada[hi].mean() < scale_ada[~hi].mean()
+    assert np.ptp(scale_ada) > np.ptp(scale_fps)
+    with pytest.raises(ValueError, match="patching"):
+        DataConfig(patching="grid")

@@ -1,0 +1,290 @@
+"""Saliency network (paper Fig. 6) and its training loop.
+
+The network is the feature extractor f(·) of PCS-Net followed by a shared MLP of sizes
+[128, 128, 64, 1]: ``(B, n, 3) → (B, n)``, coordinates in the patch frame only. It regresses
+the smoothed geometric saliency ŝ (Eq. 14-15, computed on the clean 150K-point cloud in the
+mesh's unit-sphere frame before patches are cut) from noisy patches, so that adaptive mode
+can place its seeds on a cloud that comes without saliency.
+
+Target normalization: ``y = log1p(ŝ / s_ref)``, with s_ref the median ŝ over all train patch
+points (unit-sphere units; stored in the checkpoint and the ONNX metadata). ŝ is heavy-tailed
+(flat CAD faces ~1e-17, sharp edges ~1e-2): the log keeps edges from dominating the MSE, and
+one global s_ref keeps predictions comparable across patches and clouds (per-patch scaling
+would not). ``ŝ = s_ref · expm1(y)`` undoes it.
+
+Config (TOML): [run] as in training.train (name, steps, batch_size, lr, lr_final,
+steps_per_epoch = steps between validations, checkpoint_minutes, seed, threads), [model]
+(ModelConfig: only n, k, base, growth, layers, blocks, compress are used), [data] (DataConfig;
+``with_saliency`` must be true). Validation on the val patches at ``val_noise`` with a fixed
+seed: MSE of y, Spearman rank correlation of the predicted and the geometric ŝ over all val
+points (pooled) and its mean over patches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+from torch import nn
+from tqdm import tqdm
+
+from pcsnet.saliency import plane_distance, smooth_saliency
+from training.data import DataConfig, PatchSet, augment, build_patches
+from training.model import FeatureExtractor, ModelConfig, mlp
+from training.train import ROOT, RunConfig, _fill, _write_log, git_commit, save_checkpoint
+
+TARGET = "log1p(s_hat / s_ref)"
+
+
+class SaliencyNet(nn.Module):
+    """f(·) + shared MLP [128, 128, 64, 1]: ``points : (B, n, 3) → y : (B, n)`` (the
+    normalized saliency). Parameter names match PCSNet's ``f`` and ``saliency`` modules."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.f = FeatureExtractor(cfg)
+        self.saliency = mlp([self.f.out_channels, 128, 128, 64, 1])
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.saliency(self.f(points)).squeeze(-1)
+
+
+@dataclass
+class SaliencyConfig:
+    run: RunConfig = field(default_factory=lambda: RunConfig(name="saliency"))
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=lambda: DataConfig(with_saliency=True))
+
+    def to_dict(self) -> dict:
+        run = asdict(self.run)
+        if not run["init_from"]:
+            del run["init_from"]
+        return {"run": run, "model": asdict(self.model), "data": self.data.to_dict()}
+
+
+def load_saliency_config(path: str | Path) -> SaliencyConfig:
+    """Parse a TOML config with sections [run], [model], [data]."""
+    with open(path, "rb") as fh:
+        raw = tomllib.load(fh)
+    unknown = set(raw) - {"run", "model", "data"}
+    if unknown:
+        raise ValueError(f"unknown config sections: {sorted(unknown)}")
+    cfg = SaliencyConfig(
+        run=_fill(RunConfig, {"name": "saliency", **raw.get("run", {})}),
+        model=_fill(ModelConfig, raw.get("model", {})),
+        data=_fill(DataConfig, raw.get("data", {})),
+    )
+    if not cfg.data.with_saliency:
+        raise ValueError("the saliency network needs [data] with_saliency = true")
+    if cfg.run.init_from:
+        raise ValueError("[run] init_from is not supported by the saliency trainer")
+    if cfg.data.n != cfg.model.n:
+        raise ValueError(f"data.n ({cfg.data.n}) must equal model.n ({cfg.model.n})")
+    return cfg
+
+
+def normalize_target(s: np.ndarray, s_ref: float) -> np.ndarray:
+    """``y = log1p(max(ŝ, 0) / s_ref)`` as float32."""
+    return np.log1p(np.maximum(s, 0.0) / s_ref).astype(np.float32)
+
+
+def reference_saliency(val: PatchSet, noisy: np.ndarray) -> np.ndarray:
+    """Geometric ŝ recomputed on the noisy val patches themselves, ``(P, n)``: the baseline a
+    learned predictor should beat (Eq. 14-15 in each patch frame, h scaled to match)."""
+    out = np.empty(noisy.shape[:2])
+    k = min(20, noisy.shape[1] - 1)
+    for i, patch in enumerate(noisy.astype(np.float64)):
+        s = plane_distance(patch, k)
+        out[i] = smooth_saliency(patch, s, k, 0.01 / max(float(val.scale[i]), 1e-9))
+    return out
+
+
+class SaliencyValidator:
+    """Fixed-seed noisy val patches; MSE of y and Spearman of predicted vs geometric ŝ."""
+
+    def __init__(self, cfg: SaliencyConfig, val: PatchSet, s_ref: float) -> None:
+        rng = np.random.default_rng(12345)
+        sigma = cfg.data.val_noise / np.maximum(val.scale, 1e-9)
+        noise = rng.normal(size=val.clean.shape) * sigma[:, None, None]
+        self.noisy = (val.clean + noise).astype(np.float32)
+        self.y = normalize_target(val.saliency, s_ref)
+        self.truth = val.saliency.astype(np.float64)
+        self.reference = {
+            "spearman_geometric_on_noisy_patch": _spearman(
+                reference_saliency(val, self.noisy), self.truth
+            ),
+        }
+
+    def score(self, pred: np.ndarray) -> dict[str, float]:
+        """Metrics of predicted ``y : (P, n)``."""
+        per_patch = [_spearman(p, t) for p, t in zip(pred, self.truth, strict=True)]
+        return {
+            "mse": float(((pred - self.y) ** 2).mean()),
+            "spearman": _spearman(pred, self.truth),
+            "spearman_patch": float(np.nanmean(per_patch)),
+        }
+
+    def run(self, net: SaliencyNet, device: str) -> dict[str, float]:
+        net.eval()
+        with torch.no_grad():
+            pred = np.concatenate(
+                [
+                    net(torch.from_numpy(self.noisy[lo : lo + 64]).to(device)).cpu().numpy()
+                    for lo in range(0, len(self.noisy), 64)
+                ]
+            )
+        net.train()
+        return self.score(pred)
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = np.ravel(a), np.ravel(b)
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
+        return float("nan")
+    return float(spearmanr(a, b).statistic)
+
+
+def _run_dir(path: str, name: str) -> Path:
+    return (Path(path) if Path(path).is_absolute() else ROOT / path) / name
+
+
+def train_saliency(
+    cfg: SaliencyConfig, resume: bool = False, device: str = "cpu", quiet: bool = False
+) -> dict:
+    """Run (or resume) saliency training; returns the summary written to ``summary.json``."""
+    rc = cfg.run
+    if rc.threads:
+        torch.set_num_threads(rc.threads)
+    out = _run_dir(rc.out_dir, rc.name)
+    cache = ROOT / rc.cache_dir if not Path(rc.cache_dir).is_absolute() else Path(rc.cache_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()
+    t_prep = time.time()
+    bar = None if quiet else tqdm(desc="cutting patches", unit="mesh", leave=False)
+
+    def prog(i, total, name):
+        if bar is not None:
+            bar.total = total
+            bar.update(1)
+
+    train_set = build_patches(cfg.data, "train", cache, prog)
+    val_set = build_patches(cfg.data, "train" if cfg.data.synthetic else "val", cache, prog)
+    if bar is not None:
+        bar.close()
+    positive = train_set.saliency[train_set.saliency > 0]
+    s_ref = float(np.median(train_set.saliency)) or float(np.median(positive))
+    targets = normalize_target(train_set.saliency, s_ref)
+    validator = SaliencyValidator(cfg, val_set, s_ref)
+    prep_seconds = time.time() - t_prep
+
+    torch.manual_seed(rc.seed)
+    net = SaliencyNet(cfg.model).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=rc.lr)
+    step, elapsed, rows = 0, 0.0, []
+    rng = np.random.default_rng(rc.seed)
+    ckpt = out / "last.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, map_location=device, weights_only=False)
+        if state["config"] != cfg.to_dict() or state["target"]["s_ref"] != s_ref:
+            raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step, elapsed, rows = state["step"], state["elapsed"], state["epochs"]
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+    elif not resume:
+        for stale in ("log.csv", "summary.json"):
+            (out / stale).unlink(missing_ok=True)
+    target_info = {"normalization": TARGET, "s_ref": s_ref, "saliency_k": 20, "saliency_h": 0.01}
+
+    def snapshot() -> dict:
+        return {
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+            "epochs": rows,
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "config": cfg.to_dict(),
+            "model_config": cfg.model.to_dict(),
+            "target": target_info,
+            "kind": "saliency",
+        }
+
+    pbar = None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}")
+    last_ckpt = time.time()
+    seg_start = time.time()
+    running, count = 0.0, 0
+    net.train()
+    while step < rc.steps:
+        frac = step / rc.steps
+        lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        pick = rng.integers(0, len(train_set.clean), rc.batch_size)
+        noisy, _ = augment(train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng)
+        x = torch.from_numpy(noisy).to(device)
+        y = torch.from_numpy(targets[pick]).to(device)
+        loss = ((net(x) - y) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        running += loss.item()
+        count += 1
+        if pbar is not None:
+            pbar.update(1)
+            pbar.set_postfix(mse=f"{loss.item():.3e}")
+        if step % rc.steps_per_epoch == 0 or step == rc.steps:
+            elapsed += time.time() - seg_start
+            seg_start = time.time()
+            metrics = validator.run(net, device)
+            row = {"epoch": len(rows) + 1, "step": step, "seconds": round(elapsed, 1), "lr": lr}
+            row["train_mse"] = running / max(count, 1)
+            row.update({"val_" + k: v for k, v in metrics.items()})
+            rows.append(row)
+            running, count = 0.0, 0
+            _write_log(out / "log.csv", rows)
+            if pbar is not None:
+                pbar.write(
+                    f"epoch {row['epoch']} step {step}: train mse {row['train_mse']:.3e} "
+                    f"val mse {metrics['mse']:.3e} spearman {metrics['spearman']:.3f} "
+                    f"(per patch {metrics['spearman_patch']:.3f})"
+                )
+        if time.time() - last_ckpt > rc.checkpoint_minutes * 60 or step == rc.steps:
+            elapsed += time.time() - seg_start
+            seg_start = time.time()
+            save_checkpoint(ckpt, snapshot())
+            last_ckpt = time.time()
+    if pbar is not None:
+        pbar.close()
+    const = float(((validator.y - targets.mean()) ** 2).mean())
+    summary = {
+        "name": rc.name,
+        "kind": "saliency",
+        "steps": step,
+        "train_seconds": round(elapsed, 1),
+        "prep_seconds": round(prep_seconds, 1),
+        "train_patches": int(len(train_set.clean)),
+        "val_patches": int(len(val_set.clean)),
+        "train_meshes": train_set.names,
+        "val_meshes": val_set.names,
+        "final": rows[-1] if rows else {},
+        "reference": {**validator.reference, "mse_constant_train_mean": const},
+        "target": target_info,
+        "config": cfg.to_dict(),
+        "commit": commit,
+        "device": device,
+        "threads": torch.get_num_threads(),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
