@@ -44,8 +44,11 @@ def unit_sphere_frame(points: np.ndarray) -> SphereFrame:
     pts = as_points(points)
     if len(pts) == 0:
         raise ValueError("points must not be empty")
-    center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-    scale = float(np.sqrt(((pts - center) ** 2).sum(axis=1).max()))
+    center = 0.5 * pts.min(axis=0) + 0.5 * pts.max(axis=0)
+    offset = pts - center
+    # divide by the largest coordinate first so the squares neither overflow nor underflow
+    big = float(np.abs(offset).max())
+    scale = big * float(np.sqrt(((offset / big) ** 2).sum(axis=1).max())) if big > 0 else 0.0
     if not np.isfinite(scale) or scale <= 0:
         scale = 1.0
     return SphereFrame(center=center, scale=scale)

@@ -101,3 +101,9 @@ def test_greedy_fill_matches_naive(cloud):
     fast = sampling.greedy_fill(kept, pool, 150)
     slow = sampling.greedy_fill_naive(kept, pool, 150)
     assert np.array_equal(fast, slow)
+
+
+@pytest.mark.parametrize("size", [1e-200, 1.0, 1e200])
+def test_unit_sphere_frame_at_extreme_scales(cloud, size):
+    frame = sampling.unit_sphere_frame(cloud * size)
+    assert np.linalg.norm(frame.forward(cloud * size), axis=1).max() == pytest.approx(1.0)
