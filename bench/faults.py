@@ -75,6 +75,21 @@ def patch_outputs(model: Path) -> int:
 SLOW, FAULTY, ORDINARY = 2, 3, 4
 
 
+def points_for(k: int, m: int) -> int:
+    """The largest target M for which the pipeline cuts exactly k patches (it cuts
+    ceil(oversample·M / m) of them), so that a fault keyed on a batch of k patches hits only
+    the request it is meant for."""
+    import math
+
+    from pcsnet.pipeline import SimplifyParams
+
+    over = SimplifyParams().oversample
+    target = int(k * m / over)
+    while math.ceil(over * target / m) > k:
+        target -= 1
+    return target
+
+
 def error_of(r: httpx.Response, status: int) -> dict:
     assert r.status_code == status, (r.status_code, r.text[:300])
     body = r.json()
@@ -125,19 +140,25 @@ def crash_in_job(model: Path, tmp: Path) -> dict:
         with httpx.Client(base_url=server.url, timeout=120) as c:
             cloud = torus(6000, 1)
             t = time.perf_counter()
-            crashed = submit(c, cloud, k * m - 1)
+            crashed = submit(c, cloud, points_for(k, m))
             job = wait_job(c, crashed)
             seconds = time.perf_counter() - t
             assert job["status"] == "failed" and job["error"]["code"] == "internal", job
             assert "injected fault" in job["error"]["message"], job
             body = npy_bytes(cloud)
-            r = c.post("/v1/simplify", files={"file": ("c.npy", body)}, data={"points": k * m - 1})
+            r = c.post(
+                "/v1/simplify", files={"file": ("c.npy", body)}, data={"points": points_for(k, m)}
+            )
             sync = error_of(r, 500)
             assert sync["code"] == "internal" and "request id" in sync["message"], sync
-            fine = submit(c, cloud, ORDINARY * m)
+            fine = submit(c, cloud, points_for(ORDINARY, m))
             assert wait_job(c, fine)["status"] == "done"
-            r = c.post("/v1/simplify", files={"file": ("c.npy", body)}, data={"points": 4 * m})
-            assert r.status_code == 200 and r.headers["x-points"] == str(4 * m)
+            r = c.post(
+                "/v1/simplify",
+                files={"file": ("c.npy", body)},
+                data={"points": points_for(ORDINARY, m)},
+            )
+            assert r.status_code == 200 and r.headers["x-points"] == str(points_for(ORDINARY, m))
             assert c.get("/healthz").status_code == 200
         return {
             "job": job["error"],
@@ -156,12 +177,12 @@ def kill_in_job(model: Path, tmp: Path) -> dict:
     fault = f"job_kill:{FAULTY},job_sleep:{SLOW}:1"
     server = Service(data, model, fault=fault, workers=1, max_queue=4).start()
     with httpx.Client(base_url=server.url, timeout=120) as c:
-        done_id = submit(c, torus(3000, 2), ORDINARY * m)
+        done_id = submit(c, torus(3000, 2), points_for(ORDINARY, m))
         assert wait_job(c, done_id)["status"] == "done"
         before = c.get(f"/v1/jobs/{done_id}/result").content
-        blocker = submit(c, torus(3000, 3), SLOW * m - 1)  # holds the one worker for 1 s
-        killed = submit(c, torus(6000, 4), FAULTY * m - 1)  # the server dies when this runs
-        queued = submit(c, torus(3000, 5), ORDINARY * m + 1)
+        blocker = submit(c, torus(3000, 3), points_for(SLOW, m))  # holds the one worker for 1 s
+        killed = submit(c, torus(6000, 4), points_for(FAULTY, m))  # the server dies when this runs
+        queued = submit(c, torus(3000, 5), points_for(ORDINARY, m) - 1)
         t = time.perf_counter()
         code = server.wait(timeout=120)
         died_after = time.perf_counter() - t
@@ -175,7 +196,10 @@ def kill_in_job(model: Path, tmp: Path) -> dict:
             assert job["status"] == "failed" and job["error"]["code"] == "interrupted", job
             error_of(c.get(f"/v1/jobs/{killed}/result"), 409)
             rerun = wait_job(c, queued)
-            assert rerun["status"] == "done" and rerun["result"]["points"] == ORDINARY * m + 1
+            assert (
+                rerun["status"] == "done"
+                and rerun["result"]["points"] == points_for(ORDINARY, m) - 1
+            )
             assert c.get(f"/v1/jobs/{blocker}").json()["status"] == "done"
         return {
             "exit_code": code,
@@ -192,7 +216,7 @@ def kill_in_write(model: Path, tmp: Path) -> dict:
     data = tmp / "killwrite"
     server = Service(data, model, fault="result_kill").start()
     with httpx.Client(base_url=server.url, timeout=120) as c:
-        job_id = submit(c, torus(3000, 6), ORDINARY * m)
+        job_id = submit(c, torus(3000, 6), points_for(ORDINARY, m))
         code = server.wait(timeout=120)
     assert code == -9, code
     folder = data / "jobs" / job_id
@@ -316,7 +340,7 @@ def disk_full(model: Path, tmp: Path, simulate: bool = False) -> dict:
         try:
             out: dict = {"mode": "tmpfs 2 MB" if real else f"simulated: {free} bytes per file"}
             with httpx.Client(base_url=server.url, timeout=120) as c:
-                done_id = submit(c, torus(3000, 9), ORDINARY * m)
+                done_id = submit(c, torus(3000, 9), points_for(ORDINARY, m))
                 assert wait_job(c, done_id)["status"] == "done"
                 before = c.get(f"/v1/jobs/{done_id}/result").content
                 big = points_to_bytes(torus(60_000, 10), "xyz")  # ~3.5 MB of text
