@@ -182,7 +182,7 @@ def plot(rows: list[dict], http: list[dict], path: Path, title: str) -> None:
         )
     ax1.set(xscale="log", yscale="log", xlabel="input points", ylabel="seconds", title="time")
     ax1.grid(True, which="both", alpha=0.3)
-    ax1.legend(fontsize=7)
+    ax1.legend(fontsize=7, loc="lower right")
     ax2.plot(n, [r["peak_rss_mb"] for r in ok], "k-o", label="CLI peak RSS")
     if good:
         ax2.plot(
