@@ -74,23 +74,10 @@ def check_outcome(run: Callable[[], object], m: int | None) -> str:
     return "ok"
 
 
-# not strict: with the frame's scale overflowed the core works on infinities, and whether
-# scipy raises depends on what fpsample makes of them
-CORE_OVERFLOW = pytest.mark.xfail(
-    strict=False,
-    reason="pcsnet.sampling.unit_sphere_frame squares coordinates: an extent past ~1e154 "
-    "overflows and scipy's cKDTree raises ValueError (the service refuses such clouds)",
-)
-
-
 def _pipeline_cases():
     for name in sorted(CLOUDS):
         for kind, value in TARGETS:
-            marks = []
-            if name == "overflowing-outlier" and (kind, value) != ("points", 10**6):
-                if (kind, value) != ("points", 1):  # one point needs no kNN
-                    marks = [CORE_OVERFLOW]
-            yield pytest.param(name, kind, value, marks=marks, id=f"{name}-{kind}-{value}")
+            yield pytest.param(name, kind, value, id=f"{name}-{kind}-{value}")
 
 
 @pytest.mark.parametrize("name,kind,value", list(_pipeline_cases()))
