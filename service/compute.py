@@ -12,15 +12,12 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import Form
 
-from pcsnet.errors import InputError, ParameterError, PcsnetError
+from pcsnet.errors import ParameterError, PcsnetError
 from pcsnet.io import mesh_to_bytes, points_to_bytes, read_points, write_mesh, write_points
 from pcsnet.pipeline import METHODS, Progress, Result, SimplifyParams, simplify
 from service.settings import Settings
 
 MEDIA_TYPES = {"ply": "application/x-ply", "obj": "model/obj", "xyz": "text/plain"}
-# the core's unit-sphere frame squares coordinate differences: beyond ~1e154 they overflow
-# float64 and the pipeline fails inside scipy, so such clouds are refused up front
-MAX_EXTENT = 1e150
 
 
 @dataclass(frozen=True)
@@ -125,18 +122,6 @@ def read_upload(path: Path, settings: Settings) -> tuple[np.ndarray, float]:
     return cloud.points, time.perf_counter() - t
 
 
-def check_extent(points: np.ndarray) -> None:
-    """InputError (400) when ``points : (N, 3)`` span more than MAX_EXTENT on an axis."""
-    if len(points) == 0:
-        return
-    with np.errstate(over="ignore", invalid="ignore"):
-        extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    if not extent <= MAX_EXTENT:
-        raise InputError(
-            f"the cloud spans {extent:.3g} units, more than {MAX_EXTENT:.0e}: rescale it first"
-        )
-
-
 def run_points(
     points: np.ndarray,
     req: SimplifyRequest,
@@ -145,7 +130,6 @@ def run_points(
     timings: dict[str, float] | None = None,
 ) -> Outcome:
     """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker)."""
-    check_extent(points)
     result = simplify(points, req.params(settings), progress)
     return Outcome(result, {**(timings or {}), **result.timings})
 

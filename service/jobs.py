@@ -97,7 +97,6 @@ class JobManager:
             parse = self.pool.prepare(compute.read_upload, raw, self.settings)
             points, read_s = await asyncio.wrap_future(parse)
             params.target(len(points))
-            compute.check_extent(points)
             await asyncio.wrap_future(self.pool.prepare(_save_points, folder / INPUT, points))
             raw.unlink()
             self.store.create(job_id, req.to_json(), ext.lstrip("."), read_s)

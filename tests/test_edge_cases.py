@@ -12,6 +12,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -52,7 +53,9 @@ CLOUDS: dict[str, Callable[[], np.ndarray]] = {
     ],
     "two-far-clusters": lambda: np.r_[_torus(N // 2, 2), _torus(N // 2, 3) + 1e6],
     "huge-outlier": lambda: np.r_[_torus(N, 4), [[1e12, -1e12, 1e12]]],
-    "overflowing-outlier": lambda: np.r_[_torus(N, 4), [[1e300, 0.0, 0.0]]],
+    "overflowing-outlier": lambda: np.r_[_torus(N, 4), [[1e300, -1e300, 0.0]]],
+    "scaled-by-1e200": lambda: _torus(N, 7) * 1e200,
+    "scaled-by-1e-200": lambda: _torus(N, 8) * 1e-200,
     "few-distinct-many-duplicates": lambda: np.repeat(_torus(10, 5), 2000, axis=0),
     "duplicates-of-a-cloud": lambda: np.repeat(_torus(300, 6), 40, axis=0),
 }
@@ -74,13 +77,8 @@ def check_outcome(run: Callable[[], object], m: int | None) -> str:
     return "ok"
 
 
-def _pipeline_cases():
-    for name in sorted(CLOUDS):
-        for kind, value in TARGETS:
-            yield pytest.param(name, kind, value, id=f"{name}-{kind}-{value}")
-
-
-@pytest.mark.parametrize("name,kind,value", list(_pipeline_cases()))
+@pytest.mark.parametrize("name", sorted(CLOUDS))
+@pytest.mark.parametrize("kind,value", TARGETS, ids=str)
 def test_pipeline_edge_cases(service_model, name, kind, value):
     pts = CLOUDS[name]()
     params = SimplifyParams(model=str(service_model), threads=1, **{kind: value})
@@ -146,6 +144,7 @@ def test_meshing_degenerate_output_does_not_crash(service_model, tmp_path):
         "two-far-clusters": CLOUDS["two-far-clusters"](),
         "huge-outlier": CLOUDS["huge-outlier"](),
         "tiny": _torus(N, 10) * 1e-200,
+        "huge": _torus(N, 11) * 1e200,
     }
     path = tmp_path / "clouds.npz"
     np.savez(path, **clouds)
@@ -160,6 +159,8 @@ def test_meshing_degenerate_output_does_not_crash(service_model, tmp_path):
     outcomes = json.loads(done.stdout.strip().splitlines()[-1])
     assert len(outcomes) == 3 * len(clouds)
     assert outcomes["coplanar/400"].startswith("ok")
+    for name in ("tiny", "huge"):  # a torus at any scale meshes like the unit torus
+        assert outcomes[f"{name}/400"].startswith("ok") and outcomes[f"{name}/400"] != "ok 0 faces"
 
 
 # ------------------------------------------------------------------------ live server
@@ -212,18 +213,26 @@ def test_server_edge_cases(client, name, output):
             data={kind: str(value), "output": output},
         )
         outcomes[(kind, value)] = assert_clean(r, m, mesh=output == "mesh")
-        if name == "overflowing-outlier" and value != 10**6:  # 10^6 > max_points: 422 first
-            assert r.status_code == 400 and "rescale" in r.json()["error"]["message"]
-    if name not in ("identical", "few-distinct-many-duplicates", "overflowing-outlier"):
+    if name not in ("identical", "few-distinct-many-duplicates"):
         assert outcomes[("points", 100)] == "ok" and outcomes[("ratio", 0.5)] == "ok", outcomes
     assert outcomes[("points", 10**6)] == "error"
     assert client.get("/healthz").status_code == 200  # the process survived
 
 
-def test_server_job_with_an_overflowing_outlier_is_refused_at_submit(client):
+def test_server_job_with_an_overflowing_outlier(client):
+    """Coordinates of ±1e300 (their squares overflow float64) through the job route."""
     body = npy_bytes(CLOUDS["overflowing-outlier"]())
     r = client.post("/v1/jobs", files={"file": ("o.npy", body)}, data={"points": "100"})
-    assert r.status_code == 400 and "rescale" in r.json()["error"]["message"]
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    for _ in range(600):
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("done", "failed"):
+            break
+        time.sleep(0.1)
+    assert job["status"] == "done" and job["result"]["points"] == 100, job
+    pts = read_points_bytes(client.get(f"/v1/jobs/{job_id}/result").content, "r.ply").points
+    assert pts.shape == (100, 3) and np.isfinite(pts).all()
 
 
 @pytest.mark.parametrize(
