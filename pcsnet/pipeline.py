@@ -192,9 +192,7 @@ def _network(
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    merged, stats = merge_patches(
-        unit, cand, owner, unit[seeds], m_target, params, spacing_hint=None
-    )
+    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params)
     timings["merge"] = time.perf_counter() - t
     meta.update(
         {
@@ -219,7 +217,6 @@ def merge_patches(
     seed_points: np.ndarray,
     m_target: int,
     params: SimplifyParams,
-    spacing_hint: float | None = None,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Merge per-patch outputs ``cand : (K·m, 3)`` (``owner`` = patch of each) into exactly
     ``m_target`` points: drop points that left their own Voronoi cell (a neighbouring patch
@@ -232,7 +229,7 @@ def merge_patches(
         stats["outside_own_cell"] = int((~inside).sum())
         cand = cand[inside]
     if len(cand) > 1:
-        spacing = spacing_hint or float(np.median(cKDTree(cand).query(cand, k=2)[0][:, 1]))
+        spacing = float(np.median(cKDTree(cand).query(cand, k=2)[0][:, 1]))
         keep = dedupe(cand, tol=0.25 * spacing)
         stats["near_duplicates"] = int(len(cand) - len(keep))
         cand = cand[keep]
