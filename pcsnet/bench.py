@@ -252,6 +252,32 @@ def speed_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def load_rows(paths: list[Path]) -> list[dict]:
+    """Rows of several saved ``bench-quality-*.json`` files, in order. A (mesh, noise,
+    method) found twice is an error: runs to merge must not overlap."""
+    rows: list[dict] = []
+    seen: set[tuple] = set()
+    for p in paths:
+        for r in json.loads(Path(p).read_text()):
+            key = (r["mesh"], r["noise"], r["method"])
+            if key in seen:
+                raise ValueError(f"{p}: row {key} is already in an earlier file")
+            seen.add(key)
+            rows.append(r)
+    return rows
+
+
+def quality_sections(rows: list[dict], methods: list[str], split: str) -> list[str]:
+    """The quality table and, when WLOP is there, each network's mesh-by-mesh count."""
+    out = [f"### Quality on the `{split}` split (150K → 15K, Co3Ne meshes)\n"]
+    out.append(quality_table(rows, methods))
+    if any(r["method"] == "wlop" for r in rows):
+        for m in methods:
+            if m.startswith("pcsnet"):
+                out.append(f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop"))
+    return out
+
+
 def run_bench(args) -> None:
     """Entry of ``pcsnet bench`` (see the CLI for the arguments)."""
     from pcsnet.baselines import available_baselines
@@ -268,7 +294,11 @@ def run_bench(args) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     sections = []
-    if not args.skip_quality:
+    if getattr(args, "rows", None):
+        rows = load_rows([Path(r) for r in args.rows])
+        methods = args.methods or list(dict.fromkeys(r["method"] for r in rows))
+        sections.extend(quality_sections(rows, methods, args.split))
+    elif not args.skip_quality:
         if not (data / "manifest.csv").is_file():
             raise FileNotFoundError(f"no manifest.csv in {data}")
         raw = out / f"bench-quality-{args.split}.json"
@@ -277,14 +307,7 @@ def run_bench(args) -> None:
             raw.write_text(json.dumps(rows, indent=1, default=float))
 
         rows = quality(data, args.split, methods, noises, args.limit, log=log, on_row=save)
-        sections.append(f"### Quality on the `{args.split}` split (150K → 15K, Co3Ne meshes)\n")
-        sections.append(quality_table(rows, methods))
-        if "wlop" in methods:
-            for m in methods:
-                if m.startswith("pcsnet"):
-                    sections.append(
-                        f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop")
-                    )
+        sections.extend(quality_sections(rows, methods, args.split))
     if not args.skip_speed:
         sizes = args.speed_sizes or [150_000, 1_000_000]
         srows = speed(sizes, methods, log=log)

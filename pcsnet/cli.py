@@ -61,6 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--speed-sizes", nargs="*", type=int, default=None, help="input sizes for speed")
     b.add_argument("--skip-speed", action="store_true")
     b.add_argument("--skip-quality", action="store_true")
+    b.add_argument(
+        "--rows",
+        nargs="+",
+        default=None,
+        help="build the quality table from saved bench-quality-*.json rows (several runs of the "
+        "same split merged) instead of running it",
+    )
     return p
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import trimesh
 
 from pcsnet import bench
@@ -62,3 +63,25 @@ def test_method_names_carry_model_and_options():
     p = bench._method_params("pcsnet@/x/m.onnx,oversample=1.5,keep_own_cell=false", 100, 0, True)
     assert p.model == "/x/m.onnx" and p.oversample == 1.5 and p.keep_own_cell is False
     assert bench._method_params("ms", 100, 0, True).mesh is False  # MS brings its own mesh
+
+
+def test_rows_of_separate_runs_merge_into_one_table(tmp_path):
+    import json
+
+    data = fake_data(tmp_path)
+    kw = dict(n_input=3000, log=lambda m: None)
+    a = bench.quality(data, "test", ["fps"], [0.01], None, **kw)
+    b = bench.quality(data, "test", ["random"], [0.01], None, **kw)
+    (tmp_path / "a.json").write_text(json.dumps(a, default=float))
+    (tmp_path / "b.json").write_text(json.dumps(b, default=float))
+    rows = bench.load_rows([tmp_path / "a.json", tmp_path / "b.json"])
+    assert [r["method"] for r in rows] == ["fps", "fps", "random", "random"]
+    # the merged rows are the rows of one run with both methods (same clouds, same seeds)
+    both = bench.quality(data, "test", ["fps", "random"], [0.01], None, **kw)
+    key = lambda r: (r["mesh"], r["method"])  # noqa: E731
+    for r, s in zip(sorted(rows, key=key), sorted(both, key=key), strict=True):
+        assert r["chamfer"] == s["chamfer"] and r["G"] == s["G"]
+    text = "\n".join(bench.quality_sections(rows, ["fps", "random"], "test"))
+    assert "| fps |" in text and "| random |" in text
+    with pytest.raises(ValueError, match="already in an earlier file"):
+        bench.load_rows([tmp_path / "a.json", tmp_path / "a.json"])

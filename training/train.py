@@ -45,6 +45,9 @@ class RunConfig:
     cache_dir: str = "training/cache"
     # fine-tuning: model weights (not the optimizer) loaded from this checkpoint at step 0
     init_from: str = ""
+    # T-Softmax temperature before the anneal (1.0 as in the paper); a fine-tune of an
+    # annealed model sets 0.1 so that t stays at 0.1 throughout
+    t_start: float = 1.0
 
 
 @dataclass
@@ -266,7 +269,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     net.train()
     while step < rc.steps:
         frac = step / rc.steps
-        t = temperature(frac)
+        t = temperature(frac, start=rc.t_start)
         lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
         for g in opt.param_groups:
             g["lr"] = lr
@@ -295,7 +298,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         if step % rc.steps_per_epoch == 0 or step == rc.steps:
             elapsed += time.time() - seg_start
             seg_start = time.time()
-            metrics = validator.run(net, temperature(step / rc.steps), device)
+            metrics = validator.run(net, temperature(step / rc.steps, start=rc.t_start), device)
             cnt = running.pop("n")
             row = {
                 "epoch": len(epoch_rows) + 1,
