@@ -100,8 +100,7 @@ def export_saliency(
         "target_normalization": target["normalization"],
         "output": "saliency (B, n): y = log1p(s_hat / s_ref); s_hat = s_ref * expm1(y), "
         "unit-sphere units of the cloud",
-        "saliency_definition": f"Eq. 14-15, k = {target.get('saliency_k', 20)}, "
-        f"h = {target.get('saliency_h', 0.01)} in the unit-sphere frame, clean 150K cloud",
+        "saliency_definition": _definition(target),
         "patches_per_mesh": train_cfg.get("data", {}).get("patches_per_mesh"),
         "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
         "opset": OPSET,
@@ -196,8 +195,14 @@ def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
         f"| val Spearman ρ, predicted vs geometric ŝ, all val points | "
         f"{final['val_spearman']:.4f} |",
         f"| val Spearman ρ, mean over patches | {final['val_spearman_patch']:.4f} |",
-        "| val Spearman ρ of ŝ recomputed on the noisy patch itself (reference) | "
-        f"{ref.get('spearman_geometric_on_noisy_patch', float('nan')):.4f} |",
+        *(
+            [
+                "| val Spearman ρ of ŝ recomputed on the noisy patch itself (reference) | "
+                f"{ref['spearman_geometric_on_noisy_patch']:.4f} |"
+            ]
+            if "spearman_geometric_on_noisy_patch" in ref
+            else []
+        ),
         "",
         "## Training log (per epoch)",
         "",
@@ -242,3 +247,16 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _definition(target: dict) -> str:
+    """The saliency target in words, from the training summary's ``target``."""
+    k = target.get("saliency_k", 20)
+    if target.get("saliency_points"):
+        return (
+            f"Eq. 14-15, k = {k}, on {target['saliency_points']} random points of the clean "
+            "150K cloud (h = 2x their mean spacing), unit-sphere frame; every point takes the "
+            "value of its nearest subsample point"
+        )
+    h = target.get("saliency_h", 0.01)
+    return f"Eq. 14-15, k = {k}, h = {h} in the unit-sphere frame, clean 150K cloud"

@@ -19,8 +19,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, ParameterError
-from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
-from pcsnet.sampling import as_points, dedupe, exact_count, unit_sphere_frame
+from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign, voronoi_assign_weighted
+from pcsnet.sampling import (
+    as_points,
+    dedupe,
+    exact_count,
+    scaled_trim,
+    unit_sphere_frame,
+)
 
 Progress = Callable[[str, float], None]
 METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms")
@@ -39,6 +45,8 @@ class SimplifyParams:
     mesh: bool = False
     mesher: str = "co3ne"
     model: str | Path | None = None
+    # adaptive mode's saliency network (None: models/pcsnet-saliency.onnx)
+    saliency_model: str | Path | None = None
     seed: int = 0
     threads: int = 0
     keep_own_cell: bool = True
@@ -171,11 +179,30 @@ def _network(
         if not model_path.is_file():
             raise ParameterError("adaptive mode is not available: no adaptive model is installed")
     model = load_model(model_path, params.threads)
+    if (model.meta.get("mode") or "uniform") != params.mode:
+        raise ParameterError(
+            f"model {model.path.name} is a {model.meta.get('mode') or 'uniform'} model; "
+            f"mode={params.mode} needs a {params.mode} model"
+        )
     n, m = model.n, model.m
-    t = time.perf_counter()
     k = min(math.ceil(params.oversample * m_target / m), len(unit))
-    seeds = fps_seeds(unit, k, params.seed)
-    labels = voronoi_assign(unit, unit[seeds])
+    radii = None
+    if params.mode == "adaptive":
+        from pcsnet.adaptive import adaptive_cells, adaptive_seeds, predict_saliency
+
+        t = time.perf_counter()
+        report("saliency", 0.0)
+        sal = predict_saliency(unit, params.saliency_model, params.seed, params.threads)
+        timings["saliency"] = time.perf_counter() - t
+        t = time.perf_counter()
+        seeds, radii = adaptive_seeds(unit, sal, k, params.seed)
+        k = len(seeds)
+        labels = adaptive_cells(unit, unit[seeds], radii)
+        meta["saliency"] = {"mean": float(sal.mean()), "max": float(sal.max())}
+    else:
+        t = time.perf_counter()
+        seeds = fps_seeds(unit, k, params.seed)
+        labels = voronoi_assign(unit, unit[seeds])
     batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
     timings["patch"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -192,7 +219,7 @@ def _network(
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params)
+    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     timings["merge"] = time.perf_counter() - t
     meta.update(
         {
@@ -217,24 +244,39 @@ def merge_patches(
     seed_points: np.ndarray,
     m_target: int,
     params: SimplifyParams,
+    radii: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Merge per-patch outputs ``cand : (K·m, 3)`` (``owner`` = patch of each) into exactly
-    ``m_target`` points: drop points that left their own Voronoi cell (a neighbouring patch
-    covers that ground), drop near-duplicates (closer than 0.25× the median output spacing),
-    then trim by FPS or fill by farthest input points. Returns the points and counts."""
+    ``m_target`` points: drop points that left their own cell (a neighbouring patch covers
+    that ground), drop near-duplicates (closer than 0.25× the median output spacing), then
+    trim by FPS or fill by farthest input points.
+
+    Adaptive mode passes the seeds' Poisson-disk ``radii : (K,)``: cells are then the weighted
+    Voronoi cells (argmin |p − s_j| / r_j), the near-duplicate distance shrinks with the
+    smallest radius, and the trim is :func:`pcsnet.sampling.scaled_trim` with each point's
+    patch radius as its wanted spacing, which keeps the denser sampling of salient patches
+    (FPS would even it out). Returns the points and counts."""
     stats: dict[str, int] = {"candidates": int(len(cand))}
+    rel = None if radii is None else radii / float(np.median(radii))
     if params.keep_own_cell and len(seed_points) > 1:
-        nearest = cKDTree(seed_points).query(cand, k=1, workers=-1)[1]
+        if radii is None:
+            nearest = cKDTree(seed_points).query(cand, k=1, workers=-1)[1]
+        else:
+            nearest = voronoi_assign_weighted(cand, seed_points, radii)
         inside = nearest == owner
         stats["outside_own_cell"] = int((~inside).sum())
-        cand = cand[inside]
+        cand, owner = cand[inside], owner[inside]
     if len(cand) > 1:
         spacing = float(np.median(cKDTree(cand).query(cand, k=2)[0][:, 1]))
-        keep = dedupe(cand, tol=0.25 * spacing)
+        tol = 0.25 * spacing * (1.0 if rel is None else min(1.0, float(rel.min())))
+        keep = dedupe(cand, tol=tol)
         stats["near_duplicates"] = int(len(cand) - len(keep))
-        cand = cand[keep]
+        cand, owner = cand[keep], owner[keep]
     stats["after_filter"] = int(len(cand))
-    out = exact_count(unit, cand, m_target, params.seed)
+    if rel is not None and len(cand) > m_target:
+        out = cand[scaled_trim(cand, rel[owner], m_target)]
+    else:
+        out = exact_count(unit, cand, m_target, params.seed)
     stats["trimmed"] = max(0, int(len(cand) - m_target))
     stats["filled"] = max(0, int(m_target - len(cand)))
     return out, stats

@@ -55,6 +55,35 @@ def saliency(points: np.ndarray, k: int = 20, h: float = 0.01) -> np.ndarray:
     return smooth_saliency(unit, plane_distance(unit, k), k, h)
 
 
+def coarse_saliency(
+    points: np.ndarray, sub: int, k: int = 20, h_factor: float = 2.0, seed: int = 0
+) -> np.ndarray:
+    """ŝ at the scale of a ``sub``-point subsample, ``(N,) float64``: Eq. 14-15 on ``sub``
+    random points of ``points : (N, 3)`` (in the cloud's unit-sphere frame, h = ``h_factor``
+    × their mean nearest-neighbour spacing), each point taking the value of its nearest
+    subsample point. With ``sub`` ≥ N it is :func:`saliency` with h from the spacing.
+
+    At the full 150K resolution ŝ lives at the scale of the point spacing (~0.5% of the
+    radius), where 1% noise hides it; on a 5K subsample it measures detail at ~3% of the
+    radius, which survives that noise (docs/results.md, adaptive mode)."""
+    from scipy.spatial import cKDTree
+
+    pts = unit_sphere_frame(points).forward(as_points(points))
+    if sub <= k:
+        raise ValueError(f"sub must exceed k={k}, got {sub}")
+    if sub >= len(pts):
+        q, idx = pts, None
+    else:
+        idx = np.sort(np.random.default_rng(seed).choice(len(pts), sub, replace=False))
+        q = pts[idx]
+    tree = cKDTree(q)
+    spacing = float(np.mean(tree.query(q, k=2)[0][:, 1]))
+    s = smooth_saliency(q, plane_distance(q, k), k, h_factor * spacing)
+    if idx is None:
+        return s
+    return s[tree.query(pts, k=1, workers=-1)[1]]
+
+
 def plane_distance_naive(points: np.ndarray, k: int = 20) -> np.ndarray:
     """Per-point loop twin of :func:`plane_distance` (brute-force neighbours, SVD fit)."""
     pts = as_points(points)

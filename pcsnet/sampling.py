@@ -214,6 +214,39 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
 
 
+def scaled_trim(candidates: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray:
+    """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept when C − m of them
+    are removed by scaled elimination: each round scores every point by its nearest-neighbour
+    distance divided by its ``scale : (C,)`` (> 0: the wanted local spacing, relative) and
+    removes up to half of the remaining surplus, lowest scores first, never both points of a
+    nearest-neighbour pair in one round. Unlike FPS, which makes spacing uniform everywhere,
+    this keeps the density that ``scale`` asks for (adaptive mode) while breaking up the
+    closest pairs. Deterministic (ties broken by index); each round removes at least one
+    point (the lowest-ranked point always goes)."""
+    cand = as_points(candidates, "candidates")
+    w = np.asarray(scale, dtype=np.float64)
+    if w.shape != (len(cand),) or not np.all(w > 0):
+        raise ValueError(f"scale must be ({len(cand)},) positive, got {w.shape}")
+    if not 0 < m <= len(cand):
+        raise ValueError(f"m must be in [1, {len(cand)}], got {m}")
+    alive = np.arange(len(cand))
+    while len(alive) > m:
+        surplus = len(alive) - m
+        if len(alive) == 1:
+            break
+        dist, nb = cKDTree(cand[alive]).query(cand[alive], k=2, workers=-1)
+        score = dist[:, 1] / w[alive]
+        partner = nb[:, 1]
+        rank = np.empty(len(alive), dtype=np.int64)
+        rank[np.lexsort((np.arange(len(alive)), score))] = np.arange(len(alive))
+        budget = max(1, (surplus + 1) // 2)
+        # of a pair, only the lower-ranked (closer, relative to its scale) point may go
+        gone = (rank < budget) & (rank < rank[partner])
+        gone[rank == 0] = True  # exact duplicates can be each other's second neighbour
+        alive = alive[~gone]
+    return np.sort(alive).astype(np.int64)
+
+
 def greedy_fill(kept: np.ndarray, pool: np.ndarray, count: int) -> np.ndarray:
     """Indices ``(count,) int64`` into ``pool : (P, 3)`` chosen one at a time, each the pool
     point farthest from ``kept : (C, 3)`` and from those chosen before it (FPS continued from

@@ -50,8 +50,8 @@ class SimplifyRequest:
         model = settings.model_path
         if self.method == "pcsnet" and self.mode == "adaptive":
             model = settings.adaptive_model
-            if not model.is_file():
-                raise ParameterError("mode=adaptive is not available: no adaptive model installed")
+            if missing := settings.adaptive_missing():
+                raise ParameterError(f"mode=adaptive is not available: {missing}")
         return SimplifyParams(
             points=self.points,
             ratio=self.ratio,
@@ -59,6 +59,7 @@ class SimplifyRequest:
             mode=self.mode,
             mesh=self.output == "mesh",
             model=model,
+            saliency_model=settings.saliency_model,
             seed=self.seed,
             threads=settings.onnx_threads,
         )

@@ -22,6 +22,11 @@ class Settings(BaseSettings):
     adaptive_model_path: Path | None = Field(
         None, description="model for mode=adaptive; default: pcsnet-adaptive.onnx beside model_path"
     )
+    saliency_model_path: Path | None = Field(
+        None,
+        description="saliency network of mode=adaptive; default: pcsnet-saliency.onnx beside "
+        "model_path",
+    )
     data_dir: Path = Path("pcsnet-data")
     db_path: Path | None = Field(None, description="job database; default: DATA_DIR/jobs.sqlite3")
     max_upload_bytes: int = Field(256 * 2**20, ge=1)
@@ -55,3 +60,12 @@ class Settings(BaseSettings):
     @property
     def adaptive_model(self) -> Path:
         return self.adaptive_model_path or self.model_path.with_name("pcsnet-adaptive.onnx")
+
+    @property
+    def saliency_model(self) -> Path:
+        return self.saliency_model_path or self.model_path.with_name("pcsnet-saliency.onnx")
+
+    def adaptive_missing(self) -> str:
+        """Why mode=adaptive cannot run ("" when both of its files are there)."""
+        gone = [p.name for p in (self.adaptive_model, self.saliency_model) if not p.is_file()]
+        return f"not installed: {', '.join(gone)}" if gone else ""

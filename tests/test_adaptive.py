@@ -202,7 +202,9 @@ def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
     cfg = load_config(ROOT / "training/configs/uniform.toml")
     d = cfg.to_dict()
     assert "patching" not in d["data"] and "init_from" not in d["run"]
-    legacy = {k: v for k, v in asdict(cfg.data).items() if k != "patching"}
+    legacy = {
+        k: v for k, v in asdict(cfg.data).items() if k not in ("patching", "saliency_points")
+    }
     blob = json.dumps(
         {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True
     )
@@ -211,6 +213,24 @@ def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
     assert ada.data.patching == "adaptive" and ada.loss.saliency_weighted
     assert cache_key(ada.data, "train", "h") != cache_key(cfg.data, "train", "h")
     assert (ada.model.n, ada.model.m) == (cfg.model.n, cfg.model.m)
+    assert "t_start" not in d["run"] and "saliency_points" not in d["data"]
+    coarse = load_config(ROOT / "training/configs/adaptive.toml")
+    coarse.data.saliency_points = 5000
+    assert coarse.to_dict()["data"]["saliency_points"] == 5000
+    assert cache_key(coarse.data, "train", "h") != cache_key(ada.data, "train", "h")
+
+
+def test_saliency_points_gives_coarse_training_saliency():
+    from training.data import DataConfig, mesh_patches
+
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    fine = DataConfig(points_per_mesh=20000, n=256, patches_per_mesh=20, with_saliency=True)
+    coarse = DataConfig(**{**asdict(fine), "saliency_points": 1500})
+    _, _, _, s_fine = mesh_patches(box.vertices, box.faces, fine, 20, seed=0)
+    _, _, _, s_coarse = mesh_patches(box.vertices, box.faces, coarse, 20, seed=0)
+    assert s_fine.shape == s_coarse.shape == (20, 256)
+    # a subsample of 1500 points has at most 1500 distinct values
+    assert len(np.unique(s_coarse)) <= 1500 < len(np.unique(s_fine))
 
 
 UNIFORM_CKPT = ROOT / "training/checkpoints/uniform/last.pt"
@@ -277,3 +297,97 @@ def test_adaptive_patches_are_smaller_where_saliency_is_high():
     assert np.ptp(scale_ada) > np.ptp(scale_fps)
     with pytest.raises(ValueError, match="patching"):
         DataConfig(patching="grid")
+
+
+# --- adaptive mode end to end ----------------------------------------------------------------
+
+
+def test_scaled_trim_keeps_the_asked_density_and_breaks_close_pairs():
+    from pcsnet.sampling import farthest_point_sampling, scaled_trim
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.random((6000, 2)), np.zeros(6000)]
+    left = pts[:, 0] < 0.5
+    scale = np.where(left, 0.5, 1.0)  # the left half wants half the spacing: 4x the density
+    keep = scaled_trim(pts, scale, 1500)
+    assert len(keep) == 1500 == len(np.unique(keep)) and np.all(np.diff(keep) > 0)
+    share_left = left[keep].mean()
+    assert 0.7 < share_left < 0.9  # 4:1 density → 80% on the left
+    fps = farthest_point_sampling(pts, 1500, 0)
+    assert abs(left[fps].mean() - 0.5) < 0.05  # FPS evens it out
+    # the closest pairs are gone: the smallest kept spacing beats random subsampling's
+    from scipy.spatial import cKDTree
+
+    def min_nn(idx):
+        q = pts[idx]
+        return cKDTree(q).query(q, k=2)[0][:, 1].min()
+
+    rand = rng.choice(6000, 1500, replace=False)
+    rand_left = rand[left[rand]]
+    assert min_nn(keep[left[keep]]) > 3 * min_nn(rand_left)
+    np.testing.assert_array_equal(keep, scaled_trim(pts, scale, 1500))  # deterministic
+    # exact duplicates are removed too, and m = C keeps everything
+    dup = np.concatenate([pts[:100], pts[:100]])
+    assert len(np.unique(dup[scaled_trim(dup, np.ones(200), 100)], axis=0)) == 100
+    assert len(scaled_trim(pts[:50], np.ones(50), 50)) == 50
+    with pytest.raises(ValueError, match="positive"):
+        scaled_trim(pts, np.zeros(len(pts)), 10)
+    with pytest.raises(ValueError, match="m must be"):
+        scaled_trim(pts, scale, 0)
+
+
+@pytest.fixture(scope="module")
+def adaptive_model(tmp_path_factory):
+    pytest.importorskip("torch")
+    from model_export.export import export
+    from training.train import load_config, train
+
+    tmp = tmp_path_factory.mktemp("ada")
+    cfg = load_config(ROOT / "training/configs/smoke_adaptive.toml")
+    cfg.run.out_dir = str(tmp / "ck")
+    cfg.run.cache_dir = str(tmp / "cache")
+    train(cfg, quiet=True)
+    out = tmp / "pcsnet-adaptive.onnx"
+    export(tmp / "ck" / "smoke_adaptive" / "last.pt", out, mode="adaptive")
+    return out
+
+
+def test_adaptive_mode_end_to_end(adaptive_model, saliency_model, box, monkeypatch):
+    from pcsnet import pipeline
+    from pcsnet.errors import ParameterError
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    cloud = box[0][:8000] * 3.0 + 1.0
+    calls = []
+    real = pipeline.merge_patches
+
+    def spy(*args, **kw):
+        calls.append(args[-1] if len(args) == 7 else kw.get("radii"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(pipeline, "merge_patches", spy)
+    params = SimplifyParams(
+        points=700,
+        mode="adaptive",
+        model=adaptive_model,
+        saliency_model=saliency_model[0],
+        threads=1,
+        mesh=True,
+    )
+    stages = []
+    r = simplify(cloud, params, progress=lambda s, f: stages.append(s))
+    assert r.points.shape == (700, 3) and len(np.unique(r.points, axis=0)) == 700
+    assert r.faces is not None and len(r.faces) > 0
+    assert "saliency" in stages and r.timings["saliency"] > 0
+    assert r.meta["model"]["mode"] == "adaptive" and r.meta["saliency"]["mean"] > 0
+    # the seeds are saliency-weighted Poisson-disk seeds: their radii reach the merge
+    assert calls and calls[0] is not None and len(calls[0]) == r.meta["patches"]
+    # the output stays near the input (unit-sphere frame 3x the box)
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(cloud).query(r.points)[0].max() < 0.5
+    again = simplify(cloud, params)
+    np.testing.assert_array_equal(r.points, again.points)  # deterministic
+    # the wrong model for a mode is refused with one line
+    with pytest.raises(ParameterError, match="is a adaptive model|is a uniform model"):
+        simplify(cloud, SimplifyParams(points=700, model=adaptive_model, threads=1))

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import trimesh
 
 from pcsnet import saliency
@@ -40,3 +41,30 @@ def test_smoothing_is_a_weighted_mean():
 
     _, idx = knn(pts, pts, 20)
     np.testing.assert_allclose(flat, s[idx].mean(axis=1), rtol=1e-9)
+
+
+def test_coarse_saliency_finds_box_edges_under_noise():
+    from scipy.stats import spearmanr
+
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    pts = sample_surface(box.vertices, box.faces, 30000, seed=0)[0]
+    noisy = pts + np.random.default_rng(4).normal(0, 0.01, pts.shape)
+    a = np.sort(np.abs(pts), axis=1)
+    near_edge, flat = a[:, 1] > 0.45, a[:, 1] < 0.3
+    coarse = saliency.coarse_saliency(noisy, 2000, seed=0)
+    assert coarse.shape == (30000,) and (coarse >= 0).all()
+    assert coarse[near_edge].mean() > 3 * coarse[flat].mean()
+    # at full resolution the noise hides the edges; on the subsample they show
+    fine = saliency.saliency(noisy)
+    assert fine[near_edge].mean() < 1.5 * fine[flat].mean()
+    clean = saliency.coarse_saliency(pts, 2000, seed=0)
+    assert spearmanr(coarse, clean)[0] > 0.5
+    # deterministic for a seed; every point takes a subsample point's value
+    np.testing.assert_array_equal(coarse, saliency.coarse_saliency(noisy, 2000, seed=0))
+    assert len(np.unique(coarse)) <= 2000
+    # a subsample as large as the cloud is the whole-cloud computation
+    small = pts[:3000]
+    full = saliency.coarse_saliency(small, 5000)
+    assert full.shape == (3000,) and len(np.unique(full)) > 2000
+    with pytest.raises(ValueError, match="sub must exceed"):
+        saliency.coarse_saliency(pts, 10)

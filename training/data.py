@@ -18,7 +18,7 @@ import numpy as np
 
 from pcsnet.adaptive import RADIUS_LAW, adaptive_cells, adaptive_seeds
 from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
-from pcsnet.saliency import saliency
+from pcsnet.saliency import coarse_saliency, saliency
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
 DATA_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -43,6 +43,10 @@ class DataConfig:
     # "fps": FPS seeds + Voronoi cells; "adaptive": seeds by saliency-weighted Poisson disk
     # (pcsnet.adaptive, from the geometric ŝ of the clean cloud) + weighted Voronoi cells
     patching: str = "fps"
+    # scale of ŝ: 0 computes Eq. 14-15 on the whole cloud (the paper's, at the point spacing);
+    # S > 0 on S random points of it (pcsnet.saliency.coarse_saliency), coarse enough to
+    # survive the training noise
+    saliency_points: int = 0
 
     def __post_init__(self) -> None:
         if self.patching not in PATCHINGS:
@@ -59,7 +63,7 @@ class DataConfig:
 
 
 PATCHINGS = ("fps", "adaptive")
-_LATER_FIELDS = {"patching": "fps"}
+_LATER_FIELDS = {"patching": "fps", "saliency_points": 0}
 
 
 @dataclass
@@ -134,7 +138,13 @@ def mesh_patches(
     v = frame.forward(vertices)
     pts, _ = sample_surface(v, faces, cfg.points_per_mesh, seed)
     adaptive = cfg.patching == "adaptive"
-    sal = saliency(pts) if cfg.with_saliency or adaptive else None
+    sal = None
+    if cfg.with_saliency or adaptive:
+        sal = (
+            coarse_saliency(pts, cfg.saliency_points, seed=seed)
+            if cfg.saliency_points
+            else saliency(pts)
+        )
     if adaptive:
         seeds, radii = adaptive_seeds(pts, sal, cfg.patches_per_mesh, seed)
         labels = adaptive_cells(pts, pts[seeds], radii)

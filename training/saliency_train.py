@@ -117,11 +117,13 @@ class SaliencyValidator:
         self.noisy = (val.clean + noise).astype(np.float32)
         self.y = normalize_target(val.saliency, s_ref)
         self.truth = val.saliency.astype(np.float64)
-        self.reference = {
-            "spearman_geometric_on_noisy_patch": _spearman(
+        # the patch-local geometric ŝ is a reference only for the full-resolution target: a
+        # coarse target (data.saliency_points) spans more than a patch's few subsample points
+        self.reference = {}
+        if not cfg.data.saliency_points:
+            self.reference["spearman_geometric_on_noisy_patch"] = _spearman(
                 reference_saliency(val, self.noisy), self.truth
-            ),
-        }
+            )
 
     def score(self, pred: np.ndarray) -> dict[str, float]:
         """Metrics of predicted ``y : (P, n)``."""
@@ -203,7 +205,11 @@ def train_saliency(
     elif not resume:
         for stale in ("log.csv", "summary.json"):
             (out / stale).unlink(missing_ok=True)
-    target_info = {"normalization": TARGET, "s_ref": s_ref, "saliency_k": 20, "saliency_h": 0.01}
+    target_info = {"normalization": TARGET, "s_ref": s_ref, "saliency_k": 20}
+    if cfg.data.saliency_points:
+        target_info.update(saliency_points=cfg.data.saliency_points, saliency_h="2x spacing")
+    else:
+        target_info["saliency_h"] = 0.01
 
     def snapshot() -> dict:
         return {

@@ -71,6 +71,8 @@ class Config:
         out = {k: asdict(getattr(self, k)) for k in ("run", "model", "loss")}
         if not out["run"]["init_from"]:
             del out["run"]["init_from"]
+        if out["run"]["t_start"] == 1.0:
+            del out["run"]["t_start"]
         out["data"] = self.data.to_dict()
         return {k: out[k] for k in ("run", "model", "data", "loss")}
 

@@ -1,5 +1,6 @@
 """GET /v1/model: the model card — the ONNX file's metadata plus the markdown card beside it
-(``<model>.md``) when there is one."""
+(``<model>.md``) when there is one — and ``modes``: for each of uniform and adaptive, whether
+it is available and the card of each file it runs on."""
 
 from __future__ import annotations
 
@@ -25,6 +26,40 @@ def _sha256(path: Path, size: int, mtime: float) -> str:
     return digest.hexdigest()
 
 
+def _file_card(path: Path, meta: dict[str, Any]) -> dict[str, Any]:
+    """Name, size, sha256, ONNX metadata and markdown card of one model file."""
+    stat = path.stat()
+    card_path = path.with_suffix(".md")
+    return {
+        "name": path.stem,
+        "file": path.name,
+        "size_bytes": stat.st_size,
+        "sha256": _sha256(path, stat.st_size, stat.st_mtime),
+        "metadata": meta,
+        "card": card_path.read_text(encoding="utf-8") if card_path.is_file() else None,
+    }
+
+
+def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
+    settings = state.settings
+    missing = settings.adaptive_missing()
+    if missing:
+        return {"available": False, "reason": missing}
+    from pcsnet.adaptive import load_saliency_model
+    from pcsnet.runtime import load_model
+
+    try:  # loaded once per process; the jobs of mode=adaptive use the same sessions
+        model = load_model(settings.adaptive_model, settings.onnx_threads)
+        _, sal_meta = load_saliency_model(settings.saliency_model, settings.onnx_threads)
+        return {
+            "available": True,
+            "model": _file_card(model.path, model.meta),
+            "saliency_model": _file_card(settings.saliency_model, sal_meta),
+        }
+    except Exception as err:  # an unreadable file is reported, not a 500
+        return {"available": False, "reason": f"unreadable: {str(err)[:200]}"}
+
+
 @router.get("/model")
 def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
     model = state.model
@@ -39,7 +74,11 @@ def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, 
         "sha256": _sha256(model.path, stat.st_size, stat.st_mtime),
         "metadata": model.meta,
         "card": card_path.read_text(encoding="utf-8") if card_path.is_file() else None,
-        "adaptive_available": state.settings.adaptive_model.is_file(),
+        "adaptive_available": not state.settings.adaptive_missing(),
+        "modes": {
+            "uniform": {"available": True, "model": {"file": model.path.name}},
+            "adaptive": _adaptive_mode(state),
+        },
         "limits": {
             "max_upload_bytes": state.settings.max_upload_bytes,
             "max_points": state.settings.max_points,
