@@ -41,6 +41,12 @@ class ParameterError(PcsnetError, ValueError):
     code = "bad_parameter"
 
 
+class MeshError(PcsnetError):
+    """The output points admit no mesh (e.g. collinear or scattered far apart) (HTTP 422)."""
+
+    code = "mesh_failed"
+
+
 class ModelError(PcsnetError):
     """The model file is missing, corrupt or incompatible."""
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcsnet.errors import InputError, ParameterError
+from pcsnet.errors import InputError, MeshError, ParameterError
 from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign, voronoi_assign_weighted
 from pcsnet.sampling import (
     as_points,
@@ -68,6 +68,8 @@ class SimplifyParams:
             raise ParameterError(f"points must be at least 1, got {m}")
         if m >= n:
             raise ParameterError(f"points ({m}) must be fewer than the input's {n} distinct points")
+        if self.mesh and m < 4:
+            raise ParameterError(f"a mesh needs at least 4 output points, got {m}")
         return m
 
     def check(self) -> None:
@@ -151,6 +153,11 @@ def simplify(
         t = time.perf_counter()
         mesh = reconstruct(out, method=params.mesher, seed=params.seed)
         timings["mesh"] = time.perf_counter() - t
+        if len(mesh.faces) == 0:
+            raise MeshError(
+                f"no triangle could be built on the {m_target} output points (they may be "
+                "collinear, coplanar in a line, or too scattered); ask for points only"
+            )
         result.mesh_vertices = frame.inverse(mesh.vertices)
         result.faces = np.asarray(mesh.faces, dtype=np.int64)
         meta["mesh"] = {"method": mesh.method, "faces": int(len(mesh.faces)), **mesh.params}

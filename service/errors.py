@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from pcsnet.errors import (
     DependencyError,
     InputError,
+    MeshError,
     ModelError,
     ParameterError,
     PcsnetError,
@@ -32,6 +33,7 @@ STATUS_OF = {
     TooLargeError: 413,
     ParameterError: 422,
     DependencyError: 422,
+    MeshError: 422,
     ModelError: 503,
 }
 _CODE_OF_STATUS = {

@@ -202,9 +202,7 @@ def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
     cfg = load_config(ROOT / "training/configs/uniform.toml")
     d = cfg.to_dict()
     assert "patching" not in d["data"] and "init_from" not in d["run"]
-    legacy = {
-        k: v for k, v in asdict(cfg.data).items() if k not in ("patching", "saliency_points")
-    }
+    legacy = {k: v for k, v in asdict(cfg.data).items() if k not in ("patching", "saliency_points")}
     blob = json.dumps(
         {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True
     )

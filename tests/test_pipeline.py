@@ -182,3 +182,32 @@ def test_cli_rejects_bad_file_contents(tmp_path):
     res = _cli("simplify", str(bad), "-o", str(tmp_path / "o.ply"))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_unmeshable_output_is_an_error_not_an_empty_mesh(tmp_path, service_model):
+    from pcsnet.errors import MeshError
+
+    line = np.c_[np.arange(300.0), np.zeros(300), np.zeros(300)]
+    with pytest.raises(MeshError, match="no triangle"):
+        simplify(line, SimplifyParams(points=40, method="fps", mesh=True))
+    with pytest.raises(ParameterError, match="at least 4 output points"):
+        run(np.random.default_rng(0).random((100, 3)), service_model, points=3, mesh=True)
+    # the CLI: one line, exit 2, neither the points nor the mesh file left behind
+    src = tmp_path / "line.xyz"
+    np.savetxt(src, line)
+    out, mesh = tmp_path / "o.ply", tmp_path / "m.ply"
+    res = _cli(
+        "simplify",
+        str(src),
+        "-o",
+        str(out),
+        "--points",
+        "40",
+        "--method",
+        "fps",
+        "--mesh",
+        str(mesh),
+    )
+    assert res.returncode == 2 and "no triangle" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not out.exists() and not mesh.exists()

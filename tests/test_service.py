@@ -182,12 +182,30 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "mode": "sideways"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "method": "magic"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "output": "voxels"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "3", "output": "mesh"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
 def test_error_classes(client, cloud, route, name, content, data, status, code):
     files = {"file": (name, cloud if content is None else content)}
     assert_error(client.post(route, files=files, data=data), status, code)
+
+
+def test_unmeshable_points_are_reported_not_returned_empty(client):
+    # points on a line: a valid input, simplified fine, but no triangle can be built on them
+    line = b"".join(b"%d 0 0\n" % i for i in range(200))
+    data = {"points": "50", "output": "mesh", "method": "fps"}
+    err = assert_error(
+        client.post("/v1/simplify", files={"file": ("line.xyz", line)}, data=data),
+        422,
+        "mesh_failed",
+    )
+    assert "no triangle" in err["message"]
+    r = client.post("/v1/jobs", files={"file": ("line.xyz", line)}, data=data)
+    assert r.status_code == 202, r.text
+    job = wait_job(client, r.json()["id"])[-1]
+    assert job["status"] == "failed" and "no triangle" in str(job["error"])
+    assert client.get(f"/v1/jobs/{job['id']}/result").status_code >= 400
 
 
 def test_missing_file_and_not_multipart(client):
