@@ -38,19 +38,26 @@ def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
 
     Distances are computed in float64: the |a|² − 2a·b + |b|² form loses digits to
     cancellation in float32, and near-ties then break differently in torch and onnxruntime.
+    Each row ranks |x_j|² − 2·x_i·x_j: the |x_i|² term of |x_i − x_j|² is the same along
+    the row, so it is left out (one n×n add fewer).
     """
     x = x.double()
     sq = (x * x).sum(-1)
-    d = sq.unsqueeze(2) - 2.0 * torch.bmm(x, x.transpose(1, 2)) + sq.unsqueeze(1)
+    d = torch.bmm(x * -2.0, x.transpose(1, 2)) + sq.unsqueeze(1)
     return torch.topk(d, k, dim=-1, largest=False, sorted=True).indices
 
 
 def gather_neighbors(feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``feat : (B, n, C)``, ``idx : (B, n, k)`` → ``(B, n, k, C)``."""
+    """``feat : (B, n, C)``, ``idx : (B, n, k)`` → ``(B, n, k, C)``.
+
+    Rows are taken from the flattened ``(B·n, C)`` table with batch-offset indices: one
+    Gather in ONNX, where an index expanded to C channels costs an Expand plus a
+    GatherElements over B·n·k·C entries (a quarter of the inference time)."""
     b, n, k = idx.shape
     c = feat.shape[-1]
-    flat = idx.reshape(b, n * k, 1).expand(b, n * k, c)
-    return torch.gather(feat, 1, flat).reshape(b, n, k, c)
+    offset = (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
+    rows = (idx + offset).reshape(b * n * k)
+    return feat.reshape(b * n, c).index_select(0, rows).reshape(b, n, k, c)
 
 
 class DenseEdgeBlock(nn.Module):
@@ -72,9 +79,14 @@ class DenseEdgeBlock(nn.Module):
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
             z = gather_neighbors(wn(x), idx) + wc(x).unsqueeze(2)
             if grown:
-                z = z + self.dense[i - 1](torch.cat(grown, dim=-1))
+                # dense[i-1] applied to cat(grown), one column slice per earlier layer: the
+                # same sum without building the (B, n, k, i·g) concatenation
+                w = self.dense[i - 1].weight
+                g = w.shape[0]
+                for j, prev in enumerate(grown):
+                    z = z + torch.nn.functional.linear(prev, w[:, j * g : (j + 1) * g])
             grown.append(torch.relu(z))
-        return torch.cat([x, torch.cat(grown, dim=-1).amax(dim=2)], dim=-1)
+        return torch.cat([x, *(h.amax(dim=2) for h in grown)], dim=-1)
 
 
 class FeatureExtractor(nn.Module):
