@@ -33,9 +33,9 @@ class PatchGraph(nn.Module):
         self.temperature = temperature
         self.hard = hard
 
-    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        q, _, s = self.net(points, self.temperature, hard=self.hard)
-        return q, s.argmax(dim=-1)
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, r, s = self.net(points, self.temperature, hard=self.hard)
+        return q, s.argmax(dim=-1), r
 
 
 def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
@@ -98,8 +98,15 @@ def export(
         (example,),
         str(tmp),
         input_names=["points"],
-        output_names=["simplified", "selected"],
-        dynamic_axes={"points": {0: "batch"}, "simplified": {0: "batch"}, "selected": {0: "batch"}},
+        # simplified: Q' (what the pipeline uses); selected: the row-wise argmax of S;
+        # sampled: R' = S·P' before the resampling offsets (the ablation's baseline)
+        output_names=["simplified", "selected", "sampled"],
+        dynamic_axes={
+            "points": {0: "batch"},
+            "simplified": {0: "batch"},
+            "selected": {0: "batch"},
+            "sampled": {0: "batch"},
+        },
         opset_version=OPSET,
         dynamo=False,
     )

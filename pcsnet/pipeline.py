@@ -50,6 +50,9 @@ class SimplifyParams:
     seed: int = 0
     threads: int = 0
     keep_own_cell: bool = True
+    # False: R' = S·P' of the simplification module alone, without the double-scale
+    # resampling offsets (the ablation's baseline); the product always resamples
+    resample: bool = True
     # patches = ceil(oversample·M / m); the merge trims the surplus by FPS. 1.5 was chosen on the
     # val split: it halves the share of thin triangles for a 10% rise in p2f (docs/results.md)
     oversample: float = 1.5
@@ -216,7 +219,9 @@ def _network(
     step = model.batch_size()
     outs = []
     for lo in range(0, k, step):
-        outs.append(model.run(batch[lo : lo + step])[0])
+        outs.append(
+            model.run(batch[lo : lo + step], "simplified" if params.resample else "sampled")
+        )
         report("infer", min(1.0, (lo + step) / k))
     q = np.concatenate(outs).astype(np.float64)
     timings["infer"] = time.perf_counter() - t

@@ -45,18 +45,23 @@ class PatchModel:
         per_patch = 4 * self.n * (self.n + k * width) * 2
         return max(1, min(64, BATCH_BYTES // per_patch))
 
-    def run(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``patches : (B, n, 3)`` float32 in patch frames → ``(Q' : (B, m, 3) float32,
-        selected : (B, m) int64)``, run in bounded batches."""
+    def run(self, patches: np.ndarray, output: str = "simplified") -> np.ndarray:
+        """``patches : (B, n, 3)`` float32 in patch frames → ``(B, m, 3) float32``, run in
+        bounded batches: Q' (``output="simplified"``), or R' = S·P' before the resampling
+        offsets (``"sampled"``, for the ablation; models exported before it lack it)."""
         if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
             raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
+        names = [o.name for o in self.session.get_outputs()]
+        if output not in names:
+            raise ModelError(
+                f"model {self.path.name} has no output {output!r} ({', '.join(names)})"
+            )
         step = self.batch_size()
-        qs, sel = [], []
+        outs = []
         for lo in range(0, len(patches), step):
-            q, s = self.session.run(None, {"points": patches[lo : lo + step].astype(np.float32)})
-            qs.append(q)
-            sel.append(s)
-        return np.concatenate(qs), np.concatenate(sel)
+            x = patches[lo : lo + step].astype(np.float32)
+            outs.append(self.session.run([output], {"points": x})[0])
+        return np.concatenate(outs)
 
 
 _CACHE: dict[tuple[str, int], PatchModel] = {}

@@ -50,11 +50,12 @@ def test_export_parity_and_dynamic_batch(checkpoint, tmp_path, hard):
     net, _ = load_checkpoint(checkpoint)
     for b in (1, 5):
         x = real_patches(TINY.n, 6)[:b].astype(np.float32)
-        q, sel = sess.run(None, {"points": x})
-        assert q.shape == (b, TINY.m, 3) and sel.shape == (b, TINY.m)
+        q, sel, r = sess.run(None, {"points": x})
+        assert q.shape == r.shape == (b, TINY.m, 3) and sel.shape == (b, TINY.m)
         with torch.no_grad():
-            want, _, s = net(torch.from_numpy(x), 0.1, hard=hard)
+            want, want_r, s = net(torch.from_numpy(x), 0.1, hard=hard)
         np.testing.assert_allclose(q, want.numpy(), atol=1e-4)
+        np.testing.assert_allclose(r, want_r.numpy(), atol=1e-4)
         assert np.array_equal(sel, s.argmax(-1).numpy())
     props = {p.key: p.value for p in __import__("onnx").load(str(out)).metadata_props}
     assert json.loads(props["n"]) == TINY.n and json.loads(props["m"]) == TINY.m
@@ -70,8 +71,16 @@ def test_runtime_reads_the_export(checkpoint, tmp_path):
     export(checkpoint, out)
     model = load_model(out, threads=1)
     assert (model.n, model.m) == (TINY.n, TINY.m)
-    q, sel = model.run(real_patches(TINY.n, 3))
-    assert q.shape == (3, TINY.m, 3)
+    x = real_patches(TINY.n, 3)
+    q = model.run(x)
+    r = model.run(x, "sampled")
+    assert q.shape == r.shape == (3, TINY.m, 3)
+    # R' = S·P' is a convex combination of the patch points; Q' adds the offsets to it
+    assert np.abs(q - r).max() > 1e-6 and np.linalg.norm(r, axis=-1).max() <= 1.0 + 1e-5
+    from pcsnet.errors import ModelError
+
+    with pytest.raises(ModelError, match="no output 'nope'"):
+        model.run(x, "nope")
 
 
 def test_runtime_rejects_missing_and_corrupt_models(tmp_path):

@@ -27,10 +27,10 @@ def _patch_model_run(k: int, action) -> None:
 
     run = runtime.PatchModel.run
 
-    def faulty_run(self, patches):
+    def faulty_run(self, patches, *args):
         if len(patches) == k:
             action()
-        return run(self, patches)
+        return run(self, patches, *args)
 
     runtime.PatchModel.run = faulty_run
 
