@@ -127,14 +127,28 @@ def export(
         "training_steps": state.get("step"),
     }
     meta.update(extra_meta or {})
-    rng = np.random.default_rng(0)
-    rand = rng.normal(size=(8, cfg.n, 3))
-    rand /= np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
-    errors = {"random": parity(net, tmp, temperature, hard, rand)}
+    errors = {"random": parity(net, tmp, temperature, hard, random_patches(cfg.n))}
     if real_patches is not None:
         errors["real"] = parity(net, tmp, temperature, hard, real_patches)
+    return finish_export(tmp, out, meta, errors, PARITY_TOL)
+
+
+PARITY_TOL = 1e-4
+
+
+def random_patches(n: int, count: int = 8) -> np.ndarray:
+    """``(count, n, 3)`` Gaussian points scaled into the unit ball (the patch frame), seed 0:
+    the random half of every parity check."""
+    rand = np.random.default_rng(0).normal(size=(count, n, 3))
+    return rand / np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
+
+
+def finish_export(tmp: Path, out: Path, meta: dict, errors: dict, tol: float) -> dict:
+    """Refuse ``tmp`` (deleted) when a parity error exceeds ``tol``; else write ``meta`` into
+    its ``metadata_props`` (JSON for non-strings), move it to ``out`` atomically and return
+    ``meta`` with ``parity_max_abs``, ``sha256`` and ``bytes``."""
     meta["parity_max_abs"] = errors
-    if max(errors.values()) > 1e-4:
+    if max(errors.values()) > tol:
         tmp.unlink(missing_ok=True)
         raise RuntimeError(f"ONNX parity check failed: max abs difference {errors}")
     model = onnx.load(str(tmp))

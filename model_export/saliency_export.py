@@ -11,16 +11,14 @@ normalized target y = log1p(ŝ / s_ref); ŝ = s_ref · expm1(y) with ``s_ref`` f
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
-import onnx
 import torch
 
+from model_export.export import finish_export, random_patches
 from training.model import ModelConfig
 from training.saliency_train import SaliencyNet
 
@@ -110,26 +108,9 @@ def export_saliency(
         "training_steps": state.get("step"),
         "val_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
     }
-    rng = np.random.default_rng(0)
-    rand = rng.normal(size=(8, cfg.n, 3))
-    rand /= np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
     real = real_patches if real_patches is not None else torus_patches(cfg.n)
-    errors = {"random": parity(net, tmp, rand), "real": parity(net, tmp, real)}
-    meta["parity_max_abs"] = errors
-    if max(errors.values()) > PARITY_TOL:
-        tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"ONNX parity check failed: max abs difference {errors}")
-    model = onnx.load(str(tmp))
-    model.metadata_props.clear()
-    for k, v in meta.items():
-        entry = model.metadata_props.add()
-        entry.key = k
-        entry.value = v if isinstance(v, str) else json.dumps(v)
-    onnx.save(model, str(tmp))
-    os.replace(tmp, out)
-    meta["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
-    meta["bytes"] = out.stat().st_size
-    return meta
+    errors = {"random": parity(net, tmp, random_patches(cfg.n)), "real": parity(net, tmp, real)}
+    return finish_export(tmp, out, meta, errors, PARITY_TOL)
 
 
 def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:

@@ -212,10 +212,12 @@ def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
     assert cache_key(ada.data, "train", "h") != cache_key(cfg.data, "train", "h")
     assert (ada.model.n, ada.model.m) == (cfg.model.n, cfg.model.m)
     assert "t_start" not in d["run"] and "saliency_points" not in d["data"]
-    coarse = load_config(ROOT / "training/configs/adaptive.toml")
-    coarse.data.saliency_points = 5000
-    assert coarse.to_dict()["data"]["saliency_points"] == 5000
-    assert cache_key(coarse.data, "train", "h") != cache_key(ada.data, "train", "h")
+    assert ada.data.saliency_points == 5000 and ada.run.t_start == 0.1
+    assert ada.to_dict()["data"]["saliency_points"] == 5000
+    fine = load_config(ROOT / "training/configs/adaptive.toml")
+    fine.data.saliency_points = 0
+    assert "saliency_points" not in fine.to_dict()["data"]
+    assert cache_key(fine.data, "train", "h") != cache_key(ada.data, "train", "h")
 
 
 def test_saliency_points_gives_coarse_training_saliency():

@@ -38,7 +38,15 @@ from tqdm import tqdm
 from pcsnet.saliency import plane_distance, smooth_saliency
 from training.data import DataConfig, PatchSet, augment, build_patches
 from training.model import FeatureExtractor, ModelConfig, mlp
-from training.train import ROOT, RunConfig, _fill, _write_log, git_commit, save_checkpoint
+from training.train import (
+    ROOT,
+    RunConfig,
+    _fill,
+    _write_log,
+    git_commit,
+    run_summary,
+    save_checkpoint,
+)
 
 TARGET = "log1p(s_hat / s_ref)"
 
@@ -275,22 +283,12 @@ def train_saliency(
         pbar.close()
     const = float(((validator.y - targets.mean()) ** 2).mean())
     summary = {
-        "name": rc.name,
         "kind": "saliency",
-        "steps": step,
-        "train_seconds": round(elapsed, 1),
-        "prep_seconds": round(prep_seconds, 1),
-        "train_patches": int(len(train_set.clean)),
-        "val_patches": int(len(val_set.clean)),
-        "train_meshes": train_set.names,
-        "val_meshes": val_set.names,
-        "final": rows[-1] if rows else {},
+        **run_summary(
+            rc.name, step, elapsed, prep_seconds, train_set, val_set, rows, cfg, commit, device
+        ),
         "reference": {**validator.reference, "mse_constant_train_mean": const},
         "target": target_info,
-        "config": cfg.to_dict(),
-        "commit": commit,
-        "device": device,
-        "threads": torch.get_num_threads(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -327,8 +327,31 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             last_ckpt = time.time()
     if pbar is not None:
         pbar.close()
-    summary = {
-        "name": rc.name,
+    summary = run_summary(
+        rc.name, step, elapsed, prep_seconds, train_set, val_set, epoch_rows, cfg, commit, device
+    )
+    summary["fps_reference"] = validator.reference
+    if init_info:
+        summary["init_from"] = init_info
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def run_summary(
+    name: str,
+    step: int,
+    elapsed: float,
+    prep_seconds: float,
+    train_set: PatchSet,
+    val_set: PatchSet,
+    rows: list[dict],
+    cfg,
+    commit: str,
+    device: str,
+) -> dict:
+    """The fields every training summary (``summary.json``) has, in this order."""
+    return {
+        "name": name,
         "steps": step,
         "train_seconds": round(elapsed, 1),
         "prep_seconds": round(prep_seconds, 1),
@@ -336,17 +359,12 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         "val_patches": int(len(val_set.clean)),
         "train_meshes": train_set.names,
         "val_meshes": val_set.names,
-        "final": epoch_rows[-1] if epoch_rows else {},
-        "fps_reference": validator.reference,
+        "final": rows[-1] if rows else {},
         "config": cfg.to_dict(),
         "commit": commit,
         "device": device,
         "threads": torch.get_num_threads(),
     }
-    if init_info:
-        summary["init_from"] = init_info
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
 
 
 def init_weights(net: PCSNet, model_cfg: ModelConfig, path: str, device: str) -> dict:
