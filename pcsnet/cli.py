@@ -32,6 +32,12 @@ def _parser() -> argparse.ArgumentParser:
     size.add_argument("--points", type=int, help="number of output points M")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
     s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    s.add_argument(
+        "--saliency",
+        choices=["geometric", "network"],
+        default="geometric",
+        help="adaptive mode: saliency from the geometry of the input or from the saliency network",
+    )
     s.add_argument("--method", choices=METHODS, default="pcsnet", help="network or a baseline")
     s.add_argument("--mesh", help="also write a mesh of the output points (.ply or .obj)")
     s.add_argument("--mesher", choices=["co3ne", "bpa", "poisson"], default="co3ne")
@@ -126,6 +132,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         ratio=ratio,
         method=args.method,
         mode=args.mode,
+        saliency=args.saliency,
         mesh=mesh_out is not None,
         mesher=args.mesher,
         model=args.model,

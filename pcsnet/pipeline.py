@@ -31,6 +31,7 @@ from pcsnet.sampling import (
 Progress = Callable[[str, float], None]
 METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms")
 MIN_POINTS = 32
+SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
 
 
 @dataclass
@@ -45,8 +46,11 @@ class SimplifyParams:
     mesh: bool = False
     mesher: str = "co3ne"
     model: str | Path | None = None
-    # adaptive mode's saliency network (None: models/pcsnet-saliency.onnx)
-    saliency_model: str | Path | None = None
+    # adaptive mode's saliency ŝ: "geometric" (Eq. 14-15 on a 5K subsample of the input, the
+    # adaptive model's training target) or "network" (the saliency network, paper Fig. 6; on
+    # the val split it ranks points worse, see docs/results.md)
+    saliency: str = "geometric"
+    saliency_model: str | Path | None = None  # None: models/pcsnet-saliency.onnx
     seed: int = 0
     threads: int = 0
     keep_own_cell: bool = True
@@ -84,6 +88,8 @@ class SimplifyParams:
             raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
         if not 1.0 <= self.oversample <= 4.0:
             raise ParameterError(f"oversample must be in [1, 4], got {self.oversample}")
+        if self.saliency not in ("geometric", "network"):
+            raise ParameterError(f"saliency must be geometric or network, got {self.saliency!r}")
         if self.mesher not in ("co3ne", "bpa", "poisson"):
             raise ParameterError(f"mesher must be co3ne, bpa or poisson, got {self.mesher!r}")
 
@@ -202,13 +208,22 @@ def _network(
 
         t = time.perf_counter()
         report("saliency", 0.0)
-        sal = predict_saliency(unit, params.saliency_model, params.seed, params.threads)
+        if params.saliency == "network":
+            sal = predict_saliency(unit, params.saliency_model, params.seed, params.threads)
+        else:
+            from pcsnet.saliency import coarse_saliency
+
+            sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed)
         timings["saliency"] = time.perf_counter() - t
         t = time.perf_counter()
         seeds, radii = adaptive_seeds(unit, sal, k, params.seed)
         k = len(seeds)
         labels = adaptive_cells(unit, unit[seeds], radii)
-        meta["saliency"] = {"mean": float(sal.mean()), "max": float(sal.max())}
+        meta["saliency"] = {
+            "source": params.saliency,
+            "mean": float(sal.mean()),
+            "max": float(sal.max()),
+        }
     else:
         t = time.perf_counter()
         seeds = fps_seeds(unit, k, params.seed)

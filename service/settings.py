@@ -66,6 +66,6 @@ class Settings(BaseSettings):
         return self.saliency_model_path or self.model_path.with_name("pcsnet-saliency.onnx")
 
     def adaptive_missing(self) -> str:
-        """Why mode=adaptive cannot run ("" when both of its files are there)."""
-        gone = [p.name for p in (self.adaptive_model, self.saliency_model) if not p.is_file()]
-        return f"not installed: {', '.join(gone)}" if gone else ""
+        """Why mode=adaptive cannot run ("" when its model is there). The service's adaptive
+        mode takes ŝ from the geometry of the upload, so the saliency network is optional."""
+        return "" if self.adaptive_model.is_file() else f"not installed: {self.adaptive_model.name}"

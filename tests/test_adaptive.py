@@ -370,6 +370,7 @@ def test_adaptive_mode_end_to_end(adaptive_model, saliency_model, box, monkeypat
         points=700,
         mode="adaptive",
         model=adaptive_model,
+        saliency="network",
         saliency_model=saliency_model[0],
         threads=1,
         mesh=True,
@@ -388,6 +389,61 @@ def test_adaptive_mode_end_to_end(adaptive_model, saliency_model, box, monkeypat
     assert cKDTree(cloud).query(r.points)[0].max() < 0.5
     again = simplify(cloud, params)
     np.testing.assert_array_equal(r.points, again.points)  # deterministic
+    # the default ŝ is geometric (no saliency network needed)
+    geo = simplify(
+        cloud, SimplifyParams(points=700, mode="adaptive", model=adaptive_model, threads=1)
+    )
+    assert geo.points.shape == (700, 3) and geo.meta["saliency"]["source"] == "geometric"
+    assert r.meta["saliency"]["source"] == "network"
+    with pytest.raises(ParameterError, match="saliency must be"):
+        simplify(cloud, SimplifyParams(points=700, mode="adaptive", saliency="magic"))
     # the wrong model for a mode is refused with one line
     with pytest.raises(ParameterError, match="is a adaptive model|is a uniform model"):
         simplify(cloud, SimplifyParams(points=700, model=adaptive_model, threads=1))
+
+
+def test_adaptive_mode_through_the_live_server(
+    adaptive_model, start_server, service_model, tmp_path
+):
+    import io
+    import time
+
+    import httpx
+
+    from pcsnet.io import read_points_bytes
+
+    server = start_server(adaptive_model_path=adaptive_model)
+    mesh = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    pts = sample_surface(mesh.vertices, mesh.faces, 6000, seed=2)[0]
+    buf = io.BytesIO()
+    np.save(buf, pts)
+    body = buf.getvalue()
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        card = c.get("/v1/model").json()
+        assert card["modes"]["uniform"]["available"] is True
+        ada = card["modes"]["adaptive"]
+        assert ada["available"] is True and ada["model"]["metadata"]["mode"] == "adaptive"
+        assert ada["model"]["file"] == adaptive_model.name and "geometric" in ada["saliency"]
+        data = {"points": "500", "mode": "adaptive"}
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=data)
+        assert r.status_code == 200, r.text
+        assert read_points_bytes(r.content, "o.ply").points.shape == (500, 3)
+        r = c.post("/v1/jobs", files={"file": ("box.npy", body)}, data={**data, "output": "mesh"})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        deadline = time.monotonic() + 120
+        while (job := c.get(f"/v1/jobs/{job_id}").json())["status"] not in ("done", "failed"):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert job["status"] == "done", job
+        assert c.get(f"/v1/jobs/{job_id}/result").status_code == 200
+    # without an adaptive model the mode is refused with a 422 and the card says why
+    alone = tmp_path / "models" / "pcsnet-uniform.onnx"  # no adaptive model beside it
+    alone.parent.mkdir()
+    alone.write_bytes(service_model.read_bytes())
+    plain = start_server(model_path=alone)
+    with httpx.Client(base_url=plain.url, timeout=60) as c:
+        ada = c.get("/v1/model").json()["modes"]["adaptive"]
+        assert ada["available"] is False and "not installed" in ada["reason"]
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=data)
+        assert r.status_code == 422 and "adaptive" in r.json()["error"]["message"]

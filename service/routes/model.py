@@ -48,14 +48,18 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
     from pcsnet.adaptive import load_saliency_model
     from pcsnet.runtime import load_model
 
-    try:  # loaded once per process; the jobs of mode=adaptive use the same sessions
+    try:  # loaded once per process; the jobs of mode=adaptive use the same session
         model = load_model(settings.adaptive_model, settings.onnx_threads)
-        _, sal_meta = load_saliency_model(settings.saliency_model, settings.onnx_threads)
-        return {
+        out = {
             "available": True,
+            "saliency": "geometric (Eq. 14-15 on a 5K subsample of the upload)",
             "model": _file_card(model.path, model.meta),
-            "saliency_model": _file_card(settings.saliency_model, sal_meta),
+            "saliency_model": None,
         }
+        if settings.saliency_model.is_file():  # shipped beside it, for the CLI's --saliency
+            _, sal_meta = load_saliency_model(settings.saliency_model, settings.onnx_threads)
+            out["saliency_model"] = _file_card(settings.saliency_model, sal_meta)
+        return out
     except Exception as err:  # an unreadable file is reported, not a 500
         return {"available": False, "reason": f"unreadable: {str(err)[:200]}"}
 
