@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, RuntimeError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:  # a failed export leaves no half-written file behind
+        Path(args.out).with_name(Path(args.out).name + ".tmp").unlink(missing_ok=True)
     print(json.dumps({k: meta[k] for k in ("n", "m", "parity_max_abs", "bytes", "sha256")}))
     return 0
 

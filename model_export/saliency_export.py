@@ -113,6 +113,19 @@ def export_saliency(
     return finish_export(tmp, out, meta, errors, PARITY_TOL)
 
 
+def _definition(target: dict) -> str:
+    """The saliency target in words, from the training summary's ``target``."""
+    k = target.get("saliency_k", 20)
+    if target.get("saliency_points"):
+        return (
+            f"Eq. 14-15, k = {k}, on {target['saliency_points']} random points of the clean "
+            "150K cloud (h = 2x their mean spacing), unit-sphere frame; every point takes the "
+            "value of its nearest subsample point"
+        )
+    h = target.get("saliency_h", 0.01)
+    return f"Eq. 14-15, k = {k}, h = {h} in the unit-sphere frame, clean 150K cloud"
+
+
 def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
     """Model card (markdown) from the run's summary.json and log.csv and the export
     metadata; returns its text."""
@@ -222,22 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, RuntimeError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:  # a failed export leaves no half-written file behind
+        Path(args.out).with_name(Path(args.out).name + ".tmp").unlink(missing_ok=True)
     print(json.dumps({k: meta[k] for k in ("n", "s_ref", "parity_max_abs", "bytes", "sha256")}))
     return 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-def _definition(target: dict) -> str:
-    """The saliency target in words, from the training summary's ``target``."""
-    k = target.get("saliency_k", 20)
-    if target.get("saliency_points"):
-        return (
-            f"Eq. 14-15, k = {k}, on {target['saliency_points']} random points of the clean "
-            "150K cloud (h = 2x their mean spacing), unit-sphere frame; every point takes the "
-            "value of its nearest subsample point"
-        )
-    h = target.get("saliency_h", 0.01)
-    return f"Eq. 14-15, k = {k}, h = {h} in the unit-sphere frame, clean 150K cloud"
