@@ -3,8 +3,10 @@
 Quality: for each mesh of a manifest split, the GT mesh is put in its unit sphere, 150K
 i.i.d. surface samples get Gaussian noise of std σ (fraction of the radius), every method
 simplifies them to 10% (15K), the result is meshed with Co3Ne (MS brings its own mesh) and
-scored with :func:`pcsnet.metrics.evaluate`. Speed: the same methods on larger clouds,
-seconds per stage. Results go to ``OUT/results.md`` and raw JSON beside it.
+scored with :func:`pcsnet.metrics.evaluate`; ``saliency_ratio`` says where the points go: the
+mean coarse saliency of the clean cloud at the output points over its mean over the clean
+cloud (1: spread like the input; above 1: concentrated on detail, as adaptive mode wants).
+Speed: the same methods on larger clouds, seconds per stage. Results go to ``OUT/results.md`` and raw JSON beside it.
 
 Methods: ``pcsnet`` (shipped model), ``pcsnet@PATH`` (another ONNX model), and the
 baselines ``fps random voxel pdisk wlop ms``.
@@ -21,8 +23,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from pcsnet.pipeline import SimplifyParams, simplify
+from pcsnet.pipeline import SALIENCY_POINTS, SimplifyParams, simplify
+from pcsnet.saliency import coarse_saliency
 from pcsnet.sampling import sample_surface, spacing_cv, unit_sphere_frame
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -33,12 +37,18 @@ HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
 
 def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams:
     """``pcsnet`` or ``pcsnet@MODEL.onnx``, optionally followed by pipeline settings such as
-    ``,oversample=1.5``; or a baseline name."""
+    ``,oversample=1.5``, ``,resample=false`` or ``,mode=adaptive``; or a baseline name."""
     name, *options = method.split(",")
     extra: dict = {}
     for opt in options:
         key, value = opt.split("=", 1)
-        extra[key] = float(value) if key == "oversample" else value.lower() == "true"
+        kind = type(getattr(SimplifyParams(), key))
+        if kind is bool:
+            extra[key] = value.lower() == "true"
+        elif kind in (int, float):
+            extra[key] = kind(value)
+        else:
+            extra[key] = value
     if name.startswith("pcsnet"):
         model = name.split("@", 1)[1] if "@" in name else None
         return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, **extra)
@@ -86,6 +96,9 @@ def quality(
         v, fc = read_mesh(f)
         v = unit_sphere_frame(v).forward(v)
         clean, _ = sample_surface(v, fc, n_input, seed=fi)
+        # where the points go: the clean cloud's coarse saliency (the adaptive target)
+        truth_sal = coarse_saliency(clean, SALIENCY_POINTS, seed=fi)
+        clean_tree = cKDTree(clean)
         for noise in noises:
             rng = np.random.default_rng(1000 + fi)
             cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
@@ -97,12 +110,15 @@ def quality(
                     ev = evaluate(pts, mv, mf, v, fc, seed=0)
                     row = {k: ev[k] for k in METRIC_KEYS + HEALTH_KEYS}
                     row["spacing_cv"] = spacing_cv(pts)
+                    near = clean_tree.query(pts, k=1, workers=-1)[1]
+                    row["saliency_ratio"] = float(truth_sal[near].mean() / truth_sal.mean())
                     row["seconds"] = timings.get("total", float("nan"))
                     row["timings"] = {k: round(v, 4) for k, v in timings.items()}
                     row["error"] = ""
                 except Exception as err:  # a failing method is a result, not a crash
                     row = {k: float("nan") for k in METRIC_KEYS + HEALTH_KEYS}
-                    row.update(spacing_cv=float("nan"), seconds=float("nan"), error=str(err)[:200])
+                    row.update(spacing_cv=float("nan"), saliency_ratio=float("nan"))
+                    row.update(seconds=float("nan"), error=str(err)[:200])
                 row.update(mesh=f.stem, noise=noise, method=method, input_p2f=input_p2f)
                 rows.append(row)
                 if on_row is not None:
@@ -182,7 +198,7 @@ def quality_table(rows: list[dict], methods: list[str]) -> str:
         out.append(
             f"\n#### σ = {noise:g} ({n_mesh} meshes; p2f of the noisy input: {_fmt(float(inp))})\n"
         )
-        cols = METRIC_KEYS + ["spacing_cv", "components", "seconds", "failed"]
+        cols = METRIC_KEYS + ["spacing_cv", "saliency_ratio", "components", "seconds", "failed"]
         out.append("| method | " + " | ".join(cols) + " |")
         out.append("|" + "---|" * (len(cols) + 1))
         for method in methods:
@@ -190,7 +206,7 @@ def quality_table(rows: list[dict], methods: list[str]) -> str:
             ok = [r for r in mr if not r["error"]]
             vals = []
             for c in cols[:-1]:
-                xs = [r[c] for r in ok if np.isfinite(r[c])]
+                xs = [r[c] for r in ok if c in r and np.isfinite(r[c])]
                 vals.append(_fmt(float(np.mean(xs))) if xs else "–")
             vals.append(str(len(mr) - len(ok)))
             out.append(f"| {method} | " + " | ".join(vals) + " |")

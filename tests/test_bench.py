@@ -45,6 +45,9 @@ def test_quality_rows_tables_and_failures(tmp_path):
     # FPS is more regular than random subsampling
     cv = {m: np.mean([r["spacing_cv"] for r in ok if r["method"] == m]) for m in ("fps", "random")}
     assert cv["fps"] < cv["random"]
+    # random points sit where the input points are: saliency ratio near 1
+    ratios = [r["saliency_ratio"] for r in ok if r["method"] == "random"]
+    assert all(0.7 < x < 1.3 for x in ratios)
     table = bench.quality_table(rows, ["fps", "random", "nosuch"])
     assert "| fps |" in table and "σ = 0.01" in table
     assert "| nosuch | – |" in table and table.count("| 2 |") >= 2  # failed count shown
@@ -63,6 +66,8 @@ def test_method_names_carry_model_and_options():
     p = bench._method_params("pcsnet@/x/m.onnx,oversample=1.5,keep_own_cell=false", 100, 0, True)
     assert p.model == "/x/m.onnx" and p.oversample == 1.5 and p.keep_own_cell is False
     assert bench._method_params("ms", 100, 0, True).mesh is False  # MS brings its own mesh
+    p = bench._method_params("pcsnet,mode=adaptive,resample=false,saliency=network", 9, 0, False)
+    assert (p.mode, p.resample, p.saliency) == ("adaptive", False, "network")
 
 
 def test_rows_of_separate_runs_merge_into_one_table(tmp_path):
