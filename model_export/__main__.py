@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def example_patches(checkpoint: str, count: int = 16):
     """Patches of the shipped example scan, cut as the pipeline cuts them, for the parity
     check on real data."""
-    from pathlib import Path
-
     import torch
 
     from pcsnet.io import read_points
@@ -61,8 +60,6 @@ def main(argv: list[str] | None = None) -> int:
                 args.weights_out,
             )
         if args.card:
-            from pathlib import Path
-
             from model_export.card import write_card
 
             title = f"PCS-Net {args.mode} model"

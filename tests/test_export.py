@@ -113,3 +113,40 @@ def test_shipped_model_matches_shipped_weights():
         with torch.no_grad():
             want = net(torch.from_numpy(x), props["temperature"], hard=props["hard_selection"])[0]
         np.testing.assert_allclose(sess.run(None, {"points": x})[0], want.numpy(), atol=1e-4)
+
+
+def test_export_command_line(checkpoint, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "cli.onnx"
+    cmd = [sys.executable, "-m", "model_export", "--checkpoint", str(checkpoint)]
+    res = subprocess.run(
+        [*cmd, "--out", str(out), "--mode", "adaptive", "--weights-out", str(tmp_path / "w.pt")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["parity_max_abs"]["real"] <= 1e-4
+    assert out.is_file() and (tmp_path / "w.pt").is_file()
+    assert not (tmp_path / "cli.onnx.tmp").exists()
+    # a missing checkpoint: one line, exit 2, nothing written
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "model_export",
+            "--checkpoint",
+            str(tmp_path / "none.pt"),
+            "--out",
+            str(tmp_path / "bad.onnx"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cli.onnx", "w.pt"]
