@@ -6,7 +6,8 @@ simplifies them to 10% (15K), the result is meshed with Co3Ne (MS brings its own
 scored with :func:`pcsnet.metrics.evaluate`; ``saliency_ratio`` says where the points go: the
 mean coarse saliency of the clean cloud at the output points over its mean over the clean
 cloud (1: spread like the input; above 1: concentrated on detail, as adaptive mode wants).
-Speed: the same methods on larger clouds, seconds per stage. Results go to ``OUT/results.md`` and raw JSON beside it.
+Speed: the same methods on larger clouds, seconds per stage. Results go to
+``OUT/results.md`` and raw JSON beside it.
 
 Methods: ``pcsnet`` (shipped model), ``pcsnet@PATH`` (another ONNX model), and the
 baselines ``fps random voxel pdisk wlop ms``.

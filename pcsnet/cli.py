@@ -42,6 +42,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--mesh", help="also write a mesh of the output points (.ply or .obj)")
     s.add_argument("--mesher", choices=["co3ne", "bpa", "poisson"], default="co3ne")
     s.add_argument("--model", help="ONNX model (default: the shipped models/pcsnet-uniform.onnx)")
+    s.add_argument(
+        "--relax",
+        type=int,
+        default=30,
+        help="iterations of tangential relaxation after the network (0: its raw output)",
+    )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     s.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
@@ -92,10 +98,12 @@ class _Bar:
             return
         weights = {
             "read": 0,
+            "saliency": 2,
             "patch": 5,
             "simplify": 10,
             "infer": 10,
-            "merge": 80,
+            "merge": 75,
+            "relax": 78,
             "mesh": 90,
             "done": 100,
         }
@@ -133,6 +141,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         method=args.method,
         mode=args.mode,
         saliency=args.saliency,
+        relax=args.relax,
         mesh=mesh_out is not None,
         mesher=args.mesher,
         model=args.model,

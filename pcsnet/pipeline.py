@@ -57,6 +57,10 @@ class SimplifyParams:
     # False: R' = S·P' of the simplification module alone, without the double-scale
     # resampling offsets (the ablation's baseline); the product always resamples
     resample: bool = True
+    # tangential relaxation of the network's merged output (pcsnet.relax): iterations of a
+    # push along the surface the output describes; 0 returns the network's points as merged.
+    # 30 was chosen on the val split: triangle quality at WLOP's level, p2f lower (docs/results.md)
+    relax: int = 30
     # patches = ceil(oversample·M / m); the merge trims the surplus by FPS. 1.5 was chosen on the
     # val split: it halves the share of thin triangles for a 10% rise in p2f (docs/results.md)
     oversample: float = 1.5
@@ -86,6 +90,8 @@ class SimplifyParams:
             )
         if self.mode not in ("uniform", "adaptive"):
             raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
+        if not 0 <= self.relax <= 100:
+            raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
         if not 1.0 <= self.oversample <= 4.0:
             raise ParameterError(f"oversample must be in [1, 4], got {self.oversample}")
         if self.saliency not in ("geometric", "network"):
@@ -248,6 +254,17 @@ def _network(
     report("merge", 0.0)
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     timings["merge"] = time.perf_counter() - t
+    if params.relax:
+        from pcsnet.relax import relax
+
+        report("relax", 0.0)
+        t = time.perf_counter()
+        scale = None
+        if radii is not None:  # adaptive: keep each patch's wanted spacing
+            cell = voronoi_assign_weighted(merged, unit[seeds], radii)
+            scale = radii[cell] / float(np.median(radii))
+        merged = relax(merged, iterations=params.relax, scale=scale)
+        timings["relax"] = time.perf_counter() - t
     meta.update(
         {
             "patches": int(k),
@@ -259,6 +276,7 @@ def _network(
             "model_file": model.path.name,
             "providers": model.meta.get("providers"),
             "merge": stats,
+            "relax_iterations": params.relax,
         }
     )
     return merged

@@ -31,10 +31,12 @@ log = logging.getLogger("pcsnet.service")
 # single stage; the pipeline's own "done" means its part is over and writing begins).
 STAGE_SPAN = {
     "read": (0.0, 0.05),
-    "patch": (0.05, 0.15),
+    "saliency": (0.05, 0.1),
+    "patch": (0.1, 0.15),
     "simplify": (0.05, 0.75),
-    "infer": (0.15, 0.75),
-    "merge": (0.75, 0.85),
+    "infer": (0.15, 0.7),
+    "merge": (0.7, 0.75),
+    "relax": (0.75, 0.85),
     "mesh": (0.85, 0.95),
     "write": (0.95, 1.0),
 }

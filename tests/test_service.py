@@ -20,7 +20,19 @@ import pytest
 from pcsnet.io import points_to_bytes, read_mesh_bytes, read_points_bytes
 
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
-STAGES = {"queued", "starting", "read", "patch", "infer", "merge", "mesh", "write", "done"}
+STAGES = {
+    "queued",
+    "starting",
+    "read",
+    "saliency",
+    "patch",
+    "infer",
+    "merge",
+    "relax",
+    "mesh",
+    "write",
+    "done",
+}
 
 
 def npy_bytes(points: np.ndarray) -> bytes:

@@ -1,0 +1,114 @@
+"""Tangential relaxation of a simplified cloud: spacing made even without leaving the surface.
+
+Each iteration pushes every point away from its nearest neighbours (a Gaussian-weighted mean
+of unit directions, so an evenly surrounded point stays), keeps only the part of the push
+that lies in the local tangent plane, then projects the point back onto the surface the
+input points describe (a quadratic height field fitted to the ``k`` input points nearest
+the point's starting position). The
+surface is the starting cloud itself, never the raw scan: relaxing the network's denoised
+output keeps it denoised. Cost: one surface fit per point (a k-NN query and a 6×6 solve),
+then a KD-tree build and one k-NN query per iteration, linear in the point count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.sampling import as_points
+
+
+def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
+    """Quadratic height fields of the k surface points nearest each row of ``at : (M, 3)``:
+    the frame (centroid ``(M, 3)``, tangents ``(M, 2, 3)``, normal ``(M, 3)``, from PCA) and
+    the coefficients ``(M, 6)`` of h = a·u² + b·uv + c·v² + d·u + e·v + f in it (least
+    squares with a small ridge on the quadratic terms, so flat or sparse supports stay
+    planar). A plane alone sits inside a curved surface by the sagitta of its support, which
+    is large when the cloud is coarse; the quadratic term removes that bias."""
+    idx = tree.query(at, k=k, workers=-1)[1]
+    nb = surface[idx]
+    centroid = nb.mean(axis=1)
+    centered = nb - centroid[:, None, :]
+    vecs = np.linalg.eigh(centered.transpose(0, 2, 1) @ centered)[1]
+    normal, tangents = vecs[:, :, 0], vecs[:, :, 1:].transpose(0, 2, 1)
+    u = np.einsum("mki,mi->mk", centered, tangents[:, 0])
+    v = np.einsum("mki,mi->mk", centered, tangents[:, 1])
+    h = np.einsum("mki,mi->mk", centered, normal)
+    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)  # (M, k, 6)
+    gram = design.transpose(0, 2, 1) @ design
+    scale2 = np.maximum((u * u + v * v).mean(axis=1), 1e-24)
+    ridge = np.zeros((len(at), 6, 6))
+    for j in range(3):  # quadratic terms only, in units of the support's extent
+        ridge[:, j, j] = 1e-3 * (scale2**2) * k
+    coef = np.linalg.solve(gram + ridge, (design * h[:, :, None]).sum(axis=1)[:, :, None])
+    return centroid, tangents, normal, coef[:, :, 0]
+
+
+def _project(p: np.ndarray, centroid, tangents, normal, coef) -> np.ndarray:
+    """``p : (M, 3)`` moved along each normal onto its quadratic height field."""
+    d = p - centroid
+    u = (d * tangents[:, 0]).sum(axis=1)
+    v = (d * tangents[:, 1]).sum(axis=1)
+    basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
+    h = (basis * coef).sum(axis=1)
+    return (
+        centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1] + h[:, None] * normal
+    )
+
+
+def relax(
+    points: np.ndarray,
+    iterations: int = 4,
+    step: float = 0.35,
+    neighbours: int = 8,
+    surface_k: int = 12,
+    scale: np.ndarray | None = None,
+    max_shift: float = 1.0,
+) -> np.ndarray:
+    """Relaxed copy ``(M, 3) float64`` of ``points : (M, 3)``.
+
+    ``step``: move per iteration as a fraction of the median nearest-neighbour spacing;
+    ``neighbours``: points that push; ``surface_k``: points of the starting cloud that define
+    the local surface a point is projected back onto; ``max_shift``: the farthest a point may
+    end from its start, in median spacings. ``scale : (M,)`` (> 0), when given, is
+    the wanted relative spacing of each point (adaptive mode): distances are measured in
+    units of it, so dense regions stay dense. Deterministic; ``iterations = 0`` returns a
+    copy.
+    """
+    base = as_points(points).astype(np.float64)
+    m = len(base)
+    if iterations < 0 or not 0 < step <= 1:
+        raise ValueError(f"need iterations >= 0 and 0 < step <= 1, got {iterations}, {step}")
+    if iterations == 0 or m <= max(neighbours, surface_k) + 1:
+        return base.copy()
+    s = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
+    if s.shape != (m,) or not np.all(s > 0):
+        raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
+    p = base.copy()
+    limit: np.ndarray | None = None
+    frame = _local_surfaces(base, cKDTree(base), base, surface_k)
+    normal = frame[2]
+    for _ in range(iterations):
+        d, idx = cKDTree(p).query(p, k=neighbours + 1, workers=-1)
+        d, idx = d[:, 1:], idx[:, 1:]
+        rel = d / s[:, None]  # distances in units of the wanted local spacing
+        h = float(np.median(rel[:, 0]))
+        if h <= 0:
+            break
+        away = p[:, None, :] - p[idx]
+        unit = away / np.maximum(d, 1e-12)[:, :, None]
+        w = np.exp(-((rel / h) ** 2))
+        push = (w[:, :, None] * unit).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12)[:, None]
+        # each point keeps the local surface fitted around its start: max_shift keeps it
+        # inside that support, and one fit per point (not per iteration) is most of the cost
+        push -= (push * normal).sum(axis=1, keepdims=True) * normal
+        p = _project(p + step * h * s[:, None] * push, *frame)
+        if limit is None:
+            limit = max_shift * h * s  # in the spacing of the first iteration
+        # no point wanders more than max_shift spacings from where it started: relaxation
+        # evens out the spacing locally, it must not drain thin parts or round off ends
+        shift = p - base
+        norm = np.linalg.norm(shift, axis=1)
+        over = norm > limit
+        p[over] = base[over] + shift[over] * (limit[over] / norm[over])[:, None]
+    return p
