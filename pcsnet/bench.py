@@ -36,7 +36,7 @@ METRIC_KEYS = ["chamfer", "hausdorff", "p2f", "G", "theta_avg", "pct_under_30"]
 HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
 
 
-def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams:
+def _method_params(method: str, m: int, seed: int, mesh: bool, threads: int = 0) -> SimplifyParams:
     """``pcsnet`` or ``pcsnet@MODEL.onnx``, optionally followed by pipeline settings such as
     ``,oversample=1.5``, ``,resample=false`` or ``,mode=adaptive``; or a baseline name."""
     name, *options = method.split(",")
@@ -52,11 +52,14 @@ def _method_params(method: str, m: int, seed: int, mesh: bool) -> SimplifyParams
             extra[key] = value
     if name.startswith("pcsnet"):
         model = name.split("@", 1)[1] if "@" in name else None
+        extra.setdefault("threads", threads)
         return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, **extra)
     return SimplifyParams(points=m, method=name, seed=seed, mesh=mesh and name != "ms")
 
 
-def run_method(method: str, cloud: np.ndarray, m: int, seed: int, mesh: bool = True):
+def run_method(
+    method: str, cloud: np.ndarray, m: int, seed: int, mesh: bool = True, threads: int = 0
+):
     """(points, mesh vertices, faces, timings) of one method on ``cloud : (N, 3)``."""
     t = time.perf_counter()
     if method == "ms" and mesh:
@@ -65,7 +68,7 @@ def run_method(method: str, cloud: np.ndarray, m: int, seed: int, mesh: bool = T
         res = ms_reconstruct(cloud, m, seed)
         total = time.perf_counter() - t
         return res.points, res.vertices, res.faces, {"simplify+mesh": total, "total": total}
-    r = simplify(cloud, _method_params(method, m, seed, mesh))
+    r = simplify(cloud, _method_params(method, m, seed, mesh, threads))
     return r.points, r.mesh_vertices, r.faces, r.timings
 
 
@@ -85,6 +88,7 @@ def quality(
     ratio: float = 0.1,
     log=print,
     on_row=None,
+    threads: int = 0,
 ) -> list[dict]:
     """One row per (mesh, noise, method) with the six metrics, health and seconds;
     ``on_row(rows)`` is called after each row (the CLI saves partial results with it)."""
@@ -107,7 +111,7 @@ def quality(
             m = int(round(ratio * n_input))
             for method in methods:
                 try:
-                    pts, mv, mf, timings = run_method(method, cloud, m, seed=0)
+                    pts, mv, mf, timings = run_method(method, cloud, m, 0, threads=threads)
                     ev = evaluate(pts, mv, mf, v, fc, seed=0)
                     row = {k: ev[k] for k in METRIC_KEYS + HEALTH_KEYS}
                     row["spacing_cv"] = spacing_cv(pts)
@@ -133,7 +137,7 @@ def quality(
     return rows
 
 
-def speed(sizes: list[int], methods: list[str], log=print) -> list[dict]:
+def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> list[dict]:
     """Per-stage seconds for each method on a torus cloud of each size (→ 10%), read and
     write through real files included."""
     import trimesh
@@ -156,7 +160,7 @@ def speed(sizes: list[int], methods: list[str], log=print) -> list[dict]:
                 cloud = read_points(src).points
                 read_s = time.perf_counter() - t
                 try:
-                    p, mv, mf, timings = run_method(method, cloud, n // 10, seed=0)
+                    p, mv, mf, timings = run_method(method, cloud, n // 10, 0, threads=threads)
                 except Exception as err:
                     rows.append({"n": n, "method": method, "skipped": str(err)[:200]})
                     continue
@@ -323,11 +327,20 @@ def run_bench(args) -> None:
         def save(rows: list[dict]) -> None:
             raw.write_text(json.dumps(rows, indent=1, default=float))
 
-        rows = quality(data, args.split, methods, noises, args.limit, log=log, on_row=save)
+        rows = quality(
+            data,
+            args.split,
+            methods,
+            noises,
+            args.limit,
+            log=log,
+            on_row=save,
+            threads=args.threads,
+        )
         sections.extend(quality_sections(rows, methods, args.split))
     if not args.skip_speed:
         sizes = args.speed_sizes or [150_000, 1_000_000]
-        srows = speed(sizes, methods, log=log)
+        srows = speed(sizes, methods, log=log, threads=args.threads)
         (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
         sections.append("\n### Speed (seconds per stage, torus clouds, 10%)\n")
         sections.append(speed_table(srows))

@@ -72,6 +72,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--limit", type=int, default=None, help="use only the first N meshes")
     b.add_argument("--speed-sizes", nargs="*", type=int, default=None, help="input sizes for speed")
     b.add_argument("--skip-speed", action="store_true")
+    b.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     b.add_argument("--skip-quality", action="store_true")
     b.add_argument(
         "--rows",
