@@ -57,9 +57,10 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"`{_split_hash(data_dir, 'val')}`), {summary['val_patches']} patches, "
         f"{cfg['data']['val_noise']:g} noise, fixed seed",
         f"- each mesh: unit sphere, {cfg['data']['points_per_mesh']} random surface samples, "
-        f"{cfg['data']['patches_per_mesh']} FPS seeds + Voronoi cells, {cfg['data']['n']} random "
+        f"{_patching(cfg['data'])}, {cfg['data']['n']} random "
         f"points per cell; input noise σ ~ U[0, {cfg['data']['noise_max']:g}] of the radius, "
         "random rotation, targets clean",
+        *_fine_tune(summary, cfg),
         "",
         "## Final losses and validation (patch level, last epoch)",
         "",
@@ -96,3 +97,29 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
     text = "\n".join(lines)
     card.write_text(text)
     return text
+
+
+def _patching(data: dict) -> str:
+    """How the training patches were cut, in words."""
+    k = data["patches_per_mesh"]
+    if data.get("patching") != "adaptive":
+        return f"{k} FPS seeds + Voronoi cells"
+    scale = data.get("saliency_points") or "all"
+    return (
+        f"~{k} seeds by saliency-weighted Poisson disk + weighted Voronoi cells (ŝ: Eq. 14-15 "
+        f"on {scale} points of the clean cloud)"
+    )
+
+
+def _fine_tune(summary: dict, cfg: dict) -> list[str]:
+    """The card line of a fine-tune: where its weights started, at which temperature."""
+    init = summary.get("init_from")
+    if not init:
+        return []
+    loss = cfg.get("loss", {})
+    return [
+        f"- fine-tuned from `{cfg['run'].get('init_from')}` (its step {init.get('step')}), "
+        f"T-Softmax from t = {cfg['run'].get('t_start', 1.0)}; loss: "
+        + ("L_s (Eq. 13, saliency-weighted L_sp)" if loss.get("saliency_weighted") else "L_sp")
+        + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
+    ]
