@@ -17,6 +17,9 @@ from scipy.spatial import cKDTree
 
 from pcsnet.sampling import as_points
 
+_CHUNK = 131072
+_REFRESH = 3  # iterations between neighbour searches
+
 
 def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
     """Quadratic height fields of the k surface points nearest each row of ``at : (M, 3)``:
@@ -86,16 +89,22 @@ def relax(
         raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
     p = base.copy()
     limit: np.ndarray | None = None
-    frame = _local_surfaces(base, cKDTree(base), base, surface_k)
+    tree = cKDTree(base)
+    # fitted in chunks: the (chunk, k, 6) design matrices stay ~100 MB at any cloud size
+    parts = [
+        _local_surfaces(base, tree, base[lo : lo + _CHUNK], surface_k) for lo in range(0, m, _CHUNK)
+    ]
+    frame = tuple(np.concatenate([part[i] for part in parts]) for i in range(4))
     normal = frame[2]
-    for _ in range(iterations):
-        d, idx = cKDTree(p).query(p, k=neighbours + 1, workers=-1)
-        d, idx = d[:, 1:], idx[:, 1:]
+    for it in range(iterations):
+        if it % _REFRESH == 0:  # points move ≤ step·h per iteration: neighbours change slowly
+            idx = cKDTree(p).query(p, k=neighbours + 1, workers=-1)[1][:, 1:]
+        away = p[:, None, :] - p[idx]
+        d = np.sqrt((away * away).sum(axis=2))
         rel = d / s[:, None]  # distances in units of the wanted local spacing
-        h = float(np.median(rel[:, 0]))
+        h = float(np.median(rel.min(axis=1)))
         if h <= 0:
             break
-        away = p[:, None, :] - p[idx]
         unit = away / np.maximum(d, 1e-12)[:, :, None]
         w = np.exp(-((rel / h) ** 2))
         push = (w[:, :, None] * unit).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12)[:, None]
