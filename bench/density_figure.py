@@ -68,7 +68,7 @@ def main() -> int:
     xy = centred @ axes[:2].T
     order = np.argsort(centred @ axes[2])  # far side first
     sc = ax[0].scatter(xy[order, 0], xy[order, 1], c=np.log10(truth[order] + 1e-9), s=0.3)
-    ax[0].set_title("clean coarse saliency ŝ (log10)")
+    ax[0].set_title("clean coarse saliency ŝ (log10)\n")
     fig.colorbar(sc, ax=ax[0], shrink=0.8)
     for i, mode in enumerate(("uniform", "adaptive"), start=1):
         pts = outs[mode] - clean.mean(axis=0)
@@ -77,7 +77,7 @@ def main() -> int:
         o = np.argsort(pts @ axes[2])
         sc = ax[i].scatter(q[o, 0], q[o, 1], c=d[o], s=1.0, cmap="viridis", vmin=0.0, vmax=3.0)
         ratio = stats[mode]["saliency_ratio"]
-        ax[i].set_title(f"{mode}: density / uniform mean (saliency ratio {ratio:.2f})")
+        ax[i].set_title(f"{mode}: density / uniform mean\n(saliency ratio {ratio:.2f})")
         stats[mode]["density_p90_over_p10"] = float(np.percentile(d, 90) / np.percentile(d, 10))
         fig.colorbar(sc, ax=ax[i], shrink=0.8)
     for a in ax:
