@@ -166,19 +166,29 @@ def simplify(
 
         report("mesh", 0.0)
         t = time.perf_counter()
-        mesh = reconstruct(out, method=params.mesher, seed=params.seed)
+        # meshed in a frame set by the bulk of the points (median centre, 95th-percentile
+        # extent): a far outlier would otherwise squeeze the body to a speck that the mesher
+        # cannot resolve in float64
+        centre = np.median(out, axis=0)
+        extent = float(np.percentile(np.linalg.norm(out - centre, axis=1), 95))
+        if not extent > 0:
+            extent = 1.0
+        mesh = reconstruct((out - centre) / extent, method=params.mesher, seed=params.seed)
+        vertices = mesh.vertices * extent + centre
+        if mesh.method in ("co3ne", "bpa"):  # their first M vertices are the points, exactly
+            vertices[: len(out)] = out
         timings["mesh"] = time.perf_counter() - t
         if len(mesh.faces) == 0:
             raise MeshError(
                 f"no triangle could be built on the {m_target} output points (they may be "
                 "collinear, coplanar in a line, or too scattered); ask for points only"
             )
-        result.mesh_vertices = frame.inverse(mesh.vertices)
+        result.mesh_vertices = frame.inverse(vertices)
         result.faces = np.asarray(mesh.faces, dtype=np.int64)
         meta["mesh"] = {"method": mesh.method, "faces": int(len(mesh.faces)), **mesh.params}
-        # mesh params are in the unit-sphere frame; record the radius in input units too
-        if "radius" in mesh.params:
-            meta["mesh"]["radius_input_units"] = float(mesh.params["radius"]) * frame.scale
+        # mesh params are in the meshing frame; record the radius in input units too
+        if mesh.params.get("radius") is not None:
+            meta["mesh"]["radius_input_units"] = float(mesh.params["radius"]) * extent * frame.scale
     timings["total"] = time.perf_counter() - t0
     report("done", 1.0)
     return result

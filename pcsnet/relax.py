@@ -39,12 +39,20 @@ def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
     h = np.einsum("mki,mi->mk", centered, normal)
     design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)  # (M, k, 6)
     gram = design.transpose(0, 2, 1) @ design
-    scale2 = np.maximum((u * u + v * v).mean(axis=1), 1e-24)
+    scale2 = (u * u + v * v).mean(axis=1)
+    # ridge on every non-constant term, in units of the support's extent, so that collinear
+    # supports stay solvable; a support of coincident points (extent 0) stays a plane
     ridge = np.zeros((len(at), 6, 6))
-    for j in range(3):  # quadratic terms only, in units of the support's extent
+    for j in range(3):
         ridge[:, j, j] = 1e-3 * (scale2**2) * k
-    coef = np.linalg.solve(gram + ridge, (design * h[:, :, None]).sum(axis=1)[:, :, None])
-    return centroid, tangents, normal, coef[:, :, 0]
+    for j in (3, 4):
+        ridge[:, j, j] = 1e-6 * scale2 * k
+    coef = np.zeros((len(at), 6))
+    ok = scale2 > 0
+    if ok.any():
+        rhs = (design[ok] * h[ok][:, :, None]).sum(axis=1)[:, :, None]
+        coef[ok] = np.linalg.solve(gram[ok] + ridge[ok], rhs)[:, :, 0]
+    return centroid, tangents, normal, coef
 
 
 def _project(p: np.ndarray, centroid, tangents, normal, coef) -> np.ndarray:

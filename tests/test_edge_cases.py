@@ -181,9 +181,9 @@ def assert_clean(r: httpx.Response, m: int | None, mesh: bool = False) -> str:
         return "error"
     assert r.status_code == 200
     if mesh:
-        assert int(r.headers["x-faces"]) >= 0 and r.headers["x-points"] == str(m)
-        if int(r.headers["x-faces"]):
-            read_mesh_bytes(r.content, "m.ply")
+        # a mesh that comes back has triangles: an unmeshable output is a 422, not empty
+        assert int(r.headers["x-faces"]) > 0 and r.headers["x-points"] == str(m)
+        assert len(read_mesh_bytes(r.content, "m.ply")[1]) == int(r.headers["x-faces"])
         return "ok"
     pts = read_points_bytes(r.content, "o.ply").points
     assert np.isfinite(pts).all()
@@ -213,7 +213,10 @@ def test_server_edge_cases(client, name, output):
             data={kind: str(value), "output": output},
         )
         outcomes[(kind, value)] = assert_clean(r, m, mesh=output == "mesh")
-    if name not in ("identical", "few-distinct-many-duplicates"):
+    # ±1e300 squeezes the rest of the cloud below float64's resolution in any frame that
+    # holds both: points come back, a mesh is refused with a 422 rather than returned empty
+    unmeshable = output == "mesh" and name == "overflowing-outlier"
+    if name not in ("identical", "few-distinct-many-duplicates") and not unmeshable:
         assert outcomes[("points", 100)] == "ok" and outcomes[("ratio", 0.5)] == "ok", outcomes
     assert outcomes[("points", 10**6)] == "error"
     assert client.get("/healthz").status_code == 200  # the process survived
