@@ -49,7 +49,12 @@ def _parser() -> argparse.ArgumentParser:
         help="iterations of tangential relaxation after the network (0: its raw output)",
     )
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
+    s.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="parallel one-thread inference runs (0: one per core)",
+    )
     s.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
     s.add_argument(
         "--strict", action="store_true", help="refuse NaN/Inf points instead of dropping"
@@ -72,7 +77,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--limit", type=int, default=None, help="use only the first N meshes")
     b.add_argument("--speed-sizes", nargs="*", type=int, default=None, help="input sizes for speed")
     b.add_argument("--skip-speed", action="store_true")
-    b.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
+    b.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="parallel one-thread inference runs (0: one per core)",
+    )
     b.add_argument("--skip-quality", action="store_true")
     b.add_argument(
         "--rows",

@@ -9,6 +9,7 @@ exact M by FPS trim / farthest fill) → optional mesh → original frame.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -52,7 +53,7 @@ class SimplifyParams:
     saliency: str = "geometric"
     saliency_model: str | Path | None = None  # None: models/pcsnet-saliency.onnx
     seed: int = 0
-    threads: int = 0
+    threads: int = 0  # inference lanes: one-thread onnxruntime runs at a time (0: one per core)
     keep_own_cell: bool = True
     # False: R' = S·P' of the simplification module alone, without the double-scale
     # resampling offsets (the ablation's baseline); the product always resamples
@@ -203,14 +204,16 @@ def _network(
     meta: dict[str, Any],
 ) -> np.ndarray:
     """PCS-Net path in the unit-sphere frame; returns exactly ``m_target`` points."""
-    from pcsnet.runtime import DEFAULT_MODEL, load_model
+    from pcsnet.runtime import DEFAULT_MODEL, load_model, run_lanes
 
     model_path = params.model
     if model_path is None and params.mode == "adaptive":
         model_path = DEFAULT_MODEL.with_name("pcsnet-adaptive.onnx")
         if not model_path.is_file():
             raise ParameterError("adaptive mode is not available: no adaptive model is installed")
-    model = load_model(model_path, params.threads)
+    # inference lanes: one single-threaded onnxruntime run per core at a time
+    lanes = params.threads or os.cpu_count() or 1
+    model = load_model(model_path, 1)
     if (model.meta.get("mode") or "uniform") != params.mode:
         raise ParameterError(
             f"model {model.path.name} is a {model.meta.get('mode') or 'uniform'} model; "
@@ -247,14 +250,13 @@ def _network(
     batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
     timings["patch"] = time.perf_counter() - t
     t = time.perf_counter()
-    step = model.batch_size()
-    outs = []
-    for lo in range(0, k, step):
-        outs.append(
-            model.run(batch[lo : lo + step], "simplified" if params.resample else "sampled")
-        )
-        report("infer", min(1.0, (lo + step) / k))
-    q = np.concatenate(outs).astype(np.float64)
+    q = run_lanes(
+        model,
+        batch,
+        lanes,
+        "simplified" if params.resample else "sampled",
+        lambda f: report("infer", f),
+    ).astype(np.float64)
     timings["infer"] = time.perf_counter() - t
     t = time.perf_counter()
     scale = np.array([f.scale for f in frames])[:, None, None]

@@ -68,6 +68,42 @@ _CACHE: dict[tuple[str, int], PatchModel] = {}
 _LOCK = threading.Lock()
 
 
+# Patches per run call when several lanes share the cores: on this network a one-thread run
+# of a few patches is faster per patch than a large batch split over threads
+LANE_BATCH = 4
+
+
+def run_lanes(
+    model: PatchModel,
+    patches: np.ndarray,
+    lanes: int,
+    output: str = "simplified",
+    progress=None,
+) -> np.ndarray:
+    """``model.run`` over ``patches : (B, n, 3)`` in batches of ``LANE_BATCH``, ``lanes`` of
+    them at a time from a thread pool (onnxruntime releases the GIL while it runs; open the
+    session with one intra-op thread so that each lane is one core). Output order is the
+    input order; ``progress(done_fraction)`` is called as batches finish."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    chunks = [patches[lo : lo + LANE_BATCH] for lo in range(0, len(patches), LANE_BATCH)]
+    if lanes <= 1 or len(chunks) <= 1:
+        outs = []
+        for i, c in enumerate(chunks):
+            outs.append(model.run(c, output))
+            if progress:
+                progress((i + 1) / len(chunks))
+        return np.concatenate(outs) if outs else np.empty((0, model.m, 3), np.float32)
+    with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-lane") as pool:
+        futures = [pool.submit(model.run, c, output) for c in chunks]
+        outs = []
+        for i, f in enumerate(futures):
+            outs.append(f.result())
+            if progress:
+                progress((i + 1) / len(chunks))
+    return np.concatenate(outs)
+
+
 def open_session(path: Path, threads: int = 0, what: str = "model") -> tuple[object, dict]:
     """onnxruntime session and decoded metadata of the ONNX file ``path``; ``threads`` =
     intra-op threads (0: onnxruntime's default). Raises ModelError with one readable line when

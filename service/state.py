@@ -50,7 +50,7 @@ def get_state(request: Request) -> ServiceState:
 def load_service_model(settings: Settings) -> PatchModel:
     """Load the session once and run one patch through it, so the first request does not
     pay for onnxruntime's allocations (and a model that cannot run is caught now)."""
-    model = load_model(settings.model_path, settings.onnx_threads)
+    model = load_model(settings.model_path, 1)  # the pipeline runs one-thread lanes
     patch = np.random.default_rng(0).normal(size=(1, model.n, 3)).astype(np.float32)
     try:
         model.run(patch)

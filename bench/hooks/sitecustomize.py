@@ -25,14 +25,14 @@ def _kill_self() -> None:
 def _patch_model_run(k: int, action) -> None:
     from pcsnet import runtime
 
-    run = runtime.PatchModel.run
+    run = runtime.run_lanes  # the pipeline's inference of all K patches of a request
 
-    def faulty_run(self, patches, *args):
+    def faulty_run(model, patches, *args, **kwargs):
         if len(patches) == k:
             action()
-        return run(self, patches, *args)
+        return run(model, patches, *args, **kwargs)
 
-    runtime.PatchModel.run = faulty_run
+    runtime.run_lanes = faulty_run
 
 
 def _sleep(seconds: float):

@@ -49,7 +49,7 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
     from pcsnet.runtime import load_model
 
     try:  # loaded once per process; the jobs of mode=adaptive use the same session
-        model = load_model(settings.adaptive_model, settings.onnx_threads)
+        model = load_model(settings.adaptive_model, 1)
         out = {
             "available": True,
             "saliency": "geometric (Eq. 14-15 on a 5K subsample of the upload)",
