@@ -41,11 +41,11 @@ from training.model import FeatureExtractor, ModelConfig, mlp
 from training.train import (
     ROOT,
     RunConfig,
+    TrainClock,
     _fill,
     _write_log,
     git_commit,
     run_summary,
-    save_checkpoint,
 )
 
 TARGET = "log1p(s_hat / s_ref)"
@@ -224,7 +224,7 @@ def train_saliency(
             "model": net.state_dict(),
             "optimizer": opt.state_dict(),
             "step": step,
-            "elapsed": elapsed,
+            "elapsed": clock.elapsed,
             "epochs": rows,
             "rng": rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
@@ -235,8 +235,7 @@ def train_saliency(
         }
 
     pbar = None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}")
-    last_ckpt = time.time()
-    seg_start = time.time()
+    clock = TrainClock(elapsed, rc.checkpoint_minutes)
     running, count = 0.0, 0
     net.train()
     while step < rc.steps:
@@ -259,10 +258,10 @@ def train_saliency(
             pbar.update(1)
             pbar.set_postfix(mse=f"{loss.item():.3e}")
         if step % rc.steps_per_epoch == 0 or step == rc.steps:
-            elapsed += time.time() - seg_start
-            seg_start = time.time()
+            clock.lap()
             metrics = validator.run(net, device)
-            row = {"epoch": len(rows) + 1, "step": step, "seconds": round(elapsed, 1), "lr": lr}
+            row = {"epoch": len(rows) + 1, "step": step, "seconds": round(clock.elapsed, 1)}
+            row["lr"] = lr
             row["train_mse"] = running / max(count, 1)
             row.update({"val_" + k: v for k, v in metrics.items()})
             rows.append(row)
@@ -274,13 +273,10 @@ def train_saliency(
                     f"val mse {metrics['mse']:.3e} spearman {metrics['spearman']:.3f} "
                     f"(per patch {metrics['spearman_patch']:.3f})"
                 )
-        if time.time() - last_ckpt > rc.checkpoint_minutes * 60 or step == rc.steps:
-            elapsed += time.time() - seg_start
-            seg_start = time.time()
-            save_checkpoint(ckpt, snapshot())
-            last_ckpt = time.time()
+        clock.checkpoint(ckpt, snapshot, final=step == rc.steps)
     if pbar is not None:
         pbar.close()
+    elapsed = clock.elapsed
     const = float(((validator.y - targets.mean()) ** 2).mean())
     summary = {
         "kind": "saliency",

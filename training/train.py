@@ -183,6 +183,30 @@ def _surface_query(vertices: np.ndarray, faces: np.ndarray):
     return query
 
 
+class TrainClock:
+    """Training wall seconds, carried across resumes, and the checkpoint cadence shared by
+    both trainers."""
+
+    def __init__(self, elapsed: float, every_minutes: float) -> None:
+        self.elapsed = elapsed
+        self.every = every_minutes * 60.0
+        self._lap = self._saved = time.time()
+
+    def lap(self) -> float:
+        """Add the time since the last lap; returns the total."""
+        now = time.time()
+        self.elapsed += now - self._lap
+        self._lap = now
+        return self.elapsed
+
+    def checkpoint(self, path: Path, snapshot, final: bool) -> None:
+        """Write ``snapshot()`` to ``path`` when the cadence is due or ``final``."""
+        if final or time.time() - self._saved > self.every:
+            self.lap()
+            save_checkpoint(path, snapshot())
+            self._saved = time.time()
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     """Atomic torch.save."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -252,7 +276,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             "model": net.state_dict(),
             "optimizer": opt.state_dict(),
             "step": step,
-            "elapsed": elapsed,
+            "elapsed": clock.elapsed,
             "epochs": epoch_rows,
             "rng": rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
@@ -265,9 +289,8 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     pbar = (
         None if quiet else tqdm(total=rc.steps, initial=step, desc=f"train {rc.name}", unit="step")
     )
-    last_ckpt = time.time()
+    clock = TrainClock(elapsed, rc.checkpoint_minutes)
     running: dict[str, float] = {}
-    seg_start = time.time()
     net.train()
     while step < rc.steps:
         frac = step / rc.steps
@@ -298,14 +321,13 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             pbar.update(1)
             pbar.set_postfix(loss=f"{terms['loss']:.2e}", t=f"{t:.2f}")
         if step % rc.steps_per_epoch == 0 or step == rc.steps:
-            elapsed += time.time() - seg_start
-            seg_start = time.time()
+            clock.lap()
             metrics = validator.run(net, temperature(step / rc.steps, start=rc.t_start), device)
             cnt = running.pop("n")
             row = {
                 "epoch": len(epoch_rows) + 1,
                 "step": step,
-                "seconds": round(elapsed, 1),
+                "seconds": round(clock.elapsed, 1),
                 "temperature": round(t, 4),
                 "lr": lr,
             }
@@ -320,13 +342,10 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
                     f"val chamfer {metrics['chamfer']:.3e} p2f {metrics['p2f']:.4f} "
                     f"cv {metrics['spacing_cv']:.3f} (hard p2f {metrics['hard_p2f']:.4f})"
                 )
-        if time.time() - last_ckpt > rc.checkpoint_minutes * 60 or step == rc.steps:
-            elapsed += time.time() - seg_start
-            seg_start = time.time()
-            save_checkpoint(ckpt, snapshot())
-            last_ckpt = time.time()
+        clock.checkpoint(ckpt, snapshot, final=step == rc.steps)
     if pbar is not None:
         pbar.close()
+    elapsed = clock.elapsed
     summary = run_summary(
         rc.name, step, elapsed, prep_seconds, train_set, val_set, epoch_rows, cfg, commit, device
     )
