@@ -238,7 +238,10 @@ def test_ply_mixed_polygons_fast_path_matches_walk(tmp_path, monkeypatch):
     body["n"], body["i"] = 3, tris
     element = pio._PlyElement("face", 7, [pio._PlyProp("vertex_indices", "i4", "u1")])
     walk, end_walk = pio._ply_binary_walk(memoryview(body.tobytes()), 0, element, "<")
-    monkeypatch.setattr(pio, "_ply_binary_walk", lambda *a: pytest.fail("slow path used"))
+    from pcsnet.io import _ply
+
+    # the reader's own module: that is where _ply_binary_element looks the walk up
+    monkeypatch.setattr(_ply, "_ply_binary_walk", lambda *a: pytest.fail("slow path used"))
     fast, end_fast = pio._ply_binary_element(memoryview(body.tobytes()), 0, element, "<")
     assert end_walk == end_fast == body.nbytes
     for got in (walk, fast):
@@ -659,7 +662,9 @@ def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
     target = tmp_path / "mesh.obj"
     pio.write_mesh(target, vertices, faces)
     before = target.read_bytes()
-    monkeypatch.setattr(pio, "_write_rows", lambda *a: (_ for _ in ()).throw(OSError("full")))
+    from pcsnet.io import _write
+
+    monkeypatch.setattr(_write, "_write_rows", lambda *a: (_ for _ in ()).throw(OSError("full")))
     with pytest.raises(OSError):
         pio.write_mesh(target, vertices, faces)
     assert target.read_bytes() == before
