@@ -214,14 +214,7 @@ def test_unmeshable_output_is_an_error_not_an_empty_mesh(tmp_path, service_model
 
 
 def test_ablation_without_resampling_uses_r_prime(cloud, service_model):
-    from pcsnet.errors import ModelError
-
-    model = load_model(service_model, threads=1)
-    names = [o.name for o in model.session.get_outputs()]
-    if "sampled" not in names:  # a model exported before R' became an output
-        with pytest.raises(ModelError, match="no output 'sampled'"):
-            run(cloud, service_model, points=300, resample=False)
-        return
+    # the shipped model and the smoke model built by the current exporter both have R'
     q = run(cloud, service_model, points=300)
     r = run(cloud, service_model, points=300, resample=False)
     assert q.points.shape == r.points.shape == (300, 3)
