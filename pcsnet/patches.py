@@ -92,6 +92,33 @@ def patch_frame(patch: np.ndarray, center: np.ndarray) -> PatchFrame:
     return PatchFrame(center=c, scale=max(scale, 1e-9))
 
 
+def canonical_rotations(batch: np.ndarray) -> np.ndarray:
+    """Rotations ``(K, 3, 3) float32`` that turn each patch of ``batch : (K, n, 3)`` into its
+    principal frame: ``batch[j] @ rot[j]`` has the patch's normal (least-variance axis) along
+    z and its longest axis along x. The columns of ``rot[j]`` are those axes (a proper
+    rotation: det +1); ``q @ rot[j].T`` goes back. A surface patch then lies near the xy
+    plane whatever its orientation in the cloud, so the network's m output slots can spread
+    over it evenly. Signs of the axes follow ``numpy.linalg.eigh`` (deterministic)."""
+    x = np.asarray(batch, dtype=np.float64)
+    centered = x - x.mean(axis=1, keepdims=True)
+    vecs = np.linalg.eigh(centered.transpose(0, 2, 1) @ centered)[1]  # ascending eigenvalues
+    rot = vecs[:, :, ::-1].copy()  # x: largest, y: middle, z: smallest (normal)
+    flip = np.linalg.det(rot) < 0
+    rot[flip, :, 2] *= -1
+    return rot.astype(np.float32)
+
+
+def to_canonical(batch: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """``batch : (K, n, 3)`` in the frames of ``rot : (K, 3, 3)`` (see
+    :func:`canonical_rotations`)."""
+    return np.einsum("kni,kij->knj", batch, rot).astype(np.float32)
+
+
+def from_canonical(q: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_canonical` for ``q : (K, m, 3)``."""
+    return np.einsum("kmj,kij->kmi", q, rot)
+
+
 def extract_patches(
     points: np.ndarray,
     seed_points: np.ndarray,

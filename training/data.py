@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pcsnet.adaptive import RADIUS_LAW, adaptive_cells, adaptive_seeds
-from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+from pcsnet.patches import canonical_rotations, extract_patches, fps_seeds, voronoi_assign
 from pcsnet.saliency import coarse_saliency, saliency
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
@@ -226,17 +226,36 @@ def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def augment(
-    clean: np.ndarray, scale: np.ndarray, noise_max: float, rng: np.random.Generator
+    clean: np.ndarray,
+    scale: np.ndarray,
+    noise_max: float,
+    rng: np.random.Generator,
+    canonical: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Noisy input and clean target for a batch of patches ``clean : (B, n, 3)``.
 
     Each patch gets one random rotation (both sides) and Gaussian noise of std drawn from
     U[0, noise_max] in the mesh's unit-sphere frame (so divided by the patch ``scale``), on
-    the input only. Returns ``(noisy, target)`` float32.
+    the input only. With ``canonical`` both sides are then turned into the principal frame of
+    the noisy input (what inference sees), followed by a random turn about its normal and a
+    random half-turn that flips the normal (the axes' signs are arbitrary). Returns
+    ``(noisy, target)`` float32.
     """
     b = len(clean)
     rot = random_rotations(b, rng)
     target = np.einsum("bij,bnj->bni", rot, clean)
     sigma = rng.uniform(0.0, noise_max, size=b) / np.maximum(scale, 1e-9)
     noisy = target + rng.normal(size=target.shape) * sigma[:, None, None]
+    if canonical:
+        frame = canonical_rotations(noisy).astype(np.float64)
+        angle = rng.uniform(0.0, 2 * np.pi, size=b)
+        c, s_ = np.cos(angle), np.sin(angle)
+        turn = np.zeros((b, 3, 3))
+        turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, -s_, s_, c
+        turn[:, 2, 2] = 1.0
+        flip = rng.random(b) < 0.5  # half-turn about x: y → −y, z → −z
+        turn[flip, :, 1:] *= -1
+        frame = frame @ turn
+        noisy = np.einsum("bni,bij->bnj", noisy, frame)
+        target = np.einsum("bni,bij->bnj", target, frame)
     return noisy.astype(np.float32), target.astype(np.float32)

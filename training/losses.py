@@ -38,6 +38,36 @@ def repulsion_loss(q: torch.Tensor, radius: float) -> torch.Tensor:
     return -torch.clamp(d, max=radius * radius).mean()
 
 
+def fps_spacing(clean: torch.Tensor, m: int) -> torch.Tensor:
+    """Mean nearest-neighbour spacing ``(B,)`` of m farthest points of each clean patch: the
+    spacing an even sampling of the patch has, the target of the uniformity loss."""
+    with torch.no_grad():
+        b, n, _ = clean.shape
+        d = torch.full((b, n), float("inf"), device=clean.device, dtype=clean.dtype)
+        cur = torch.zeros(b, dtype=torch.long, device=clean.device)
+        picked = []
+        rows = torch.arange(b, device=clean.device)
+        for _ in range(m):
+            p = clean[rows, cur]
+            picked.append(p)
+            d = torch.minimum(d, ((clean - p.unsqueeze(1)) ** 2).sum(-1))
+            cur = d.argmax(dim=1)
+        sel = torch.stack(picked, dim=1)
+        dd = sq_dist(sel, sel)
+        eye = torch.eye(m, dtype=torch.bool, device=clean.device).unsqueeze(0)
+        return dd.masked_fill(eye, float("inf")).amin(dim=2).sqrt().mean(dim=1)
+
+
+def uniformity_loss(q: torch.Tensor, spacing: torch.Tensor) -> torch.Tensor:
+    """Mean over Q' of max(0, h − d)², d the distance to the nearest other output point and
+    ``spacing : (B,)`` the target h. Unlike L_rep (whose pull grows with d) it acts only on
+    spacings shorter than h, and hardest on the shortest."""
+    d = sq_dist(q, q)
+    eye = torch.eye(q.shape[1], dtype=torch.bool, device=q.device).unsqueeze(0)
+    d = torch.sqrt(d.masked_fill(eye, float("inf")).amin(dim=2) + 1e-12)
+    return (torch.relu(spacing.unsqueeze(1) - d) ** 2).mean()
+
+
 def total_loss(
     q: torch.Tensor,
     clean: torch.Tensor,
@@ -45,10 +75,18 @@ def total_loss(
     beta: float,
     rep_radius: float,
     weight: torch.Tensor | None = None,
+    gamma: float = 0.0,
+    uni_scale: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L = α·L_r + L_sp + β·L_rep (Eq. 9); returns the loss and its terms as floats."""
+    """L = α·L_r + L_sp + β·L_rep (Eq. 9), plus γ·L_uni when ``gamma`` > 0 (target spacing
+    ``uni_scale`` × the FPS spacing of the clean patch); returns the loss and its terms."""
     lr = reconstruction_loss(q, clean)
     lsp = spread_loss(q, clean, weight)
     lrep = repulsion_loss(q, rep_radius)
     loss = alpha * lr + lsp + beta * lrep
-    return loss, {"loss": loss.item(), "l_r": lr.item(), "l_sp": lsp.item(), "l_rep": lrep.item()}
+    terms = {"l_r": lr.item(), "l_sp": lsp.item(), "l_rep": lrep.item()}
+    if gamma > 0:
+        luni = uniformity_loss(q, uni_scale * fps_spacing(clean, q.shape[1]))
+        loss = loss + gamma * luni
+        terms["l_uni"] = luni.item()
+    return loss, {"loss": loss.item(), **terms}

@@ -28,6 +28,8 @@ class ModelConfig:
     compress: int = 48  # width of the compression layer between blocks
     head: int = 256  # hidden width of the score head
     saliency_head: bool = False  # adds the saliency regressor (adaptive mode)
+    # inputs in each patch's principal frame (normal along z; pcsnet.patches.canonical_rotations)
+    canonical: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)

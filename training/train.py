@@ -22,6 +22,7 @@ import torch
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 from pcsnet.sampling import farthest_point_sampling
 from training.data import DataConfig, PatchSet, augment, build_patches, load_meshes
 from training.losses import total_loss
@@ -56,6 +57,8 @@ class LossConfig:
     beta: float = 0.0012
     rep_radius: float = 0.2  # patch frame (unit radius); about 1.3x the spacing of m=64 points
     saliency_weighted: bool = False  # adaptive mode: L_sp → L_s (Eq. 13)
+    gamma: float = 0.0  # weight of the uniformity loss (0: the paper's loss alone)
+    uni_scale: float = 1.0  # its target spacing, in units of the clean patch's FPS spacing
 
 
 @dataclass
@@ -73,6 +76,8 @@ class Config:
             del out["run"]["init_from"]
         if out["run"]["t_start"] == 1.0:
             del out["run"]["t_start"]
+        if out["loss"]["gamma"] == 0.0:
+            del out["loss"]["gamma"], out["loss"]["uni_scale"]
         out["data"] = self.data.to_dict()
         return {k: out[k] for k in ("run", "model", "data", "loss")}
 
@@ -159,8 +164,12 @@ class Validator:
             for hard in (False, True):
                 qs = []
                 for lo in range(0, len(self.noisy), 64):
-                    x = torch.from_numpy(self.noisy[lo : lo + 64]).to(device)
-                    qs.append(net(x, t, hard=hard)[0].cpu().numpy())
+                    x = self.noisy[lo : lo + 64]
+                    rot = canonical_rotations(x) if net.cfg.canonical else None
+                    if rot is not None:
+                        x = to_canonical(x, rot)
+                    q = net(torch.from_numpy(x).to(device), t, hard=hard)[0].cpu().numpy()
+                    qs.append(q if rot is None else from_canonical(q, rot))
                 tag = "hard_" if hard else ""
                 out.update({tag + k: val for k, val in self.score(np.concatenate(qs)).items()})
         net.train()
@@ -300,7 +309,11 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             g["lr"] = lr
         pick = rng.integers(0, len(train_set.clean), rc.batch_size)
         noisy, target = augment(
-            train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng
+            train_set.clean[pick],
+            train_set.scale[pick],
+            cfg.data.noise_max,
+            rng,
+            canonical=cfg.model.canonical,
         )
         x = torch.from_numpy(noisy).to(device)
         y = torch.from_numpy(target).to(device)
@@ -309,7 +322,10 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             sal = train_set.saliency[pick]
             w = torch.from_numpy(sal / max(float(sal.mean()), 1e-12)).to(device)
         q, _, _ = net(x, t)
-        loss, terms = total_loss(q, y, cfg.loss.alpha, cfg.loss.beta, cfg.loss.rep_radius, w)
+        loss, terms = total_loss(
+            q, y, cfg.loss.alpha, cfg.loss.beta, cfg.loss.rep_radius, w,
+            gamma=cfg.loss.gamma, uni_scale=cfg.loss.uni_scale,
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
