@@ -34,6 +34,7 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- mode: {meta['mode']}; patch: n = {meta['n']} inputs → m = {meta['m']} outputs",
         f"- inference: T-Softmax at t = {meta['temperature']}, "
         f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
+        f"- patch frame: {meta.get('normalization', 'centre at the seed, unit radius')}",
         f"- parameters: {meta['parameters']}; {meta['flops_per_patch'] / 1e6:.1f} MFLOP per patch "
         "(matmuls; kNN top-k, gathers and pools not counted)",
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "
@@ -67,8 +68,9 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         "| quantity | value |",
         "|---|---|",
     ]
-    for k in ("loss", "l_r", "l_sp", "l_rep"):
-        lines.append(f"| train {k} | {final[k]:.4e} |")
+    for k in ("loss", "l_r", "l_sp", "l_rep", "l_uni"):
+        if k in final:
+                lines.append(f"| train {k} | {final[k]:.4e} |")
     for k in ("chamfer", "p2f", "spacing_cv"):
         lines.append(
             f"| val {k}: soft S / hard argmax / FPS of the noisy patch | {final['val_' + k]:.4e} / "

@@ -18,6 +18,7 @@ import onnx
 import torch
 from torch import nn
 
+from pcsnet.patches import canonical_rotations, to_canonical
 from training.model import ModelConfig, PCSNet
 
 OPSET = 17
@@ -118,7 +119,11 @@ def export(
         "m": cfg.m,
         "temperature": temperature,
         "hard_selection": hard,
-        "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
+        "normalization": "patch frame: centre at the seed, farthest patch point at distance 1"
+        + (", principal axes (normal along z)" if cfg.canonical else ""),
+        # principal: the runtime turns each patch into its principal frame before the graph
+        # (pcsnet.patches.canonical_rotations) and the outputs back
+        "frame": "principal" if cfg.canonical else "seed",
         "opset": OPSET,
         "model_config": cfg.to_dict(),
         "training_config": train_cfg,
@@ -129,6 +134,8 @@ def export(
     meta.update(extra_meta or {})
     errors = {"random": parity(net, tmp, temperature, hard, random_patches(cfg.n))}
     if real_patches is not None:
+        if cfg.canonical:
+            real_patches = to_canonical(real_patches, canonical_rotations(real_patches))
         errors["real"] = parity(net, tmp, temperature, hard, real_patches)
     return finish_export(tmp, out, meta, errors, PARITY_TOL)
 

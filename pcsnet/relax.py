@@ -19,6 +19,7 @@ from pcsnet.sampling import as_points
 
 _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
+_CANDIDATES = 3  # neighbour candidates per point, in multiples of ``neighbours``
 
 
 def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
@@ -104,18 +105,24 @@ def relax(
     ]
     frame = tuple(np.concatenate([part[i] for part in parts]) for i in range(4))
     normal = frame[2]
+    # no point ends more than max_shift spacings from its start, so its neighbours stay
+    # among the nearest few dozen of its start: they are searched once and re-ranked
+    cand = tree.query(base, k=min(m, _CANDIDATES * neighbours + 1), workers=-1)[1][:, 1:]
     for it in range(iterations):
         if it % _REFRESH == 0:  # points move ≤ step·h per iteration: neighbours change slowly
-            idx = cKDTree(p).query(p, k=neighbours + 1, workers=-1)[1][:, 1:]
+            gap = p[:, None, :] - p[cand]
+            near = np.argpartition(np.einsum("mki,mki->mk", gap, gap), neighbours - 1, axis=1)
+            idx = np.take_along_axis(cand, near[:, :neighbours], axis=1)
         away = p[:, None, :] - p[idx]
-        d = np.sqrt((away * away).sum(axis=2))
-        rel = d / s[:, None]  # distances in units of the wanted local spacing
+        d = np.sqrt(np.einsum("mki,mki->mk", away, away))
+        rel = d if scale is None else d / s[:, None]  # in units of the wanted local spacing
         h = float(np.median(rel.min(axis=1)))
         if h <= 0:
             break
-        unit = away / np.maximum(d, 1e-12)[:, :, None]
         w = np.exp(-((rel / h) ** 2))
-        push = (w[:, :, None] * unit).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12)[:, None]
+        # Σ w·(away / d) / Σ w without building the (M, k, 3) unit vectors
+        coef = w / np.maximum(d, 1e-12)
+        push = np.einsum("mk,mki->mi", coef, away) / np.maximum(w.sum(axis=1), 1e-12)[:, None]
         # each point keeps the local surface fitted around its start: max_shift keeps it
         # inside that support, and one fit per point (not per iteration) is most of the cost
         push -= (push * normal).sum(axis=1, keepdims=True) * normal

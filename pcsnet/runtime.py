@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pcsnet.errors import DependencyError, ModelError
+from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 # PCSNET_MODEL_PATH points an installed copy (e.g. a container) at its model
@@ -47,7 +48,8 @@ class PatchModel:
 
     def run(self, patches: np.ndarray, output: str = "simplified") -> np.ndarray:
         """``patches : (B, n, 3)`` float32 in patch frames → ``(B, m, 3) float32``, run in
-        bounded batches: Q' (``output="simplified"``), or R' = S·P' before the resampling
+        bounded batches (a model with ``frame = principal`` in its metadata gets each patch
+        turned into its principal frame, and its outputs turned back): Q' (``output="simplified"``), or R' = S·P' before the resampling
         offsets (``"sampled"``, for the ablation; models exported before it lack it)."""
         if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
             raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
@@ -58,9 +60,14 @@ class PatchModel:
             )
         step = self.batch_size()
         outs = []
+        principal = self.meta.get("frame") == "principal"
         for lo in range(0, len(patches), step):
             x = patches[lo : lo + step].astype(np.float32)
-            outs.append(self.session.run([output], {"points": x})[0])
+            rot = canonical_rotations(x) if principal else None
+            if rot is not None:
+                x = to_canonical(x, rot)
+            y = self.session.run([output], {"points": x})[0]
+            outs.append(y if rot is None else from_canonical(y, rot).astype(np.float32))
         return np.concatenate(outs)
 
 

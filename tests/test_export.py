@@ -150,3 +150,35 @@ def test_export_command_line(checkpoint, tmp_path):
     )
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cli.onnx", "w.pt"]
+
+
+def test_principal_frame_model_is_run_in_each_patch_principal_frame(tmp_path):
+    from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
+    from pcsnet.runtime import load_model
+
+    cfg = ModelConfig(**{**TINY.to_dict(), "canonical": True})
+    torch.manual_seed(1)
+    net = PCSNet(cfg)
+    ck = tmp_path / "canon.pt"
+    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    out = tmp_path / "canon.onnx"
+    meta = export(ck, out, real_patches=real_patches(cfg.n))
+    assert meta["frame"] == "principal" and "principal axes" in meta["normalization"]
+    model = load_model(out, threads=1)
+    x = real_patches(cfg.n, 4)
+    rot = canonical_rotations(x)
+    with torch.no_grad():
+        want = net(torch.from_numpy(to_canonical(x, rot)), 0.1)[0].numpy()
+    np.testing.assert_allclose(model.run(x), from_canonical(want, rot), atol=1e-4)
+    # a seed-frame model of the same weights sees the patches as they are
+    seed = tmp_path / "seed.onnx"
+    export(checkpoint_of(net, TINY, tmp_path), seed)
+    with torch.no_grad():
+        plain = net(torch.from_numpy(x.astype(np.float32)), 0.1)[0].numpy()
+    np.testing.assert_allclose(load_model(seed, threads=1).run(x), plain, atol=1e-4)
+
+
+def checkpoint_of(net, cfg, tmp_path):
+    path = tmp_path / "plain.pt"
+    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path)
+    return path

@@ -85,3 +85,17 @@ def test_weighted_voronoi_gives_small_radius_seeds_small_cells():
     weighted = patches.voronoi_assign_weighted(pts, seeds, np.array([0.5, 1.0]))
     assert abs(np.mean(plain == 0) - 0.5) < 0.05
     assert np.mean(weighted == 0) < 0.4
+
+
+def test_canonical_rotations_align_the_normal_and_invert(torus_cloud):
+    seeds = torus_cloud[patches.fps_seeds(torus_cloud, 120, seed=1)]
+    labels = patches.voronoi_assign(torus_cloud, seeds)
+    batch, _, _ = patches.extract_patches(torus_cloud, seeds, labels, 64, seed=0)
+    rot = patches.canonical_rotations(batch)
+    assert np.allclose(np.linalg.det(rot), 1.0, atol=1e-5)
+    assert np.allclose(rot.transpose(0, 2, 1) @ rot, np.eye(3), atol=1e-5)
+    canon = patches.to_canonical(batch, rot)
+    spread = canon.std(axis=1)
+    assert np.all(spread[:, 2] <= spread[:, 1] + 1e-6) and np.all(spread[:, 1] <= spread[:, 0] + 1e-6)
+    assert np.all(spread[:, 2] < 0.5 * spread[:, 1])  # small torus patches are nearly flat
+    assert np.abs(patches.from_canonical(canon, rot) - batch).max() < 1e-5

@@ -134,3 +134,40 @@ def test_smoke_config_trains_logs_checkpoints_and_resumes(tmp_path):
     cfg.run.steps = 9
     with pytest.raises(ValueError, match="another config"):
         train(cfg, resume=True, quiet=True)
+
+
+def test_uniformity_loss_matches_naive_twin_and_only_acts_on_short_spacings():
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(2, 7, 3, generator=g, dtype=torch.float64)
+    h = torch.tensor([0.8, 1.5], dtype=torch.float64)
+    naive = 0.0
+    for b in range(2):
+        for i in range(7):
+            d = min(float(((q[b, i] - q[b, j]) ** 2).sum()) ** 0.5 for j in range(7) if j != i)
+            naive += max(0.0, float(h[b]) - d) ** 2
+    assert losses.uniformity_loss(q, h).item() == pytest.approx(naive / 14, rel=1e-6)
+    grid = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="ij"), -1)
+    grid = torch.cat([grid.reshape(1, 16, 2), torch.zeros(1, 16, 1)], -1).double()
+    assert losses.uniformity_loss(grid, torch.tensor([1.0])).item() == pytest.approx(0, abs=1e-10)
+    total, terms = losses.total_loss(grid, grid, 0.01, 0.0012, 0.5, gamma=2.0)
+    assert "l_uni" in terms and terms["l_uni"] == pytest.approx(0, abs=1e-10)
+
+
+def test_fps_spacing_is_the_mean_spacing_of_farthest_points():
+    line = torch.linspace(0, 1, 101, dtype=torch.float64).view(1, 101, 1)
+    line = torch.cat([line, torch.zeros(1, 101, 2, dtype=torch.float64)], -1)
+    # FPS of a segment to 3 points: both ends and the middle, spacing 0.5
+    assert losses.fps_spacing(line, 3).item() == pytest.approx(0.5)
+
+
+def test_canonical_augment_puts_the_normal_on_z_on_both_sides():
+    from training.data import augment
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, size=(3, 200, 2))
+    clean = np.concatenate([xy, 0.02 * xy[..., :1] ** 2], axis=2).astype(np.float32)
+    noisy, target = augment(clean, np.ones(3, np.float32), 0.0, rng, canonical=True)
+    assert np.abs(target[..., 2]).max() < 0.05  # the sheet lies in the xy plane
+    assert np.allclose(noisy, target, atol=1e-6)  # no noise: same frame on both sides
+    a, b = augment(clean, np.ones(3, np.float32), 0.0, np.random.default_rng(1))
+    assert np.abs(b[..., 2]).max() > 0.1  # without it the sheet keeps a random tilt
