@@ -70,7 +70,7 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
     ]
     for k in ("loss", "l_r", "l_sp", "l_rep", "l_uni"):
         if k in final:
-                lines.append(f"| train {k} | {final[k]:.4e} |")
+            lines.append(f"| train {k} | {final[k]:.4e} |")
     for k in ("chamfer", "p2f", "spacing_cv"):
         lines.append(
             f"| val {k}: soft S / hard argmax / FPS of the noisy patch | {final['val_' + k]:.4e} / "

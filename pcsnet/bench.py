@@ -179,6 +179,86 @@ def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> 
     return rows
 
 
+def matmul_peak(size: int = 1024, repeats: int = 10) -> float:
+    """FLOP/s of one onnxruntime thread on a float32 ``size``³ MatMul (the engine and the
+    core that run the model): the compute-floor rate of :func:`patch_speed`."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("a", TensorProto.FLOAT, [size, size])
+    y = helper.make_tensor_value_info("c", TensorProto.FLOAT, [size, size])
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "a"], ["c"])], "peak", [x], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    a = np.random.default_rng(0).random((size, size), dtype=np.float32)
+    sess.run(None, {"a": a})
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        sess.run(None, {"a": a})
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * size**3 / best
+
+
+def patch_speed(
+    model_path: str | None = None, batches: tuple[int, ...] = (1, 4, 16), repeats: int = 3
+) -> dict:
+    """Milliseconds per patch of the network on one onnxruntime thread, on 64 real patches of
+    a noisy torus cut as the pipeline cuts them (best of ``repeats`` passes per batch size),
+    against the compute floor: the model's FLOPs per patch at :func:`matmul_peak`."""
+    import trimesh
+
+    from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
+    from pcsnet.runtime import load_model
+
+    model = load_model(model_path, threads=1)
+    torus = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35)
+    pts, _ = sample_surface(torus.vertices, torus.faces, 40_000, seed=0)
+    pts += np.random.default_rng(0).normal(0, 0.005, pts.shape)
+    seeds = fps_seeds(pts, 64, 0)
+    batch = extract_patches(pts, pts[seeds], voronoi_assign(pts, pts[seeds]), model.n, 0)[0]
+    model.run(batch[:4])
+    per: dict[int, float] = {}
+    for b in batches:
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for lo in range(0, len(batch), b):
+                model.run(batch[lo : lo + b])
+            best = min(best, (time.perf_counter() - t) / len(batch))
+        per[b] = best * 1e3
+    peak = matmul_peak()
+    flops = float(model.meta.get("flops_per_patch", 0))
+    floor_ms = flops / peak * 1e3
+    best_ms = min(per.values())
+    return {
+        "model": model.path.name,
+        "flops_per_patch": flops,
+        "peak_gflops": peak / 1e9,
+        "floor_ms": floor_ms,
+        "ms_per_patch": per,
+        "ratio_to_floor": best_ms / floor_ms if floor_ms > 0 else float("nan"),
+    }
+
+
+def patch_speed_table(r: dict) -> str:
+    cols = " | ".join(f"batch {b}" for b in r["ms_per_patch"])
+    vals = " | ".join(f"{v:.2f}" for v in r["ms_per_patch"].values())
+    return (
+        f"| model | MFLOP per patch | one-thread MatMul peak (GFLOP/s) | floor (ms) | {cols} "
+        "| best / floor |\n"
+        + "|"
+        + "---|" * (5 + len(r["ms_per_patch"]))
+        + "\n"
+        + f"| {r['model']} | {r['flops_per_patch'] / 1e6:.1f} | {r['peak_gflops']:.1f} | "
+        f"{r['floor_ms']:.2f} | {vals} | {r['ratio_to_floor']:.2f} |"
+    )
+
+
 def _fmt(x) -> str:
     if isinstance(x, float):
         if math.isnan(x):
@@ -346,6 +426,13 @@ def run_bench(args) -> None:
         (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
         sections.append("\n### Speed (seconds per stage, torus clouds, 10%)\n")
         sections.append(speed_table(srows))
+        model_path = next(
+            (m.split("@", 1)[1].split(",")[0] for m in methods if m.startswith("pcsnet@")), None
+        )
+        per = patch_speed(model_path)
+        (out / "bench-patch-speed.json").write_text(json.dumps(per, indent=1, default=float))
+        sections.append("\n### Inference per patch (one thread) against the compute floor\n")
+        sections.append(patch_speed_table(per))
     text = "\n".join(sections) + "\n"
     target = out / f"bench-{args.split}.md"
     target.write_text(text)

@@ -48,9 +48,11 @@ class PatchModel:
 
     def run(self, patches: np.ndarray, output: str = "simplified") -> np.ndarray:
         """``patches : (B, n, 3)`` float32 in patch frames → ``(B, m, 3) float32``, run in
-        bounded batches (a model with ``frame = principal`` in its metadata gets each patch
-        turned into its principal frame, and its outputs turned back): Q' (``output="simplified"``), or R' = S·P' before the resampling
-        offsets (``"sampled"``, for the ablation; models exported before it lack it)."""
+        bounded batches: Q' (``output="simplified"``), or R' = S·P' before the resampling
+        offsets (``"sampled"``, for the ablation; models exported before it lack it). A model
+        with ``frame = principal`` in its metadata gets each patch turned into its principal
+        frame, and its outputs turned back.
+        """
         if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
             raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
         names = [o.name for o in self.session.get_outputs()]

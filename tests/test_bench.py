@@ -90,3 +90,13 @@ def test_rows_of_separate_runs_merge_into_one_table(tmp_path):
     assert "| fps |" in text and "| random |" in text
     with pytest.raises(ValueError, match="already in an earlier file"):
         bench.load_rows([tmp_path / "a.json", tmp_path / "a.json"])
+
+
+def test_patch_speed_reports_the_floor_ratio():
+    from pcsnet.bench import patch_speed, patch_speed_table
+
+    r = patch_speed(batches=(4,), repeats=1)
+    assert r["flops_per_patch"] > 1e6 and r["peak_gflops"] > 1
+    assert r["floor_ms"] == pytest.approx(r["flops_per_patch"] / (r["peak_gflops"] * 1e9) * 1e3)
+    assert r["ratio_to_floor"] == pytest.approx(r["ms_per_patch"][4] / r["floor_ms"])
+    assert "best / floor" in patch_speed_table(r)

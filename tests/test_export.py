@@ -182,3 +182,21 @@ def checkpoint_of(net, cfg, tmp_path):
     path = tmp_path / "plain.pt"
     torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path)
     return path
+
+
+def test_shared_knn_model_searches_once_per_extractor(tmp_path):
+    import onnx
+
+    counts = {}
+    for share in (False, True):
+        cfg = ModelConfig(**{**TINY.to_dict(), "share_knn": share})
+        torch.manual_seed(2)
+        net = PCSNet(cfg)
+        ck = tmp_path / f"sk{share}.pt"
+        torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+        out = tmp_path / f"sk{share}.onnx"
+        meta = export(ck, out, real_patches=real_patches(cfg.n))
+        assert max(meta["parity_max_abs"].values()) <= 1e-4
+        counts[share] = sum(n.op_type == "TopK" for n in onnx.load(str(out)).graph.node)
+    # two blocks, two extractors (P' and R'): four searches, or one per extractor
+    assert counts == {False: 4, True: 2}

@@ -96,6 +96,8 @@ def test_canonical_rotations_align_the_normal_and_invert(torus_cloud):
     assert np.allclose(rot.transpose(0, 2, 1) @ rot, np.eye(3), atol=1e-5)
     canon = patches.to_canonical(batch, rot)
     spread = canon.std(axis=1)
-    assert np.all(spread[:, 2] <= spread[:, 1] + 1e-6) and np.all(spread[:, 1] <= spread[:, 0] + 1e-6)
+    assert np.all(spread[:, 2] <= spread[:, 1] + 1e-6) and np.all(
+        spread[:, 1] <= spread[:, 0] + 1e-6
+    )
     assert np.all(spread[:, 2] < 0.5 * spread[:, 1])  # small torus patches are nearly flat
     assert np.abs(patches.from_canonical(canon, rot) - batch).max() < 1e-5

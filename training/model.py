@@ -30,6 +30,9 @@ class ModelConfig:
     saliency_head: bool = False  # adds the saliency regressor (adaptive mode)
     # inputs in each patch's principal frame (normal along z; pcsnet.patches.canonical_rotations)
     canonical: bool = False
+    # one kNN search per extractor (on the first block's input), reused by every block: the
+    # n×n top-k is the dearest operation of inference
+    share_knn: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -75,11 +78,15 @@ class DenseEdgeBlock(nn.Module):
             nn.Linear(i * growth, growth, bias=False) for i in range(1, layers)
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        idx = knn_indices(x, min(self.k, x.shape[1]))
+    def forward(self, x: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        if idx is None:
+            idx = knn_indices(x, min(self.k, x.shape[1]))
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
-            z = gather_neighbors(wn(x), idx) + wc(x).unsqueeze(2)
+            nb = gather_neighbors(wn(x), idx)
+            # the centre term expanded to the edge tensor's shape: onnxruntime adds equal
+            # shapes several times faster than it broadcasts over the neighbour axis
+            z = nb + wc(x).unsqueeze(2).expand_as(nb)
             if grown:
                 # dense[i-1] applied to cat(grown), one column slice per earlier layer: the
                 # same sum without building the (B, n, k, i·g) concatenation
@@ -110,13 +117,16 @@ class FeatureExtractor(nn.Module):
             c = c_in + cfg.layers * cfg.growth
             total += c
         self.out_channels = total
+        self.share_knn = cfg.share_knn
+        self.k = cfg.k
 
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.stem(pts))
         outs = [x]
+        idx = knn_indices(x, min(self.k, x.shape[1])) if self.share_knn else None
         for b, block in enumerate(self.blocks):
             inp = x if b == 0 else torch.relu(self.compress[b - 1](x))
-            x = block(inp)
+            x = block(inp, idx)
             outs.append(x)
         return torch.cat(outs, dim=-1)
 

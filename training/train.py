@@ -323,8 +323,14 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             w = torch.from_numpy(sal / max(float(sal.mean()), 1e-12)).to(device)
         q, _, _ = net(x, t)
         loss, terms = total_loss(
-            q, y, cfg.loss.alpha, cfg.loss.beta, cfg.loss.rep_radius, w,
-            gamma=cfg.loss.gamma, uni_scale=cfg.loss.uni_scale,
+            q,
+            y,
+            cfg.loss.alpha,
+            cfg.loss.beta,
+            cfg.loss.rep_radius,
+            w,
+            gamma=cfg.loss.gamma,
+            uni_scale=cfg.loss.uni_scale,
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()
