@@ -161,6 +161,40 @@ def spacing_cv(points: np.ndarray) -> float:
     return float(s.std() / max(s.mean(), 1e-12))
 
 
+def _exact_unique(pts: np.ndarray) -> np.ndarray:
+    """Sorted indices of the first occurrence of each distinct row of ``pts : (N, 3)``.
+
+    Rows are sorted by a 64-bit hash of their bits (one sort instead of a three-key
+    lexicographic one); rows that share a hash are then compared exactly, so a collision can
+    never merge two different points."""
+    x = np.ascontiguousarray(pts, dtype=np.float64) + 0.0  # −0.0 → 0.0: equal values, equal bits
+    bits = x.view(np.uint64)
+    with np.errstate(over="ignore"):
+        key = (
+            bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+            ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+            ^ bits[:, 2] * np.uint64(0x165667B19E3779F9)
+        )
+    order = np.argsort(key)
+    sk = key[order]
+    tie = np.flatnonzero(sk[1:] == sk[:-1])
+    keep = np.ones(len(x), dtype=bool)
+    if len(tie) > len(x) // 8:  # mostly duplicates: one lexicographic sort of everything
+        cand = np.arange(len(x))
+    elif len(tie):
+        # every row in a run of equal keys: exact lexicographic check among them only
+        cand = np.unique(np.concatenate([order[tie], order[tie + 1]]))
+    else:
+        cand = np.empty(0, dtype=np.int64)
+    if len(cand):
+        sub = x[cand]
+        o = np.lexsort((sub[:, 2], sub[:, 1], sub[:, 0]))
+        dup = np.zeros(len(cand), dtype=bool)
+        dup[o[1:]] = np.all(sub[o[1:]] == sub[o[:-1]], axis=1)
+        keep[cand[dup]] = False
+    return np.flatnonzero(keep).astype(np.int64)
+
+
 def dedupe(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """Indices of the first occurrence of each distinct point of ``points : (N, 3)``.
 
@@ -169,12 +203,7 @@ def dedupe(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """
     pts = as_points(points)
     if tol <= 0:
-        # a stable lexicographic sort puts equal rows together, lowest index first
-        order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
-        ordered = pts[order]
-        new = np.ones(len(pts), dtype=bool)
-        new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
-        return np.sort(order[new]).astype(np.int64)
+        return _exact_unique(pts)
     pairs = cKDTree(pts).query_pairs(tol, output_type="ndarray")
     keep = np.ones(len(pts), dtype=bool)
     if len(pairs):

@@ -107,3 +107,23 @@ def test_greedy_fill_matches_naive(cloud):
 def test_unit_sphere_frame_at_extreme_scales(cloud, size):
     frame = sampling.unit_sphere_frame(cloud * size)
     assert np.linalg.norm(frame.forward(cloud * size), axis=1).max() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("dup_share", [0.001, 0.5])
+def test_exact_dedupe_keeps_first_occurrences_like_a_naive_scan(dup_share):
+    from pcsnet.sampling import dedupe
+
+    rng = np.random.default_rng(4)
+    pts = rng.random((4000, 3))
+    k = int(dup_share * len(pts))
+    pts[rng.choice(len(pts), k, replace=False)] = pts[rng.integers(0, len(pts), k)]
+    pts[10] = [0.0, 0.5, 0.5]
+    pts[20] = [-0.0, 0.5, 0.5]  # equal to row 10 as a value
+    seen, want = set(), []
+    for i, row in enumerate(pts):
+        key = tuple(float(v) + 0.0 for v in row)
+        if key not in seen:
+            seen.add(key)
+            want.append(i)
+    got = dedupe(pts)
+    assert got.dtype == np.int64 and got.tolist() == want
