@@ -56,18 +56,6 @@ def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
     return centroid, tangents, normal, coef
 
 
-def _project(p: np.ndarray, centroid, tangents, normal, coef) -> np.ndarray:
-    """``p : (M, 3)`` moved along each normal onto its quadratic height field."""
-    d = p - centroid
-    u = (d * tangents[:, 0]).sum(axis=1)
-    v = (d * tangents[:, 1]).sum(axis=1)
-    basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
-    h = (basis * coef).sum(axis=1)
-    return (
-        centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1] + h[:, None] * normal
-    )
-
-
 def relax(
     points: np.ndarray,
     iterations: int = 4,
@@ -96,43 +84,60 @@ def relax(
     s = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     if s.shape != (m,) or not np.all(s > 0):
         raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
-    p = base.copy()
-    limit: np.ndarray | None = None
     tree = cKDTree(base)
     # fitted in chunks: the (chunk, k, 6) design matrices stay ~100 MB at any cloud size
     parts = [
         _local_surfaces(base, tree, base[lo : lo + _CHUNK], surface_k) for lo in range(0, m, _CHUNK)
     ]
-    frame = tuple(np.concatenate([part[i] for part in parts]) for i in range(4))
-    normal = frame[2]
+    centroid, tangents, normal, coef = (
+        np.concatenate([part[i] for part in parts]) for i in range(4)
+    )
+    # the loop works on coordinate rows (3, M) and (M, k) tables: numpy is several times
+    # faster on them than on (M, k, 3) arrays with a trailing axis of 3
+    c0, t0, t1, nrm = (
+        centroid.T.copy(),
+        tangents[:, 0].T.copy(),
+        tangents[:, 1].T.copy(),
+        normal.T.copy(),
+    )
+    cf = coef.T.copy()
+    start = base.T.copy()
+    p = start.copy()
+    limit: np.ndarray | None = None
     # no point ends more than max_shift spacings from its start, so its neighbours stay
     # among the nearest few dozen of its start: they are searched once and re-ranked
     cand = tree.query(base, k=min(m, _CANDIDATES * neighbours + 1), workers=-1)[1][:, 1:]
     for it in range(iterations):
         if it % _REFRESH == 0:  # points move ≤ step·h per iteration: neighbours change slowly
-            gap = p[:, None, :] - p[cand]
-            near = np.argpartition(np.einsum("mki,mki->mk", gap, gap), neighbours - 1, axis=1)
-            idx = np.take_along_axis(cand, near[:, :neighbours], axis=1)
-        away = p[:, None, :] - p[idx]
-        d = np.sqrt(np.einsum("mki,mki->mk", away, away))
+            gap2 = sum((x[:, None] - x.take(cand)) ** 2 for x in p)
+            near = np.argpartition(gap2, neighbours - 1, axis=1)[:, :neighbours]
+            idx = np.take_along_axis(cand, near, axis=1)
+        away = [x[:, None] - x.take(idx) for x in p]  # (M, k) per coordinate
+        d = np.sqrt(away[0] ** 2 + away[1] ** 2 + away[2] ** 2)
         rel = d if scale is None else d / s[:, None]  # in units of the wanted local spacing
         h = float(np.median(rel.min(axis=1)))
         if h <= 0:
             break
         w = np.exp(-((rel / h) ** 2))
-        # Σ w·(away / d) / Σ w without building the (M, k, 3) unit vectors
-        coef = w / np.maximum(d, 1e-12)
-        push = np.einsum("mk,mki->mi", coef, away) / np.maximum(w.sum(axis=1), 1e-12)[:, None]
+        # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
+        wn = w / np.maximum(d, 1e-12)
+        wsum = np.maximum(w.sum(axis=1), 1e-12)
+        push = np.stack([(wn * a).sum(axis=1) / wsum for a in away])
         # each point keeps the local surface fitted around its start: max_shift keeps it
         # inside that support, and one fit per point (not per iteration) is most of the cost
-        push -= (push * normal).sum(axis=1, keepdims=True) * normal
-        p = _project(p + step * h * s[:, None] * push, *frame)
+        push -= (push * nrm).sum(axis=0) * nrm
+        moved = p + (step * h) * s * push - c0
+        u = (moved * t0).sum(axis=0)
+        v = (moved * t1).sum(axis=0)
+        height = cf[0] * u * u + cf[1] * u * v + cf[2] * v * v + cf[3] * u + cf[4] * v + cf[5]
+        p = c0 + u * t0 + v * t1 + height * nrm
         if limit is None:
             limit = max_shift * h * s  # in the spacing of the first iteration
         # no point wanders more than max_shift spacings from where it started: relaxation
         # evens out the spacing locally, it must not drain thin parts or round off ends
-        shift = p - base
-        norm = np.linalg.norm(shift, axis=1)
+        shift = p - start
+        norm = np.sqrt((shift * shift).sum(axis=0))
         over = norm > limit
-        p[over] = base[over] + shift[over] * (limit[over] / norm[over])[:, None]
-    return p
+        if over.any():
+            p[:, over] = start[:, over] + shift[:, over] * (limit[over] / norm[over])
+    return p.T.copy()
