@@ -7,7 +7,8 @@ input points describe (a quadratic height field fitted to the ``k`` input points
 the point's starting position). The
 surface is the starting cloud itself, never the raw scan: relaxing the network's denoised
 output keeps it denoised. Cost: one surface fit per point (a k-NN query and a 6×6 solve),
-then a KD-tree build and one k-NN query per iteration, linear in the point count.
+one search for neighbour candidates, then a re-ranking of those candidates every few
+iterations: linear in the point count.
 """
 
 from __future__ import annotations
