@@ -60,7 +60,14 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- each mesh: unit sphere, {cfg['data']['points_per_mesh']} random surface samples, "
         f"{_patching(cfg['data'])}, {cfg['data']['n']} random "
         f"points per cell; input noise σ ~ U[0, {cfg['data']['noise_max']:g}] of the radius, "
-        "random rotation, targets clean",
+        "random rotation, targets clean"
+        + (
+            "; both then turned into the noisy patch's principal frame (normal along z), with a "
+            "random turn about the normal and a random flip of it"
+            if cfg["model"].get("canonical")
+            else ""
+        ),
+        *_loss_line(cfg),
         *_fine_tune(summary, cfg),
         "",
         "## Final losses and validation (patch level, last epoch)",
@@ -111,6 +118,19 @@ def _patching(data: dict) -> str:
         f"~{k} seeds by saliency-weighted Poisson disk + weighted Voronoi cells (ŝ: Eq. 14-15 "
         f"on {scale} points of the clean cloud)"
     )
+
+
+def _loss_line(cfg: dict) -> list[str]:
+    """The card line of the loss when it is more than the paper's."""
+    loss = cfg.get("loss", {})
+    if not loss.get("gamma"):
+        return []
+    return [
+        f"- loss: α·L_r + L_sp + β·L_rep + γ·L_uni with α = {loss.get('alpha')}, "
+        f"β = {loss.get('beta')}, γ = {loss['gamma']}; L_uni = mean over Q' of max(0, h − d)², "
+        f"d the nearest-neighbour distance, h = {loss.get('uni_scale', 1.0)} × the FPS spacing of "
+        "the clean patch"
+    ]
 
 
 def _fine_tune(summary: dict, cfg: dict) -> list[str]:

@@ -95,15 +95,16 @@ def relax(
     )
     # the loop works on coordinate rows (3, M) and (M, k) tables: numpy is several times
     # faster on them than on (M, k, 3) arrays with a trailing axis of 3
-    c0, t0, t1, nrm = (
-        centroid.T.copy(),
-        tangents[:, 0].T.copy(),
-        tangents[:, 1].T.copy(),
-        normal.T.copy(),
-    )
-    cf = coef.T.copy()
-    start = base.T.copy()
+    # float32 in the loop, about the cloud's centre: coordinates are then at most the cloud's
+    # extent, and float32's 1e-7 of it is far below any spacing a cloud of ≤ 1e8 points has
+    f32 = np.float32
+    origin = base.mean(axis=0)
+    c0 = (centroid - origin).T.astype(f32)
+    t0, t1, nrm = (a.T.astype(f32) for a in (tangents[:, 0], tangents[:, 1], normal))
+    cf = coef.T.astype(f32)
+    start = (base - origin).T.astype(f32)
     p = start.copy()
+    s = s.astype(f32)
     limit: np.ndarray | None = None
     # no point ends more than max_shift spacings from its start, so its neighbours stay
     # among the nearest few dozen of its start: they are searched once and re-ranked
@@ -141,4 +142,4 @@ def relax(
         over = norm > limit
         if over.any():
             p[:, over] = start[:, over] + shift[:, over] * (limit[over] / norm[over])
-    return p.T.copy()
+    return p.T.astype(np.float64) + origin

@@ -56,3 +56,14 @@ def test_relax_edge_cases(sphere_cloud):
         relax(sphere_cloud, iterations=-1)
     with pytest.raises(ValueError, match="scale"):
         relax(sphere_cloud, scale=np.zeros(len(sphere_cloud)))
+
+
+def test_relax_works_as_well_far_from_the_origin(sphere_cloud):
+    # the loop runs in float32 about the cloud's centre: a cloud a million units away and a
+    # thousand times larger is relaxed the same, to within float32 chaos
+    near = relax(sphere_cloud, iterations=15, step=0.5)
+    far = relax(sphere_cloud * 1000.0 + 1e6, iterations=15, step=0.5)
+    assert spacing_cv((far - 1e6) / 1000.0) == pytest.approx(spacing_cv(near), rel=0.02)
+    off = np.abs(np.linalg.norm((far - 1e6) / 1000.0, axis=1) - 1.0)
+    spacing = np.median(cKDTree(sphere_cloud).query(sphere_cloud, k=2)[0][:, 1])
+    assert off.max() < 0.3 * spacing
