@@ -34,7 +34,7 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- mode: {meta['mode']}; patch: n = {meta['n']} inputs → m = {meta['m']} outputs",
         f"- inference: T-Softmax at t = {meta['temperature']}, "
         f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
-        f"- patch frame: {meta.get('normalization', 'centre at the seed, unit radius')}",
+        f"- {meta.get('normalization', 'patch frame: centre at the seed, unit radius')}",
         f"- parameters: {meta['parameters']}; {meta['flops_per_patch'] / 1e6:.1f} MFLOP per patch "
         "(matmuls; kNN top-k, gathers and pools not counted)",
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "

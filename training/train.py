@@ -110,7 +110,15 @@ def git_commit() -> str:
         out = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
         )
-        return out.stdout.strip() or "unknown"
+        commit = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        # uncommitted changes to tracked files: the commit alone does not reproduce the run
+        return commit + ("-dirty" if dirty and commit != "unknown" else "")
     except OSError:
         return "unknown"
 
