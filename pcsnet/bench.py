@@ -420,7 +420,8 @@ def run_bench(args) -> None:
             threads=args.threads,
         )
         sections.extend(quality_sections(rows, methods, args.split))
-    if not args.skip_speed:
+    # --rows only rebuilds tables from saved rows: it measures nothing
+    if not args.skip_speed and not getattr(args, "rows", None):
         sizes = args.speed_sizes or [150_000, 1_000_000]
         srows = speed(sizes, methods, log=log, threads=args.threads)
         (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
