@@ -95,20 +95,23 @@ def relax(
     )
     # the loop works on coordinate rows (3, M) and (M, k) tables: numpy is several times
     # faster on them than on (M, k, 3) arrays with a trailing axis of 3
-    # float32 in the loop, about the cloud's centre: coordinates are then at most the cloud's
-    # extent, and float32's 1e-7 of it is far below any spacing a cloud of ≤ 1e8 points has
-    f32 = np.float32
-    origin = base.mean(axis=0)
-    c0 = (centroid - origin).T.astype(f32)
-    t0, t1, nrm = (a.T.astype(f32) for a in (tangents[:, 0], tangents[:, 1], normal))
-    cf = coef.T.astype(f32)
-    start = (base - origin).T.astype(f32)
-    p = start.copy()
-    s = s.astype(f32)
-    limit: np.ndarray | None = None
     # no point ends more than max_shift spacings from its start, so its neighbours stay
     # among the nearest few dozen of its start: they are searched once and re-ranked
-    cand = tree.query(base, k=min(m, _CANDIDATES * neighbours + 1), workers=-1)[1][:, 1:]
+    near_d, cand = tree.query(base, k=min(m, _CANDIDATES * neighbours + 1), workers=-1)
+    cand = cand[:, 1:]
+    # float32 in the loop, about the median point, when its 1e-7 of the extent is far below
+    # the spacing (a far outlier can make the extent 1e12 spacings: then float64)
+    origin = np.median(base, axis=0)
+    extent = float(np.abs(base - origin).max())
+    spacing = float(np.median(near_d[:, 1]))
+    ftype = np.float32 if spacing > 1e-3 * extent else np.float64
+    c0 = (centroid - origin).T.astype(ftype)
+    t0, t1, nrm = (a.T.astype(ftype) for a in (tangents[:, 0], tangents[:, 1], normal))
+    cf = coef.T.astype(ftype)
+    start = (base - origin).T.astype(ftype)
+    p = start.copy()
+    s = s.astype(ftype)
+    limit: np.ndarray | None = None
     for it in range(iterations):
         if it % _REFRESH == 0:  # points move ≤ step·h per iteration: neighbours change slowly
             gap2 = sum((x[:, None] - x.take(cand)) ** 2 for x in p)

@@ -100,3 +100,35 @@ def test_patch_speed_reports_the_floor_ratio():
     assert r["floor_ms"] == pytest.approx(r["flops_per_patch"] / (r["peak_gflops"] * 1e9) * 1e3)
     assert r["ratio_to_floor"] == pytest.approx(r["ms_per_patch"][4] / r["floor_ms"])
     assert "best / floor" in patch_speed_table(r)
+
+
+def test_rows_only_rebuild_tables_and_measure_nothing(tmp_path, monkeypatch):
+    import argparse
+    import json
+
+    data = fake_data(tmp_path)
+    rows = bench.quality(data, "test", ["fps"], [0.01], None, n_input=3000, log=lambda m: None)
+    (tmp_path / "a.json").write_text(json.dumps(rows, default=float))
+
+    def no_speed(*a, **k):
+        raise AssertionError("--rows must not run the speed benchmark")
+
+    monkeypatch.setattr(bench, "speed", no_speed)
+    monkeypatch.setattr(bench, "patch_speed", no_speed)
+    out = tmp_path / "out"
+    args = argparse.Namespace(
+        data=str(data),
+        methods=None,
+        noise=None,
+        out=str(out),
+        split="test",
+        limit=None,
+        speed_sizes=None,
+        skip_speed=False,
+        threads=1,
+        skip_quality=False,
+        rows=[str(tmp_path / "a.json")],
+    )
+    bench.run_bench(args)
+    assert "| fps |" in (out / "bench-test.md").read_text()
+    assert not (out / "bench-speed.json").exists()

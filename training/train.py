@@ -76,6 +76,9 @@ class Config:
             del out["run"]["init_from"]
         if out["run"]["t_start"] == 1.0:
             del out["run"]["t_start"]
+        for key in ("canonical", "share_knn"):  # model options added later, off by default
+            if not out["model"][key]:
+                del out["model"][key]
         if out["loss"]["gamma"] == 0.0:
             del out["loss"]["gamma"], out["loss"]["uni_scale"]
         out["data"] = self.data.to_dict()
