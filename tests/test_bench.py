@@ -103,7 +103,6 @@ def test_patch_speed_reports_the_floor_ratio():
 
 
 def test_rows_only_rebuild_tables_and_measure_nothing(tmp_path, monkeypatch):
-    import argparse
     import json
 
     data = fake_data(tmp_path)
@@ -115,19 +114,21 @@ def test_rows_only_rebuild_tables_and_measure_nothing(tmp_path, monkeypatch):
 
     monkeypatch.setattr(bench, "speed", no_speed)
     monkeypatch.setattr(bench, "patch_speed", no_speed)
+    from pcsnet.cli import _parser
+
     out = tmp_path / "out"
-    args = argparse.Namespace(
-        data=str(data),
-        methods=None,
-        noise=None,
-        out=str(out),
-        split="test",
-        limit=None,
-        speed_sizes=None,
-        skip_speed=False,
-        threads=1,
-        skip_quality=False,
-        rows=[str(tmp_path / "a.json")],
+    args = _parser().parse_args(
+        [
+            "bench",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--split",
+            "test",
+            "--rows",
+            str(tmp_path / "a.json"),
+        ]
     )
     bench.run_bench(args)
     assert "| fps |" in (out / "bench-test.md").read_text()

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
@@ -121,14 +123,26 @@ def read_points_bytes(
     _check_read_params(max_points, min_points, on_nonfinite)
     name = Path(filename).name
     ext = _extension(name, POINT_READ_FORMATS)
-    data = data if isinstance(data, bytes) else bytes(data)
-    try:
-        if len(data) == 0:
-            raise InputError("file is empty")
-        raw = _parse(_POINT_READERS[ext], data, False, max_points)
+    with _named_errors(name):
+        raw = _parse_bytes(data, ext, False, max_points)
         return _finish_points(raw, ext, max_points, min_points, on_nonfinite)
+
+
+@contextmanager
+def _named_errors(name: str) -> Iterator[None]:
+    """Project errors raised inside get the file's name in front of their one line."""
+    try:
+        yield
     except PcsnetError as exc:
         raise type(exc)(f"{name}: {exc}", code=exc.code) from exc
+
+
+def _parse_bytes(data: bytes, ext: str, faces: bool, limit: int | None):
+    """Raw parse of file contents by extension; an empty file is an InputError."""
+    data = data if isinstance(data, bytes) else bytes(data)
+    if len(data) == 0:
+        raise InputError("file is empty")
+    return _parse(_POINT_READERS[ext], data, faces, limit)
 
 
 def read_mesh(
@@ -152,11 +166,8 @@ def read_mesh_bytes(
     _check_read_params(max_vertices, 0, "drop")
     name = Path(filename).name
     ext = _extension(name, MESH_READ_FORMATS)
-    data = data if isinstance(data, bytes) else bytes(data)
-    try:
-        if len(data) == 0:
-            raise InputError("file is empty")
-        raw = _parse(_POINT_READERS[ext], data, True, max_vertices)
+    with _named_errors(name):
+        raw = _parse_bytes(data, ext, True, max_vertices)
         vertices = np.ascontiguousarray(raw.points, dtype=np.float64)
         _check_max(vertices.shape[0], max_vertices)
         if not np.isfinite(vertices).all():
@@ -164,8 +175,6 @@ def read_mesh_bytes(
         if raw.faces is None or raw.faces[1].size == 0:
             raise InputError("file has no faces")
         return vertices, _fan_triangulate(*raw.faces, vertices.shape[0])
-    except PcsnetError as exc:
-        raise type(exc)(f"{name}: {exc}", code=exc.code) from exc
 
 
 def write_points(
