@@ -140,12 +140,18 @@ def test_uniformity_loss_matches_naive_twin_and_only_acts_on_short_spacings():
     g = torch.Generator().manual_seed(1)
     q = torch.randn(2, 7, 3, generator=g, dtype=torch.float64)
     h = torch.tensor([0.8, 1.5], dtype=torch.float64)
-    naive = 0.0
+    naive = naive2 = 0.0
     for b in range(2):
         for i in range(7):
             d = min(float(((q[b, i] - q[b, j]) ** 2).sum()) ** 0.5 for j in range(7) if j != i)
             naive += max(0.0, float(h[b]) - d) ** 2
+            naive2 += (float(h[b]) - d) ** 2
     assert losses.uniformity_loss(q, h).item() == pytest.approx(naive / 14, rel=1e-6)
+    # two-sided: long spacings count too
+    assert losses.uniformity_loss(q, h, two_sided=True).item() == pytest.approx(
+        naive2 / 14, rel=1e-6
+    )
+    assert naive2 > naive
     grid = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="ij"), -1)
     grid = torch.cat([grid.reshape(1, 16, 2), torch.zeros(1, 16, 1)], -1).double()
     assert losses.uniformity_loss(grid, torch.tensor([1.0])).item() == pytest.approx(0, abs=1e-10)
@@ -171,3 +177,45 @@ def test_canonical_augment_puts_the_normal_on_z_on_both_sides():
     assert np.allclose(noisy, target, atol=1e-6)  # no noise: same frame on both sides
     a, b = augment(clean, np.ones(3, np.float32), 0.0, np.random.default_rng(1))
     assert np.abs(b[..., 2]).max() > 0.1  # without it the sheet keeps a random tilt
+
+
+def test_edge_blocks_and_score_head_match_a_naive_twin():
+    """The graph-friendly forms (projections before the gather, neighbour-major edges, the
+    score head's split first layer) compute the MPU dense block and score(cat(F, max F))."""
+    torch.manual_seed(3)
+    net = PCSNet(TINY).double().eval()
+    x = torch.randn(2, 64, 3, dtype=torch.float64)
+    block = net.f.blocks[0]
+    feat = torch.relu(net.f.stem(x))
+    k = TINY.k
+    nn_idx = torch.cdist(feat, feat).argsort(-1)[..., :k]  # brute-force kNN in feature space
+    want = torch.zeros(2, 64, feat.shape[-1] + TINY.layers * TINY.growth, dtype=torch.float64)
+    for b in range(2):
+        for i in range(64):
+            grown = []  # per-edge outputs of each layer, (k, g)
+            for lay in range(TINY.layers):
+                nb = feat[b, nn_idx[b, i]]
+                z = block.center[lay](feat[b, i]).expand(k, -1) + block.neigh[lay](nb)
+                if grown:
+                    z = z + block.dense[lay - 1](torch.cat(grown, -1))
+                grown.append(torch.relu(z))
+            want[b, i] = torch.cat([feat[b, i], *(h.amax(0) for h in grown)])
+    with torch.no_grad():
+        torch.testing.assert_close(block(feat), want)
+        f = net.f(x)
+        glob = f.amax(1, keepdim=True).expand_as(f)
+        logits = net.score(torch.cat([f, glob], -1)).transpose(1, 2)
+        torch.testing.assert_close(
+            net.sampling_matrix(f, 0.5, False), torch.softmax(logits / 0.5, -1)
+        )
+
+
+def test_neighbor_rows_are_the_knn_in_neighbour_major_order():
+    from training.model import neighbor_rows
+
+    x = torch.randn(3, 40, 5, dtype=torch.float64)
+    rows = neighbor_rows(x, 6).view(3, 6, 40)
+    ref = torch.cdist(x, x).argsort(-1)[..., :6]
+    for b in range(3):
+        got = torch.sort(rows[b].t() - b * 40, -1).values  # (40, 6) local indices
+        assert torch.equal(got, torch.sort(ref[b], -1).values)

@@ -58,14 +58,19 @@ def fps_spacing(clean: torch.Tensor, m: int) -> torch.Tensor:
         return dd.masked_fill(eye, float("inf")).amin(dim=2).sqrt().mean(dim=1)
 
 
-def uniformity_loss(q: torch.Tensor, spacing: torch.Tensor) -> torch.Tensor:
+def uniformity_loss(
+    q: torch.Tensor, spacing: torch.Tensor, two_sided: bool = False
+) -> torch.Tensor:
     """Mean over Q' of max(0, h − d)², d the distance to the nearest other output point and
     ``spacing : (B,)`` the target h. Unlike L_rep (whose pull grows with d) it acts only on
-    spacings shorter than h, and hardest on the shortest."""
+    spacings shorter than h, and hardest on the shortest. ``two_sided``: (h − d)², which
+    also pulls in points whose nearest neighbour is farther than h (the spread of d around
+    h, the spacing's variance when h is its mean)."""
     d = sq_dist(q, q)
     eye = torch.eye(q.shape[1], dtype=torch.bool, device=q.device).unsqueeze(0)
     d = torch.sqrt(d.masked_fill(eye, float("inf")).amin(dim=2) + 1e-12)
-    return (torch.relu(spacing.unsqueeze(1) - d) ** 2).mean()
+    gap = spacing.unsqueeze(1) - d
+    return (gap**2 if two_sided else torch.relu(gap) ** 2).mean()
 
 
 def total_loss(
@@ -77,16 +82,18 @@ def total_loss(
     weight: torch.Tensor | None = None,
     gamma: float = 0.0,
     uni_scale: float = 1.0,
+    uni_two_sided: bool = False,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L = α·L_r + L_sp + β·L_rep (Eq. 9), plus γ·L_uni when ``gamma`` > 0 (target spacing
-    ``uni_scale`` × the FPS spacing of the clean patch); returns the loss and its terms."""
+    ``uni_scale`` × the FPS spacing of the clean patch, one- or two-sided: see
+    :func:`uniformity_loss`); returns the loss and its terms."""
     lr = reconstruction_loss(q, clean)
     lsp = spread_loss(q, clean, weight)
     lrep = repulsion_loss(q, rep_radius)
     loss = alpha * lr + lsp + beta * lrep
     terms = {"l_r": lr.item(), "l_sp": lsp.item(), "l_rep": lrep.item()}
     if gamma > 0:
-        luni = uniformity_loss(q, uni_scale * fps_spacing(clean, q.shape[1]))
+        luni = uniformity_loss(q, uni_scale * fps_spacing(clean, q.shape[1]), uni_two_sided)
         loss = loss + gamma * luni
         terms["l_uni"] = luni.item()
     return loss, {"loss": loss.item(), **terms}

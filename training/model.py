@@ -38,8 +38,10 @@ class ModelConfig:
         return asdict(self)
 
 
-def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)`` (itself first).
+def knn_indices(x: torch.Tensor, k: int, sort: bool = True) -> torch.Tensor:
+    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)``; with ``sort``
+    they are nearest first (itself first), without it in no particular order (a cheaper
+    top-k: the network pools over neighbours, so their order does not matter).
 
     Distances are computed in float64: the |a|² − 2a·b + |b|² form loses digits to
     cancellation in float32, and near-ties then break differently in torch and onnxruntime.
@@ -47,22 +49,35 @@ def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
     the row, so it is left out (one n×n add fewer).
     """
     x = x.double()
-    sq = (x * x).sum(-1)
-    d = torch.bmm(x * -2.0, x.transpose(1, 2)) + sq.unsqueeze(1)
-    return torch.topk(d, k, dim=-1, largest=False, sorted=True).indices
+    sq = (x * x).sum(-1, keepdim=True)
+    # [x_i, 1]·[−2x_j, |x_j|²] in one matmul: adding |x_j|² over the rows as a separate
+    # broadcast costs onnxruntime more than the matmul itself
+    ones = torch.ones_like(sq)
+    d = torch.bmm(torch.cat([x, ones], -1), torch.cat([x * -2.0, sq], -1).transpose(1, 2))
+    return torch.topk(d, k, dim=-1, largest=False, sorted=sort).indices
 
 
-def gather_neighbors(feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``feat : (B, n, C)``, ``idx : (B, n, k)`` → ``(B, n, k, C)``.
+def neighbor_rows(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Flat row numbers ``(B·k·n,)`` of the k nearest neighbours of each row of
+    ``x : (B, n, C)`` in the ``(B·n, C)`` table of a per-point tensor, neighbour-major:
+    entry ``(b, j, i)`` is the j-th neighbour of point i of patch b. Computed once per kNN
+    and shared by every gather that uses it."""
+    b, n, _ = x.shape
+    idx = knn_indices(x, k, sort=False).transpose(1, 2)  # (B, k, n)
+    offset = (torch.arange(b, device=x.device) * n).view(-1, 1, 1)
+    return (idx + offset).reshape(-1)
 
-    Rows are taken from the flattened ``(B·n, C)`` table with batch-offset indices: one
-    Gather in ONNX, where an index expanded to C channels costs an Expand plus a
-    GatherElements over B·n·k·C entries (a quarter of the inference time)."""
-    b, n, k = idx.shape
-    c = feat.shape[-1]
-    offset = (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
-    rows = (idx + offset).reshape(b * n * k)
-    return feat.reshape(b * n, c).index_select(0, rows).reshape(b, n, k, c)
+
+def gather_neighbors(feat: torch.Tensor, rows: torch.Tensor, k: int) -> torch.Tensor:
+    """``feat : (B, n, C)``, ``rows`` from :func:`neighbor_rows` → edge tensor
+    ``(B, k, n, C)`` (neighbour axis before the point axis).
+
+    One Gather from the flattened table; the neighbour-major layout makes the per-point
+    terms that are added to every edge a broadcast over an outer axis, and the pooling a
+    reduction over an outer axis, both of which onnxruntime runs at the speed of a plain
+    elementwise pass (a broadcast over the inner neighbour axis is several times slower)."""
+    n, c = feat.shape[1], feat.shape[2]
+    return feat.reshape(-1, c).index_select(0, rows).reshape(-1, k, n, c)
 
 
 class DenseEdgeBlock(nn.Module):
@@ -78,24 +93,25 @@ class DenseEdgeBlock(nn.Module):
             nn.Linear(i * growth, growth, bias=False) for i in range(1, layers)
         )
 
-    def forward(self, x: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
-        if idx is None:
-            idx = knn_indices(x, min(self.k, x.shape[1]))
+    def forward(
+        self, x: torch.Tensor, rows: torch.Tensor | None = None, k: int | None = None
+    ) -> torch.Tensor:
+        if rows is None:
+            k = min(self.k, x.shape[1])
+            rows = neighbor_rows(x, k)
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
-            nb = gather_neighbors(wn(x), idx)
-            # the centre term expanded to the edge tensor's shape: onnxruntime adds equal
-            # shapes several times faster than it broadcasts over the neighbour axis
-            z = nb + wc(x).unsqueeze(2).expand_as(nb)
+            # edge (b, j, i) = W_n·x_nb(j) + W_c·x_i: the centre term broadcast over j
+            z = gather_neighbors(wn(x), rows, k) + wc(x).unsqueeze(1)
             if grown:
                 # dense[i-1] applied to cat(grown), one column slice per earlier layer: the
-                # same sum without building the (B, n, k, i·g) concatenation
+                # same sum without building the (B, k, n, i·g) concatenation
                 w = self.dense[i - 1].weight
                 g = w.shape[0]
                 for j, prev in enumerate(grown):
                     z = z + torch.nn.functional.linear(prev, w[:, j * g : (j + 1) * g])
             grown.append(torch.relu(z))
-        return torch.cat([x, *(h.amax(dim=2) for h in grown)], dim=-1)
+        return torch.cat([x, *(h.amax(dim=1) for h in grown)], dim=-1)
 
 
 class FeatureExtractor(nn.Module):
@@ -123,10 +139,11 @@ class FeatureExtractor(nn.Module):
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.stem(pts))
         outs = [x]
-        idx = knn_indices(x, min(self.k, x.shape[1])) if self.share_knn else None
+        k = min(self.k, x.shape[1])
+        rows = neighbor_rows(x, k) if self.share_knn else None
         for b, block in enumerate(self.blocks):
             inp = x if b == 0 else torch.relu(self.compress[b - 1](x))
-            x = block(inp, idx)
+            x = block(inp, rows, k)
             outs.append(x)
         return torch.cat(outs, dim=-1)
 
@@ -163,8 +180,15 @@ class PCSNet(nn.Module):
     def sampling_matrix(
         self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool
     ) -> torch.Tensor:
-        glob = feat.amax(dim=1, keepdim=True).expand_as(feat)
-        logits = self.score(torch.cat([feat, glob], dim=-1)).transpose(1, 2)  # (B, m, n)
+        # score(cat(F, max F)) with its first layer split, W·[f_i, g] + b = W_f·f_i + (W_g·g + b):
+        # the global half is one row per patch instead of one per point
+        c = feat.shape[-1]
+        first = self.score[0]
+        glob = feat.amax(dim=1, keepdim=True)
+        hidden = torch.nn.functional.linear(feat, first.weight[:, :c]) + torch.nn.functional.linear(
+            glob, first.weight[:, c:], first.bias
+        )
+        logits = self.score[2:](torch.relu(hidden)).transpose(1, 2)  # (B, m, n)
         if hard:
             arg = logits.argmax(dim=-1)
             return torch.nn.functional.one_hot(arg, logits.shape[-1]).to(feat.dtype)
@@ -175,8 +199,10 @@ class PCSNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         feat = self.f(pts)  # F1 = F2 = f(P')
         s = self.sampling_matrix(feat, t, hard)
-        r = torch.bmm(s, pts)  # Eq. 3: R' = S P'
-        fused = torch.cat([torch.bmm(s, feat), self.f(r)], dim=-1)  # Eq. 7
+        # Eq. 3 (R' = S P') and S·F2 of Eq. 7 in one matmul
+        sp = torch.bmm(s, torch.cat([pts, feat], dim=-1))
+        r, sf = sp[..., :3], sp[..., 3:]
+        fused = torch.cat([sf, self.f(r)], dim=-1)  # Eq. 7
         q = r + self.offset(fused)  # Eq. 8
         return q, r, s
 

@@ -59,6 +59,7 @@ class LossConfig:
     saliency_weighted: bool = False  # adaptive mode: L_sp → L_s (Eq. 13)
     gamma: float = 0.0  # weight of the uniformity loss (0: the paper's loss alone)
     uni_scale: float = 1.0  # its target spacing, in units of the clean patch's FPS spacing
+    uni_two_sided: bool = False  # (h − d)² instead of max(0, h − d)²
 
 
 @dataclass
@@ -80,7 +81,9 @@ class Config:
             if not out["model"][key]:
                 del out["model"][key]
         if out["loss"]["gamma"] == 0.0:
-            del out["loss"]["gamma"], out["loss"]["uni_scale"]
+            del out["loss"]["gamma"], out["loss"]["uni_scale"], out["loss"]["uni_two_sided"]
+        elif not out["loss"]["uni_two_sided"]:
+            del out["loss"]["uni_two_sided"]
         out["data"] = self.data.to_dict()
         return {k: out[k] for k in ("run", "model", "data", "loss")}
 
@@ -342,6 +345,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             w,
             gamma=cfg.loss.gamma,
             uni_scale=cfg.loss.uni_scale,
+            uni_two_sided=cfg.loss.uni_two_sided,
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()
