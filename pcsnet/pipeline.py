@@ -275,7 +275,7 @@ def _network(
         if radii is not None:  # adaptive: keep each patch's wanted spacing
             cell = voronoi_assign_weighted(merged, unit[seeds], radii)
             scale = radii[cell] / float(np.median(radii))
-        merged = relax(merged, iterations=params.relax, scale=scale)
+        merged = relax(merged, iterations=params.relax, scale=scale, workers=params.threads)
         timings["relax"] = time.perf_counter() - t
     meta.update(
         {

@@ -13,6 +13,10 @@ iterations: linear in the point count.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -21,16 +25,17 @@ from pcsnet.sampling import as_points
 _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
 _CANDIDATES = 3  # neighbour candidates per point, in multiples of ``neighbours``
+_MIN_ROWS_PER_LANE = 4096  # below this a worker thread costs more than it saves
 
 
-def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int):
+def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, workers: int):
     """Quadratic height fields of the k surface points nearest each row of ``at : (M, 3)``:
     the frame (centroid ``(M, 3)``, tangents ``(M, 2, 3)``, normal ``(M, 3)``, from PCA) and
     the coefficients ``(M, 6)`` of h = a·u² + b·uv + c·v² + d·u + e·v + f in it (least
     squares with a small ridge on the quadratic terms, so flat or sparse supports stay
     planar). A plane alone sits inside a curved surface by the sagitta of its support, which
     is large when the cloud is coarse; the quadratic term removes that bias."""
-    idx = tree.query(at, k=k, workers=-1)[1]
+    idx = tree.query(at, k=k, workers=workers)[1]
     nb = surface[idx]
     centroid = nb.mean(axis=1)
     centered = nb - centroid[:, None, :]
@@ -65,6 +70,7 @@ def relax(
     surface_k: int = 12,
     scale: np.ndarray | None = None,
     max_shift: float = 1.0,
+    workers: int = 0,
 ) -> np.ndarray:
     """Relaxed copy ``(M, 3) float64`` of ``points : (M, 3)``.
 
@@ -73,7 +79,8 @@ def relax(
     the local surface a point is projected back onto; ``max_shift``: the farthest a point may
     end from its start, in median spacings. ``scale : (M,)`` (> 0), when given, is
     the wanted relative spacing of each point (adaptive mode): distances are measured in
-    units of it, so dense regions stay dense. Deterministic; ``iterations = 0`` returns a
+    units of it, so dense regions stay dense. ``workers``: threads for the iterations (0: one
+    per core); the result does not depend on it. Deterministic; ``iterations = 0`` returns a
     copy.
     """
     base = as_points(points).astype(np.float64)
@@ -85,11 +92,30 @@ def relax(
     s = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     if s.shape != (m,) or not np.all(s > 0):
         raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
+    lanes = max(1, min(workers or os.cpu_count() or 1, m // _MIN_ROWS_PER_LANE))
+    with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-relax") as pool:
+        return _relax(
+            base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes
+        )
+
+
+def _relax(base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes):
+    """The body of :func:`relax`, its row blocks run by ``lanes`` threads of ``pool``."""
+    m = len(base)
+
+    def run(fn, items) -> list:
+        return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
+
     tree = cKDTree(base)
-    # fitted in chunks: the (chunk, k, 6) design matrices stay ~100 MB at any cloud size
-    parts = [
-        _local_surfaces(base, tree, base[lo : lo + _CHUNK], surface_k) for lo in range(0, m, _CHUNK)
-    ]
+    # fitted in chunks, one per lane at least: the (chunk, k, 6) design matrices stay
+    # ~100 MB at any cloud size
+    size = min(_CHUNK, -(-m // lanes))
+    parts = run(
+        lambda lo: _local_surfaces(
+            base, tree, base[lo : lo + size], surface_k, 1 if lanes > 1 else -1
+        ),
+        range(0, m, size),
+    )
     centroid, tangents, normal, coef = (
         np.concatenate([part[i] for part in parts]) for i in range(4)
     )
@@ -109,40 +135,69 @@ def relax(
     t0, t1, nrm = (a.T.astype(ftype) for a in (tangents[:, 0], tangents[:, 1], normal))
     cf = coef.T.astype(ftype)
     start = (base - origin).T.astype(ftype)
-    p = start.copy()
     s = s.astype(ftype)
-    limit: np.ndarray | None = None
-    for it in range(iterations):
-        if it % _REFRESH == 0:  # points move ≤ step·h per iteration: neighbours change slowly
-            gap2 = sum((x[:, None] - x.take(cand)) ** 2 for x in p)
+    # the rows are cut into one block per worker; a block's step reads every row's position
+    # of the last iteration and writes its own rows of the next, so the blocks only meet at
+    # the global median spacing h: same arithmetic per row as one block, bit for bit
+    cuts = np.linspace(0, m, lanes + 1).astype(int)
+    blocks = [slice(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
+    p = start.copy()
+    nxt = np.empty_like(p)
+    idx = np.empty((m, neighbours), dtype=np.intp)
+    away: list = [None] * lanes
+    limit = np.empty(m, dtype=ftype)
+
+    def near_step(i: int, refresh: bool) -> np.ndarray:
+        """Neighbour offsets and distances of block i; returns its nearest-neighbour
+        distances (in units of the wanted spacing)."""
+        r = blocks[i]
+        if refresh:  # points move ≤ step·h per iteration: neighbours change slowly
+            c = cand[r]
+            gap2 = sum((x[r, None] - x.take(c)) ** 2 for x in p)
             near = np.argpartition(gap2, neighbours - 1, axis=1)[:, :neighbours]
-            idx = np.take_along_axis(cand, near, axis=1)
-        away = [x[:, None] - x.take(idx) for x in p]  # (M, k) per coordinate
-        d = np.sqrt(away[0] ** 2 + away[1] ** 2 + away[2] ** 2)
-        rel = d if scale is None else d / s[:, None]  # in units of the wanted local spacing
-        h = float(np.median(rel.min(axis=1)))
-        if h <= 0:
-            break
+            idx[r] = np.take_along_axis(c, near, axis=1)
+        ix = idx[r]
+        off = [x[r, None] - x.take(ix) for x in p]  # (rows, k) per coordinate
+        d = np.sqrt(off[0] ** 2 + off[1] ** 2 + off[2] ** 2)
+        rel = d if scale is None else d / s[r, None]
+        away[i] = (off, d, rel)
+        return rel.min(axis=1)
+
+    def move_step(i: int, h: float, first: bool) -> None:
+        r = blocks[i]
+        off, d, rel = away[i]
         w = np.exp(-((rel / h) ** 2))
         # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
         wn = w / np.maximum(d, 1e-12)
         wsum = np.maximum(w.sum(axis=1), 1e-12)
-        push = np.stack([(wn * a).sum(axis=1) / wsum for a in away])
+        push = np.stack([(wn * a).sum(axis=1) / wsum for a in off])
         # each point keeps the local surface fitted around its start: max_shift keeps it
         # inside that support, and one fit per point (not per iteration) is most of the cost
-        push -= (push * nrm).sum(axis=0) * nrm
-        moved = p + (step * h) * s * push - c0
-        u = (moved * t0).sum(axis=0)
-        v = (moved * t1).sum(axis=0)
-        height = cf[0] * u * u + cf[1] * u * v + cf[2] * v * v + cf[3] * u + cf[4] * v + cf[5]
-        p = c0 + u * t0 + v * t1 + height * nrm
-        if limit is None:
-            limit = max_shift * h * s  # in the spacing of the first iteration
+        n_r, c_r, a_r, b_r, f_r = nrm[:, r], c0[:, r], t0[:, r], t1[:, r], cf[:, r]
+        push -= (push * n_r).sum(axis=0) * n_r
+        moved = p[:, r] + (step * h) * s[r] * push - c_r
+        u = (moved * a_r).sum(axis=0)
+        v = (moved * b_r).sum(axis=0)
+        height = f_r[0] * u * u + f_r[1] * u * v + f_r[2] * v * v + f_r[3] * u + f_r[4] * v
+        height += f_r[5]
+        q = c_r + u * a_r + v * b_r + height * n_r
+        if first:
+            limit[r] = max_shift * h * s[r]  # in the spacing of the first iteration
         # no point wanders more than max_shift spacings from where it started: relaxation
         # evens out the spacing locally, it must not drain thin parts or round off ends
-        shift = p - start
+        shift = q - start[:, r]
         norm = np.sqrt((shift * shift).sum(axis=0))
-        over = norm > limit
+        over = norm > limit[r]
         if over.any():
-            p[:, over] = start[:, over] + shift[:, over] * (limit[over] / norm[over])
+            q[:, over] = start[:, r][:, over] + shift[:, over] * (limit[r][over] / norm[over])
+        nxt[:, r] = q
+
+    for it in range(iterations):
+        refresh = it % _REFRESH == 0
+        mins = run(partial(near_step, refresh=refresh), range(lanes))
+        h = float(np.median(np.concatenate(mins)))
+        if h <= 0:
+            break
+        run(partial(move_step, h=h, first=it == 0), range(lanes))
+        p, nxt = nxt, p
     return p.T.astype(np.float64) + origin

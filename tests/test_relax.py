@@ -67,3 +67,14 @@ def test_relax_works_as_well_far_from_the_origin(sphere_cloud):
     off = np.abs(np.linalg.norm((far - 1e6) / 1000.0, axis=1) - 1.0)
     spacing = np.median(cKDTree(sphere_cloud).query(sphere_cloud, k=2)[0][:, 1])
     assert off.max() < 0.3 * spacing
+
+
+def test_relax_result_does_not_depend_on_the_worker_count():
+    mesh = trimesh.creation.icosphere(subdivisions=5)
+    pts = sample_surface(mesh.vertices, mesh.faces, 9000, seed=1)[0]  # two row blocks of 4500
+    scale = np.random.default_rng(2).uniform(0.7, 1.4, len(pts))
+    for sc in (None, scale):
+        one = relax(pts, iterations=4, scale=sc, workers=1)
+        np.testing.assert_array_equal(one, relax(pts, iterations=4, scale=sc, workers=2))
+        np.testing.assert_array_equal(one, relax(pts, iterations=4, scale=sc, workers=3))
+        assert not np.array_equal(one, pts)
