@@ -53,6 +53,12 @@ class PatchModel:
         with ``frame = principal`` in its metadata gets each patch turned into its principal
         frame, and its outputs turned back.
         """
+        x, rot = self.prepare(patches, output)
+        return self.finish(self.run_prepared(x, output), rot)
+
+    def prepare(self, patches: np.ndarray, output: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """Checked float32 copy of ``patches`` in the frame the graph wants, and the rotations
+        that :meth:`finish` undoes (None for a seed-frame model)."""
         if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
             raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
         names = [o.name for o in self.session.get_outputs()]
@@ -60,17 +66,24 @@ class PatchModel:
             raise ModelError(
                 f"model {self.path.name} has no output {output!r} ({', '.join(names)})"
             )
+        x = patches.astype(np.float32)
+        if self.meta.get("frame") != "principal" or not len(x):
+            return x, None
+        rot = canonical_rotations(x)
+        return to_canonical(x, rot).astype(np.float32), rot
+
+    def run_prepared(self, x: np.ndarray, output: str) -> np.ndarray:
+        """The graph alone on prepared patches, in batches of :meth:`batch_size`."""
         step = self.batch_size()
-        outs = []
-        principal = self.meta.get("frame") == "principal"
-        for lo in range(0, len(patches), step):
-            x = patches[lo : lo + step].astype(np.float32)
-            rot = canonical_rotations(x) if principal else None
-            if rot is not None:
-                x = to_canonical(x, rot)
-            y = self.session.run([output], {"points": x})[0]
-            outs.append(y if rot is None else from_canonical(y, rot).astype(np.float32))
-        return np.concatenate(outs)
+        outs = [
+            self.session.run([output], {"points": x[lo : lo + step]})[0]
+            for lo in range(0, len(x), step)
+        ]
+        return np.concatenate(outs) if outs else np.empty((0, self.m, 3), np.float32)
+
+    @staticmethod
+    def finish(y: np.ndarray, rot: np.ndarray | None) -> np.ndarray:
+        return y if rot is None else from_canonical(y, rot).astype(np.float32)
 
 
 _CACHE: dict[tuple[str, int], PatchModel] = {}
@@ -95,22 +108,24 @@ def run_lanes(
     input order; ``progress(done_fraction)`` is called as batches finish."""
     from concurrent.futures import ThreadPoolExecutor
 
-    chunks = [patches[lo : lo + LANE_BATCH] for lo in range(0, len(patches), LANE_BATCH)]
+    # the frame turns are done once for all patches: the lanes run the graph alone
+    x, rot = model.prepare(patches, output)
+    chunks = [x[lo : lo + LANE_BATCH] for lo in range(0, len(x), LANE_BATCH)]
+    outs = []
     if lanes <= 1 or len(chunks) <= 1:
-        outs = []
         for i, c in enumerate(chunks):
-            outs.append(model.run(c, output))
+            outs.append(model.run_prepared(c, output))
             if progress:
                 progress((i + 1) / len(chunks))
-        return np.concatenate(outs) if outs else np.empty((0, model.m, 3), np.float32)
-    with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-lane") as pool:
-        futures = [pool.submit(model.run, c, output) for c in chunks]
-        outs = []
-        for i, f in enumerate(futures):
-            outs.append(f.result())
-            if progress:
-                progress((i + 1) / len(chunks))
-    return np.concatenate(outs)
+    else:
+        with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-lane") as pool:
+            futures = [pool.submit(model.run_prepared, c, output) for c in chunks]
+            for i, f in enumerate(futures):
+                outs.append(f.result())
+                if progress:
+                    progress((i + 1) / len(chunks))
+    y = np.concatenate(outs) if outs else np.empty((0, model.m, 3), np.float32)
+    return model.finish(y, rot)
 
 
 def open_session(path: Path, threads: int = 0, what: str = "model") -> tuple[object, dict]:
