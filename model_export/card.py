@@ -125,9 +125,10 @@ def _loss_line(cfg: dict) -> list[str]:
     loss = cfg.get("loss", {})
     if not loss.get("gamma"):
         return []
+    term = "(h − d)²" if loss.get("uni_two_sided") else "max(0, h − d)²"
     return [
         f"- loss: α·L_r + L_sp + β·L_rep + γ·L_uni with α = {loss.get('alpha')}, "
-        f"β = {loss.get('beta')}, γ = {loss['gamma']}; L_uni = mean over Q' of max(0, h − d)², "
+        f"β = {loss.get('beta')}, γ = {loss['gamma']}; L_uni = mean over Q' of {term}, "
         f"d the nearest-neighbour distance, h = {loss.get('uni_scale', 1.0)} × the FPS spacing of "
         "the clean patch"
     ]
