@@ -40,7 +40,8 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
         f"- trained from commit `{summary['commit']}` with "
-        f"`python -m training train --config training/configs/{cfg['run']['name']}.toml`",
+        "`python -m training train --config "
+        f"{summary.get('config_file') or 'training/configs/' + cfg['run']['name'] + '.toml'}`",
         f"- steps: {summary['steps']} (batch {cfg['run']['batch_size']}), training wall time "
         f"{summary['train_seconds'] / 60:.1f} min + {summary['prep_seconds']:.0f} s data prep, "
         f"{summary['device']}, {summary['threads']} thread(s)",

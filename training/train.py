@@ -68,6 +68,9 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    # the TOML file it was read from, relative to the repository root when inside it (not part
+    # of the configuration: recorded in the run summary for the model card)
+    source: str = field(default="", compare=False)
 
     def to_dict(self) -> dict:
         """All sections as dicts. Fields added after the uniform model was trained are left
@@ -108,6 +111,8 @@ def load_config(path: str | Path) -> Config:
     )
     if cfg.data.n != cfg.model.n:
         raise ValueError(f"data.n ({cfg.data.n}) must equal model.n ({cfg.model.n})")
+    p = Path(path).resolve()
+    cfg.source = str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
     return cfg
 
 
@@ -417,6 +422,7 @@ def run_summary(
         "val_meshes": val_set.names,
         "final": rows[-1] if rows else {},
         "config": cfg.to_dict(),
+        **({"config_file": cfg.source} if cfg.source else {}),
         "commit": commit,
         "device": device,
         "threads": torch.get_num_threads(),
