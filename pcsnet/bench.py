@@ -137,9 +137,18 @@ def quality(
     return rows
 
 
-def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> list[dict]:
+def speed(
+    sizes: list[int],
+    methods: list[str],
+    log=print,
+    threads: int = 0,
+    repeats: int = 1,
+    repeat_up_to: int = 200_000,
+) -> list[dict]:
     """Per-stage seconds for each method on a torus cloud of each size (→ 10%), read and
-    write through real files included."""
+    write through real files included. Clouds of at most ``repeat_up_to`` points are run
+    ``repeats`` times, the methods taking turns (rows carry ``repeat``): single runs on this
+    machine spread by ±10%."""
     import trimesh
 
     from pcsnet.io import read_points, write_mesh, write_points
@@ -152,9 +161,15 @@ def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> 
             pts += np.random.default_rng(0).normal(0, 0.005, pts.shape)
             src = Path(tmp) / f"in{n}.ply"
             write_points(src, pts)
-            for method in methods:
+            runs = [
+                (rep, method)
+                for rep in range(repeats if n <= repeat_up_to else 1)
+                for method in methods
+            ]
+            for rep, method in runs:
                 if method in ("wlop", "ms") and n > 1_000_000:
-                    rows.append({"n": n, "method": method, "skipped": "slower than the budget"})
+                    if rep == 0:
+                        rows.append({"n": n, "method": method, "skipped": "slower than the budget"})
                     continue
                 t = time.perf_counter()
                 cloud = read_points(src).points
@@ -169,7 +184,8 @@ def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> 
                 if mf is not None:
                     write_mesh(Path(tmp) / "out_mesh.ply", mv, mf)
                 write_s = time.perf_counter() - t
-                row = {"n": n, "method": method, "read": read_s, "write": write_s, **timings}
+                row = {"n": n, "method": method, "repeat": rep, "read": read_s, "write": write_s}
+                row.update(timings)
                 row["end_to_end"] = read_s + timings["total"] + write_s
                 rows.append(row)
                 log(
@@ -181,7 +197,8 @@ def speed(sizes: list[int], methods: list[str], log=print, threads: int = 0) -> 
 
 def matmul_peak(size: int = 1024, repeats: int = 10) -> float:
     """FLOP/s of one onnxruntime thread on a float32 ``size``³ MatMul (the engine and the
-    core that run the model): the compute-floor rate of :func:`patch_speed`."""
+    core that run the model), best of ``repeats``: the compute-floor rate of
+    :func:`patch_speed`."""
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
@@ -231,7 +248,10 @@ def patch_speed(
                 model.run(batch[lo : lo + b])
             best = min(best, (time.perf_counter() - t) / len(batch))
         per[b] = best * 1e3
-    peak = matmul_peak()
+    # the floor takes the best rate this engine reaches on a square MatMul (512³ runs faster
+    # than 1024³ here: it stays in cache): the highest rate gives the lowest, strictest floor
+    peaks = {size: matmul_peak(size, repeats) for size, repeats in ((512, 40), (1024, 10))}
+    peak = max(peaks.values())
     flops = float(model.meta.get("flops_per_patch", 0))
     floor_ms = flops / peak * 1e3
     best_ms = min(per.values())
@@ -239,6 +259,7 @@ def patch_speed(
         "model": model.path.name,
         "flops_per_patch": flops,
         "peak_gflops": peak / 1e9,
+        "peak_gflops_by_size": {size: rate / 1e9 for size, rate in peaks.items()},
         "floor_ms": floor_ms,
         "ms_per_patch": per,
         "ratio_to_floor": best_ms / floor_ms if floor_ms > 0 else float("nan"),
@@ -342,17 +363,59 @@ def speed_table(rows: list[dict]) -> str:
         "write",
         "end_to_end",
     ]
-    out = ["| N → M | method | " + " | ".join(stages) + " |", "|" + "---|" * (len(stages) + 2)]
-    for r in rows:
+    out = [
+        "| N → M | method | runs | " + " | ".join(stages) + " | end_to_end min–max |",
+        "|" + "---|" * (len(stages) + 4),
+    ]
+    for r in speed_medians(rows):
         if "skipped" in r:
             out.append(f"| {r['n']} → {r['n'] // 10} | {r['method']} | skipped: {r['skipped']} |")
             continue
         out.append(
-            f"| {r['n']} → {r['n'] // 10} | {r['method']} | "
+            f"| {r['n']} → {r['n'] // 10} | {r['method']} | {r['runs']} | "
             + " | ".join(_fmt(float(r[s])) if s in r else "" for s in stages)
-            + " |"
+            + f" | {_fmt(r['end_to_end_min'])}–{_fmt(r['end_to_end_max'])} |"
         )
     return "\n".join(out)
+
+
+def speed_medians(rows: list[dict]) -> list[dict]:
+    """One row per (size, method) of :func:`speed`'s rows: the median of each stage over the
+    repeats, the run count and the end-to-end range, in first-seen order."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["n"], r["method"]), []).append(r)
+    out = []
+    for (n, method), rs in groups.items():
+        ok = [r for r in rs if "skipped" not in r]
+        if not ok:
+            out.append(rs[0])
+            continue
+        keys = [k for k in ok[0] if isinstance(ok[0][k], float)]
+        med = {k: float(np.median([r[k] for r in ok if k in r])) for k in keys}
+        ends = [r["end_to_end"] for r in ok]
+        out.append(
+            {"n": n, "method": method, "runs": len(ok), **med}
+            | {"end_to_end_min": min(ends), "end_to_end_max": max(ends)}
+        )
+    return out
+
+
+def speed_ratios(rows: list[dict], method: str = "pcsnet") -> str:
+    """Lines with ``method``'s median end-to-end time over each other method's, per size."""
+    med = {(r["n"], r["method"]): r for r in speed_medians(rows) if "skipped" not in r}
+    lines = []
+    for n in dict.fromkeys(r["n"] for r in rows):
+        if (n, method) not in med:
+            continue
+        mine = med[(n, method)]["end_to_end"]
+        parts = [
+            f"{m} {mine / r['end_to_end']:.3f}"
+            for (nn, m), r in med.items()
+            if nn == n and m != method
+        ]
+        lines.append(f"- {n} → {n // 10}: {method} {_fmt(mine)} s; ratio to " + ", ".join(parts))
+    return "\n".join(lines)
 
 
 def load_rows(paths: list[Path]) -> list[dict]:
@@ -423,15 +486,21 @@ def run_bench(args) -> None:
     # --rows only rebuilds tables from saved rows: it measures nothing
     if not args.skip_speed and not getattr(args, "rows", None):
         sizes = args.speed_sizes or [150_000, 1_000_000]
-        srows = speed(sizes, methods, log=log, threads=args.threads)
-        (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
-        sections.append("\n### Speed (seconds per stage, torus clouds, 10%)\n")
-        sections.append(speed_table(srows))
         model_path = next(
             (m.split("@", 1)[1].split(",")[0] for m in methods if m.startswith("pcsnet@")), None
         )
+        # per patch first, in a fresh process state: after the baselines have run in this
+        # process the one-thread MatMul peak measured lower (96 against 130 GFLOP/s)
         per = patch_speed(model_path)
         (out / "bench-patch-speed.json").write_text(json.dumps(per, indent=1, default=float))
+        repeats = getattr(args, "speed_repeats", 1)
+        srows = speed(sizes, methods, log=log, threads=args.threads, repeats=repeats)
+        (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
+        sections.append("\n### Speed (seconds per stage, torus clouds, 10%; medians)\n")
+        sections.append(speed_table(srows))
+        if any(m.split("@")[0].split(",")[0] == "pcsnet" for m in methods):
+            label = next(m for m in methods if m.split("@")[0].split(",")[0] == "pcsnet")
+            sections.append("\n" + speed_ratios(srows, label))
         sections.append("\n### Inference per patch (one thread) against the compute floor\n")
         sections.append(patch_speed_table(per))
     text = "\n".join(sections) + "\n"

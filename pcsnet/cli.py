@@ -76,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--split", default="test", help="manifest split for the quality table")
     b.add_argument("--limit", type=int, default=None, help="use only the first N meshes")
     b.add_argument("--speed-sizes", nargs="*", type=int, default=None, help="input sizes for speed")
+    b.add_argument(
+        "--speed-repeats",
+        type=int,
+        default=5,
+        help="runs of each method on clouds of up to 200K points (medians are reported)",
+    )
     b.add_argument("--skip-speed", action="store_true")
     b.add_argument(
         "--threads",

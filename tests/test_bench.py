@@ -62,6 +62,28 @@ def test_speed_rows(tmp_path):
     assert "3000 → 300" in bench.speed_table(rows)
 
 
+def test_speed_repeats_take_turns_and_report_medians():
+    rows = bench.speed(
+        [3000, 4000], ["fps", "random"], log=lambda m: None, repeats=3, repeat_up_to=3500
+    )
+    assert [(r["n"], r["method"], r["repeat"]) for r in rows[:4]] == [
+        (3000, "fps", 0),
+        (3000, "random", 0),
+        (3000, "fps", 1),
+        (3000, "random", 1),
+    ]
+    assert len(rows) == 6 + 2  # three turns at 3000 points, one above repeat_up_to
+    med = {(r["n"], r["method"]): r for r in bench.speed_medians(rows)}
+    fps = [r["end_to_end"] for r in rows if (r["n"], r["method"]) == (3000, "fps")]
+    assert med[(3000, "fps")]["runs"] == 3 and med[(4000, "fps")]["runs"] == 1
+    assert med[(3000, "fps")]["end_to_end"] == pytest.approx(sorted(fps)[1])
+    assert med[(3000, "fps")]["end_to_end_min"] == min(fps)
+    table = bench.speed_table(rows)
+    assert table.count("| 3000 → 300 | fps | 3 |") == 1
+    ratio = med[(3000, "fps")]["end_to_end"] / med[(3000, "random")]["end_to_end"]
+    assert f"random {ratio:.3f}" in bench.speed_ratios(rows, "fps")
+
+
 def test_method_names_carry_model_and_options():
     p = bench._method_params("pcsnet@/x/m.onnx,oversample=1.5,keep_own_cell=false", 100, 0, True)
     assert p.model == "/x/m.onnx" and p.oversample == 1.5 and p.keep_own_cell is False
