@@ -129,6 +129,8 @@ def test_smoke_config_trains_logs_checkpoints_and_resumes(tmp_path):
     lines = (out / "log.csv").read_text().splitlines()
     assert len(lines) == 3 and "val_p2f" in lines[0]
     assert summary["steps"] == 6 and np.isfinite(summary["final"]["val_chamfer"])
+    # the config file is recorded for the model card, relative to the repository root
+    assert summary["config_file"] == "training/configs/smoke.toml"
     # the cache is reused and resume continues from step 6 to 9
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
     cfg.run.steps = 9

@@ -422,7 +422,7 @@ def run_summary(
         "val_meshes": val_set.names,
         "final": rows[-1] if rows else {},
         "config": cfg.to_dict(),
-        **({"config_file": cfg.source} if cfg.source else {}),
+        **({"config_file": cfg.source} if getattr(cfg, "source", "") else {}),
         "commit": commit,
         "device": device,
         "threads": torch.get_num_threads(),
