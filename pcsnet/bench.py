@@ -493,14 +493,13 @@ def run_bench(args) -> None:
         # process the one-thread MatMul peak measured lower (96 against 130 GFLOP/s)
         per = patch_speed(model_path)
         (out / "bench-patch-speed.json").write_text(json.dumps(per, indent=1, default=float))
-        repeats = getattr(args, "speed_repeats", 1)
-        srows = speed(sizes, methods, log=log, threads=args.threads, repeats=repeats)
+        srows = speed(sizes, methods, log=log, threads=args.threads, repeats=args.speed_repeats)
         (out / "bench-speed.json").write_text(json.dumps(srows, indent=1, default=float))
         sections.append("\n### Speed (seconds per stage, torus clouds, 10%; medians)\n")
         sections.append(speed_table(srows))
-        if any(m.split("@")[0].split(",")[0] == "pcsnet" for m in methods):
-            label = next(m for m in methods if m.split("@")[0].split(",")[0] == "pcsnet")
-            sections.append("\n" + speed_ratios(srows, label))
+        network = next((m for m in methods if m.split("@")[0].split(",")[0] == "pcsnet"), None)
+        if network:
+            sections.append("\n" + speed_ratios(srows, network))
         sections.append("\n### Inference per patch (one thread) against the compute floor\n")
         sections.append(patch_speed_table(per))
     text = "\n".join(sections) + "\n"
