@@ -33,9 +33,16 @@ class ModelConfig:
     # one kNN search per extractor (on the first block's input), reused by every block: the
     # n×n top-k is the dearest operation of inference
     share_knn: bool = False
+    # neighbour-aware refinement steps after the resampling offsets (0: Q' of the paper's
+    # Eq. 8); see :class:`RefineStep`
+    refine: int = 0
+    refine_width: int = 128
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if not out["refine"]:  # configs without refinement read as they always have
+            del out["refine"], out["refine_width"]
+        return out
 
 
 def knn_indices(x: torch.Tensor, k: int, sort: bool = True) -> torch.Tensor:
@@ -148,6 +155,37 @@ class FeatureExtractor(nn.Module):
         return torch.cat(outs, dim=-1)
 
 
+# Kernel widths of the refinement's spacing features, in the patch frame (unit radius; the m
+# output points of a patch lie about 0.2 apart)
+REFINE_SCALES = (0.1, 0.2, 0.4)
+
+
+class RefineStep(nn.Module):
+    """One neighbour-aware refinement of the output points (our addition to the paper's
+    resampling): each point q_i sees, for each kernel width s, the Gaussian-weighted count
+    ρ_i = Σ_j w_ij and mean shift Σ_j w_ij (q_j − q_i) of the other output points of its patch
+    (w_ij = exp(−|q_i − q_j|² / s²)), next to its fused feature; an MLP turns them into an
+    offset. The features are smooth in the positions (no top-k whose near-ties could break
+    differently in torch and onnxruntime). The last layer starts at zero, so a model
+    fine-tuned with new steps starts from the outputs it had."""
+
+    def __init__(self, c_in: int, width: int) -> None:
+        super().__init__()
+        self.mlp = mlp([c_in + 4 * len(REFINE_SCALES), width, 64, 3])
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, q: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        d2 = ((q.unsqueeze(2) - q.unsqueeze(1)) ** 2).sum(-1)  # (B, m, m)
+        parts = [feat]
+        for s in REFINE_SCALES:
+            w = torch.exp(d2 * (-1.0 / (s * s)))
+            rho = w.sum(-1, keepdim=True)
+            # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i; the self term (w_ii = 1) cancels in it
+            parts += [rho - 1.0, torch.bmm(w, q) - rho * q]
+        return q + self.mlp(torch.cat(parts, dim=-1))
+
+
 def mlp(sizes: list[int]) -> nn.Sequential:
     """Shared (per-point) MLP with ReLU between layers and a linear last layer."""
     mods: list[nn.Module] = []
@@ -176,6 +214,7 @@ class PCSNet(nn.Module):
         self.score = mlp([2 * c, cfg.head, cfg.m])
         self.offset = mlp([2 * c, 128, 128, 64, 3])
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
+        self.refine = nn.ModuleList(RefineStep(2 * c, cfg.refine_width) for _ in range(cfg.refine))
 
     def sampling_matrix(
         self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool
@@ -204,6 +243,8 @@ class PCSNet(nn.Module):
         r, sf = sp[..., :3], sp[..., 3:]
         fused = torch.cat([sf, self.f(r)], dim=-1)  # Eq. 7
         q = r + self.offset(fused)  # Eq. 8
+        for step in self.refine:
+            q = step(q, fused)
         return q, r, s
 
     def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:

@@ -437,9 +437,14 @@ def init_weights(net: PCSNet, model_cfg: ModelConfig, path: str, device: str) ->
     if not p.is_file():
         raise ValueError(f"init_from checkpoint not found: {p}")
     state = torch.load(p, map_location=device, weights_only=False)
-    if state.get("model_config") != model_cfg.to_dict():
+    # refinement steps may be added to a model trained without them: they start at zero
+    own = {k: v for k, v in model_cfg.to_dict().items() if not k.startswith("refine")}
+    theirs = {k: v for k, v in (state.get("model_config") or {}).items() if not k.startswith("refine")}
+    if own != theirs or state["model_config"].get("refine", 0) > model_cfg.refine:
         raise ValueError(f"init_from checkpoint {p} has other model sizes than [model]")
-    net.load_state_dict(state["model"])
+    missing, unexpected = net.load_state_dict(state["model"], strict=False)
+    if unexpected or any(not k.startswith("refine.") for k in missing):
+        raise ValueError(f"init_from checkpoint {p} does not fit the model: {missing or unexpected}")
     return {
         "path": path,
         "step": state.get("step"),
