@@ -16,6 +16,10 @@ from pcsnet.sampling import as_points, farthest_point_sampling
 
 # FPS over more than this many points runs on a random subsample (keeps seeding ~linear in N)
 SEED_SUBSAMPLE = 200_000
+# Lloyd steps on the seeds run on a subsample of this many points per cell (at least the
+# minimum): enough for the cell centroids
+LLOYD_POINTS_PER_CELL = 100
+LLOYD_MIN_POINTS = 30_000
 
 
 def fps_seeds(points: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -30,6 +34,47 @@ def fps_seeds(points: np.ndarray, k: int, seed: int) -> np.ndarray:
         return farthest_point_sampling(pts, k, seed)
     sub = np.sort(np.random.default_rng(seed).choice(n, SEED_SUBSAMPLE, replace=False))
     return sub[farthest_point_sampling(pts[sub], k, seed)]
+
+
+def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: int) -> np.ndarray:
+    """``iterations`` Lloyd steps on the seed indices ``seeds : (K,)`` of ``points : (N, 3)``:
+    each seed moves to the input point nearest the centroid of its Voronoi cell, every input
+    point weighted by the surface area it stands for (the squared distance to its 8th nearest
+    neighbour, so that a densely sampled region does not pull the centroids). The cells come
+    out of nearly equal area, so that the m outputs of every patch have the same spacing. On
+    clouds larger than ``SEED_SUBSAMPLE`` the steps run on a random subsample of that size.
+    A step whose seeds would collide (two snapped to one point) is not taken. Returns
+    ``(K,) int64`` indices into ``points``."""
+    pts = as_points(points)
+    idx = np.asarray(seeds, dtype=np.int64)
+    if iterations <= 0 or len(idx) < 2:
+        return idx
+    n = len(pts)
+    k = len(idx)
+    # the centroids need only some points per cell: LLOYD_POINTS_PER_CELL on average
+    size = min(n, max(LLOYD_MIN_POINTS, LLOYD_POINTS_PER_CELL * k))
+    sub = np.arange(n)
+    if size < n:
+        sub = np.sort(np.random.default_rng(seed + 1).choice(n, size, replace=False))
+    cloud = pts[sub]
+    tree = cKDTree(cloud)
+    kk = min(9, len(cloud))
+    area = tree.query(cloud, k=kk, workers=-1)[0][:, -1] ** 2
+    area = np.maximum(area, 1e-30)
+    cur = pts[idx]
+    for _ in range(iterations):
+        label = cKDTree(cur).query(cloud, k=1, workers=-1)[1]
+        mass = np.bincount(label, area, k)
+        cen = np.stack([np.bincount(label, area * cloud[:, c], k) for c in range(3)], axis=1)
+        moved = mass > 0
+        cen[moved] /= mass[moved, None]
+        cen[~moved] = cur[~moved]  # an empty cell keeps its seed
+        new = sub[tree.query(cen, k=1, workers=-1)[1]]
+        new[~moved] = idx[~moved]
+        if len(np.unique(new)) < k:
+            break
+        idx, cur = new, pts[new]
+    return idx
 
 
 def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:

@@ -20,10 +20,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
-from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign, voronoi_assign_weighted
+from pcsnet.patches import (
+    extract_patches,
+    fps_seeds,
+    lloyd_seeds,
+    voronoi_assign,
+    voronoi_assign_weighted,
+)
 from pcsnet.sampling import (
     as_points,
     dedupe,
+    eliminate,
     exact_count,
     scaled_trim,
     unit_sphere_frame,
@@ -65,6 +72,12 @@ class SimplifyParams:
     # patches = ceil(oversample·M / m); the merge trims the surplus by FPS. 1.5 was chosen on the
     # val split: it halves the share of thin triangles for a 10% rise in p2f (docs/results.md)
     oversample: float = 1.5
+    # uniform mode: Lloyd steps on the FPS seeds (pcsnet.patches.lloyd_seeds), so that every
+    # cell, and with it the spacing of its m outputs, has about the same area
+    lloyd: int = 0
+    # how the merge removes the surplus: "fps" (farthest-point trimming) or "elimination"
+    # (weighted sample elimination: the most crowded points go, pcsnet.sampling.eliminate)
+    trim: str = "fps"
 
     def target(self, n: int) -> int:
         """M for an input of n points; ParameterError when out of range."""
@@ -95,6 +108,10 @@ class SimplifyParams:
             raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
         if not 1.0 <= self.oversample <= 4.0:
             raise ParameterError(f"oversample must be in [1, 4], got {self.oversample}")
+        if not 0 <= self.lloyd <= 20:
+            raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
+        if self.trim not in ("fps", "elimination"):
+            raise ParameterError(f"trim must be fps or elimination, got {self.trim!r}")
         if self.saliency not in ("geometric", "network"):
             raise ParameterError(f"saliency must be geometric or network, got {self.saliency!r}")
         if self.mesher not in ("co3ne", "bpa", "poisson"):
@@ -245,7 +262,7 @@ def _network(
         }
     else:
         t = time.perf_counter()
-        seeds = fps_seeds(unit, k, params.seed)
+        seeds = lloyd_seeds(unit, fps_seeds(unit, k, params.seed), params.lloyd, params.seed)
         labels = voronoi_assign(unit, unit[seeds])
     batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
     timings["patch"] = time.perf_counter() - t
@@ -332,6 +349,8 @@ def merge_patches(
     stats["after_filter"] = int(len(cand))
     if rel is not None and len(cand) > m_target:
         out = cand[scaled_trim(cand, rel[owner], m_target)]
+    elif params.trim == "elimination" and len(cand) > m_target:
+        out = cand[eliminate(cand, m_target)]
     else:
         out = exact_count(unit, cand, m_target, params.seed)
     stats["trimmed"] = max(0, int(len(cand) - m_target))

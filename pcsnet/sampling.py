@@ -243,6 +243,62 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
 
 
+def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
+    """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept by weighted sample
+    elimination (Yuksel 2015): every point carries the weight Σ_j (1 − d_ij / 2r)^alpha over
+    its neighbours closer than 2r (r: the spacing m points would have, estimated from the
+    candidates' own median spacing), and the most crowded points are removed until m remain,
+    each removal lowering its neighbours' weights. Removals run in rounds: every point whose
+    weight (ties by index) is above all its living neighbours' can go in the same round, so
+    the result is that of the one-at-a-time greedy up to the order of independent removals
+    (a round takes only local maxima among the heaviest surplus points).
+    Where FPS trimming keeps the points that cover the holes and lets
+    the surplus fall anywhere, this takes the surplus out where the points crowd; it evens a
+    merged set whose patches came out at slightly different densities. Deterministic."""
+    cand = as_points(candidates, "candidates")
+    c = len(cand)
+    if not 0 < m <= c:
+        raise ValueError(f"m must be in [1, {c}], got {m}")
+    if m == c:
+        return np.arange(c, dtype=np.int64)
+    tree = cKDTree(cand)
+    spacing = float(np.median(tree.query(cand, k=2, workers=-1)[0][:, 1]))
+    r = max(spacing * np.sqrt(c / m), 1e-12)
+    pairs = tree.query_pairs(2 * r, output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    wv = (1.0 - np.linalg.norm(cand[a] - cand[b], axis=1) / (2 * r)) ** alpha
+    w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    alive = np.ones(c, dtype=bool)
+    left = c
+    order = np.arange(c)
+    while left > m:
+        live = alive[a] & alive[b]
+        pa, pb = a[live], b[live]
+        # a point is a local maximum when no living neighbour outranks it (weight, then index)
+        a_wins = (w[pa] > w[pb]) | ((w[pa] == w[pb]) & (order[pa] > order[pb]))
+        top = alive.copy()
+        top[pa[~a_wins]] = False
+        top[pb[a_wins]] = False
+        # ... and among the `surplus` heaviest: the one-at-a-time greedy would take them
+        # before any lighter point (a lighter local maximum may still drop out of the top
+        # once its crowded neighbours have gone)
+        surplus = left - m
+        living = np.flatnonzero(alive)
+        thr = np.partition(w[living], len(living) - surplus)[len(living) - surplus]
+        cand_idx = np.flatnonzero(top & (w >= thr))
+        if len(cand_idx) > surplus:
+            cand_idx = cand_idx[np.lexsort((cand_idx, -w[cand_idx]))[:surplus]]
+        gone = np.zeros(c, dtype=bool)
+        gone[cand_idx] = True
+        alive[cand_idx] = False
+        left -= len(cand_idx)
+        # neighbours of the removed points lose their share of weight
+        hit_a, hit_b = gone[pa] & ~gone[pb], gone[pb] & ~gone[pa]
+        wl = wv[live]
+        w -= np.bincount(pb[hit_a], wl[hit_a], c) + np.bincount(pa[hit_b], wl[hit_b], c)
+    return np.flatnonzero(alive).astype(np.int64)
+
+
 def scaled_trim(candidates: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray:
     """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept when C − m of them
     are removed by scaled elimination: each round scores every point by its nearest-neighbour

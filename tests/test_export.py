@@ -200,3 +200,23 @@ def test_shared_knn_model_searches_once_per_extractor(tmp_path):
         counts[share] = sum(n.op_type == "TopK" for n in onnx.load(str(out)).graph.node)
     # two blocks, two extractors (P' and R'): four searches, or one per extractor
     assert counts == {False: 4, True: 2}
+
+
+def test_refined_model_exports_with_parity(tmp_path):
+    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16})
+    torch.manual_seed(6)
+    net = PCSNet(cfg)
+    with torch.no_grad():  # move the zero-initialised last layers so that the steps act
+        for p in net.refine.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ck = tmp_path / "refined.pt"
+    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    out = tmp_path / "refined.onnx"
+    meta = export(ck, out, real_patches=real_patches(cfg.n))
+    assert max(meta["parity_max_abs"].values()) <= 1e-4
+    assert meta["model_config"]["refine"] == 2
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    x = real_patches(cfg.n)[:3].astype(np.float32)
+    got = sess.run(["simplified", "sampled"], {"points": x})
+    assert got[0].shape == (3, cfg.m, 3)
+    assert np.abs(got[0] - got[1]).max() > 1e-3  # the steps moved the points

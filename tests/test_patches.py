@@ -101,3 +101,27 @@ def test_canonical_rotations_align_the_normal_and_invert(torus_cloud):
     )
     assert np.all(spread[:, 2] < 0.5 * spread[:, 1])  # small torus patches are nearly flat
     assert np.abs(patches.from_canonical(canon, rot) - batch).max() < 1e-5
+
+
+def test_lloyd_seeds_even_out_the_cell_areas_on_a_non_uniform_cloud():
+    """A plane sampled 4× denser on one half: the Lloyd steps, weighting each point by the
+    area it stands for, bring the cells (counted on an even sampling of the plane) closer to
+    equal area than the FPS seeds; the seeds stay distinct input points."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    dense = rng.random((16000, 2)) * [0.5, 1.0]
+    sparse = rng.random((4000, 2)) * [0.5, 1.0] + [0.5, 0.0]
+    pts = np.c_[np.concatenate([dense, sparse]), np.zeros(20000)]
+    even = np.c_[rng.random((40000, 2)), np.zeros(40000)]
+    fps = patches.fps_seeds(pts, 60, 0)
+    moved = patches.lloyd_seeds(pts, fps, 5, 0)
+    assert len(np.unique(moved)) == 60 and moved.dtype == np.int64
+
+    def area_cv(idx):
+        count = np.bincount(cKDTree(pts[idx]).query(even)[1], minlength=len(idx))
+        return count.std() / count.mean()
+
+    assert area_cv(moved) < 0.7 * area_cv(fps)
+    assert np.array_equal(patches.lloyd_seeds(pts, fps, 0, 0), fps)
+    assert np.array_equal(moved, patches.lloyd_seeds(pts, fps, 5, 0))

@@ -127,3 +127,25 @@ def test_exact_dedupe_keeps_first_occurrences_like_a_naive_scan(dup_share):
             want.append(i)
     got = dedupe(pts)
     assert got.dtype == np.int64 and got.tolist() == want
+
+
+def test_eliminate_removes_the_crowding_points():
+    """A 40×40 unit grid plus 200 intruders, each 0.1 from a grid point: eliminating back to
+    1600 points takes one point of every crowded pair, so no two survivors are closer than
+    0.9."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0)), -1).reshape(-1, 2)
+    host = rng.choice(len(g), 200, replace=False)
+    ang = rng.uniform(0, 2 * np.pi, 200)
+    intruders = g[host] + 0.1 * np.c_[np.cos(ang), np.sin(ang)]
+    pts = np.c_[np.concatenate([g, intruders]), np.zeros(1800)]
+    keep = sampling.eliminate(pts, 1600)
+    assert len(keep) == 1600 and np.all(np.diff(keep) > 0)
+    d = cKDTree(pts[keep]).query(pts[keep], k=2)[0][:, 1]
+    assert d.min() > 0.9
+    assert np.array_equal(keep, sampling.eliminate(pts, 1600))  # deterministic
+    assert np.array_equal(sampling.eliminate(pts, 1800), np.arange(1800))
+    with pytest.raises(ValueError):
+        sampling.eliminate(pts, 0)

@@ -221,3 +221,56 @@ def test_neighbor_rows_are_the_knn_in_neighbour_major_order():
     for b in range(3):
         got = torch.sort(rows[b].t() - b * 40, -1).values  # (40, 6) local indices
         assert torch.equal(got, torch.sort(ref[b], -1).values)
+
+
+def test_refine_step_matches_a_naive_twin_and_starts_at_zero():
+    """RefineStep's kernel features are the Gaussian-weighted count and mean shift of the other
+    output points at each width; a fresh step leaves the points where they are."""
+    from training.model import REFINE_SCALES, RefineStep
+
+    torch.manual_seed(4)
+    step = RefineStep(5, 16).double()
+    q = torch.rand(2, 9, 3, dtype=torch.float64)
+    feat = torch.randn(2, 9, 5, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(step(q, feat), q)  # zero last layer: the identity
+        for p in step.mlp[-1].parameters():
+            p.normal_()
+        want = torch.zeros_like(q)
+        for b in range(2):
+            for i in range(9):
+                parts = [feat[b, i]]
+                for s in REFINE_SCALES:
+                    rho = torch.zeros(1, dtype=torch.float64)
+                    shift = torch.zeros(3, dtype=torch.float64)
+                    for j in range(9):
+                        if j != i:
+                            w = torch.exp(-((q[b, i] - q[b, j]) ** 2).sum() / s**2)
+                            rho += w
+                            shift += w * (q[b, j] - q[b, i])
+                    parts += [rho, shift]
+                want[b, i] = q[b, i] + step.mlp(torch.cat(parts))
+        torch.testing.assert_close(step(q, feat), want)
+
+
+def test_refined_model_fine_tunes_from_a_model_without_refinement(tmp_path):
+    """init_from loads a model without refinement steps into one with them; the new steps
+    start at zero, so the outputs are those of the loaded model until training moves them."""
+    from training.train import init_weights
+
+    torch.manual_seed(5)
+    plain = PCSNet(TINY).eval()
+    path = tmp_path / "plain.pt"
+    torch.save({"model": plain.state_dict(), "model_config": TINY.to_dict(), "step": 7}, path)
+    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16})
+    net = PCSNet(cfg).eval()
+    assert init_weights(net, cfg, str(path), "cpu")["step"] == 7
+    x = torch.randn(3, TINY.n, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(net(x)[0], plain(x)[0])
+    assert len(net.refine) == 2 and "refine" not in TINY.to_dict()
+    # the other way round (refinement weights into a model without them) is refused
+    path2 = tmp_path / "refined.pt"
+    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path2)
+    with pytest.raises(ValueError, match="other model sizes"):
+        init_weights(PCSNet(TINY), TINY, str(path2), "cpu")

@@ -438,13 +438,15 @@ def init_weights(net: PCSNet, model_cfg: ModelConfig, path: str, device: str) ->
         raise ValueError(f"init_from checkpoint not found: {p}")
     state = torch.load(p, map_location=device, weights_only=False)
     # refinement steps may be added to a model trained without them: they start at zero
+    theirs_cfg = state.get("model_config") or {}
     own = {k: v for k, v in model_cfg.to_dict().items() if not k.startswith("refine")}
-    theirs = {k: v for k, v in (state.get("model_config") or {}).items() if not k.startswith("refine")}
-    if own != theirs or state["model_config"].get("refine", 0) > model_cfg.refine:
+    theirs = {k: v for k, v in theirs_cfg.items() if not k.startswith("refine")}
+    if own != theirs or theirs_cfg.get("refine", 0) > model_cfg.refine:
         raise ValueError(f"init_from checkpoint {p} has other model sizes than [model]")
     missing, unexpected = net.load_state_dict(state["model"], strict=False)
     if unexpected or any(not k.startswith("refine.") for k in missing):
-        raise ValueError(f"init_from checkpoint {p} does not fit the model: {missing or unexpected}")
+        bad = missing or unexpected
+        raise ValueError(f"init_from checkpoint {p} does not fit the model: {bad}")
     return {
         "path": path,
         "step": state.get("step"),
