@@ -83,7 +83,7 @@ def points_for(k: int, m: int) -> int:
 
     from pcsnet.pipeline import SimplifyParams
 
-    over = SimplifyParams().oversample
+    over = SimplifyParams().oversampling()
     target = int(k * m / over)
     while math.ceil(over * target / m) > k:
         target -= 1

@@ -42,6 +42,12 @@ MIN_POINTS = 32
 SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
 
 
+# Default oversampling per mode, chosen on the val split. Uniform: 1.2 with the Lloyd seeds
+# and the elimination trim (the evenest network output of 1.1, 1.2 and 1.35); adaptive: 1.5
+# (it halved the share of thin triangles for a 10% rise in p2f).
+OVERSAMPLE = {"uniform": 1.2, "adaptive": 1.5}
+
+
 @dataclass
 class SimplifyParams:
     """What to compute. Exactly one of ``points`` (target count M) and ``ratio``
@@ -69,15 +75,20 @@ class SimplifyParams:
     # push along the surface the output describes; 0 returns the network's points as merged.
     # 30 was chosen on the val split: triangle quality at WLOP's level, p2f lower (docs/results.md)
     relax: int = 30
-    # patches = ceil(oversample·M / m); the merge trims the surplus by FPS. 1.5 was chosen on the
-    # val split: it halves the share of thin triangles for a 10% rise in p2f (docs/results.md)
-    oversample: float = 1.5
+    # patches = ceil(oversample·M / m); the merge removes the surplus. 0 picks the mode's
+    # default (OVERSAMPLE): chosen on the val split (docs/results.md)
+    oversample: float = 0.0
     # uniform mode: Lloyd steps on the FPS seeds (pcsnet.patches.lloyd_seeds), so that every
     # cell, and with it the spacing of its m outputs, has about the same area
-    lloyd: int = 0
-    # how the merge removes the surplus: "fps" (farthest-point trimming) or "elimination"
-    # (weighted sample elimination: the most crowded points go, pcsnet.sampling.eliminate)
-    trim: str = "fps"
+    lloyd: int = 3
+    # how the merge removes the uniform-mode surplus: "elimination" (weighted sample
+    # elimination: the most crowded points go, pcsnet.sampling.eliminate) or "fps"
+    # (farthest-point trimming, which keeps the points covering holes)
+    trim: str = "elimination"
+
+    def oversampling(self) -> float:
+        """The oversampling factor in effect: ``oversample``, or the mode's default."""
+        return self.oversample or OVERSAMPLE[self.mode]
 
     def target(self, n: int) -> int:
         """M for an input of n points; ParameterError when out of range."""
@@ -106,8 +117,10 @@ class SimplifyParams:
             raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
         if not 0 <= self.relax <= 100:
             raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
-        if not 1.0 <= self.oversample <= 4.0:
-            raise ParameterError(f"oversample must be in [1, 4], got {self.oversample}")
+        if self.oversample != 0 and not 1.0 <= self.oversample <= 4.0:
+            raise ParameterError(
+                f"oversample must be 0 (the default) or in [1, 4], got {self.oversample}"
+            )
         if not 0 <= self.lloyd <= 20:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
         if self.trim not in ("fps", "elimination"):
@@ -237,7 +250,7 @@ def _network(
             f"mode={params.mode} needs a {params.mode} model"
         )
     n, m = model.n, model.m
-    k = min(math.ceil(params.oversample * m_target / m), len(unit))
+    k = min(math.ceil(params.oversampling() * m_target / m), len(unit))
     radii = None
     if params.mode == "adaptive":
         from pcsnet.adaptive import adaptive_cells, adaptive_seeds, predict_saliency
@@ -306,6 +319,8 @@ def _network(
             "providers": model.meta.get("providers"),
             "merge": stats,
             "relax_iterations": params.relax,
+            "oversample": params.oversampling(),
+            **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
         }
     )
     return merged

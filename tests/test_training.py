@@ -274,3 +274,31 @@ def test_refined_model_fine_tunes_from_a_model_without_refinement(tmp_path):
     torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path2)
     with pytest.raises(ValueError, match="other model sizes"):
         init_weights(PCSNet(TINY), TINY, str(path2), "cpu")
+
+
+def test_train_only_moves_only_the_named_parameters(tmp_path):
+    """A fine-tune with ``train_only = "refine."`` from a model without refinement: the
+    refinement steps learn, every other weight ends as it was loaded."""
+    from training.train import load_config, train
+
+    cfg = load_config("training/configs/smoke.toml")
+    cfg.run.out_dir = str(tmp_path / "ck")
+    cfg.run.cache_dir = str(tmp_path / "cache")
+    cfg.run.steps = 3
+    cfg.run.steps_per_epoch = 3
+    train(cfg, quiet=True)
+    base = torch.load(tmp_path / "ck" / "smoke" / "last.pt", weights_only=False)["model"]
+    cfg.run.name = "smoke-refine"
+    cfg.run.init_from = str(tmp_path / "ck" / "smoke" / "last.pt")
+    cfg.run.train_only = "refine."
+    cfg.model.refine = 1
+    cfg.model.refine_width = 16
+    cfg.loss.gamma = 3.0
+    train(cfg, quiet=True)
+    tuned = torch.load(tmp_path / "ck" / "smoke-refine" / "last.pt", weights_only=False)["model"]
+    for name, value in base.items():
+        assert torch.equal(tuned[name], value), name
+    assert tuned["refine.0.mlp.4.weight"].abs().sum() > 0  # zero at the start, trained since
+    cfg.run.train_only = "nothing."
+    with pytest.raises(ValueError, match="matches no parameter"):
+        train(cfg, quiet=True)

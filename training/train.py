@@ -49,6 +49,9 @@ class RunConfig:
     # T-Softmax temperature before the anneal (1.0 as in the paper); a fine-tune of an
     # annealed model sets 0.1 so that t stays at 0.1 throughout
     t_start: float = 1.0
+    # fine-tuning: train only the parameters whose names start with this (e.g. "refine."),
+    # the others stay as loaded; "" trains everything
+    train_only: str = ""
 
 
 @dataclass
@@ -80,6 +83,8 @@ class Config:
             del out["run"]["init_from"]
         if out["run"]["t_start"] == 1.0:
             del out["run"]["t_start"]
+        if not out["run"]["train_only"]:
+            del out["run"]["train_only"]
         for key in ("canonical", "share_knn"):  # model options added later, off by default
             if not out["model"][key]:
                 del out["model"][key]
@@ -278,7 +283,12 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     torch.manual_seed(rc.seed)
     net = PCSNet(cfg.model).to(device)
     init_info: dict | None = None
-    opt = torch.optim.Adam(net.parameters(), lr=rc.lr)
+    if rc.train_only:
+        for name, p in net.named_parameters():
+            p.requires_grad_(name.startswith(rc.train_only))
+        if not any(p.requires_grad for p in net.parameters()):
+            raise ValueError(f"train_only = {rc.train_only!r} matches no parameter")
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=rc.lr)
     step, elapsed, epoch_rows = 0, 0.0, []
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
