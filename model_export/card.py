@@ -35,8 +35,10 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- inference: T-Softmax at t = {meta['temperature']}, "
         f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
         f"- {meta.get('normalization', 'patch frame: centre at the seed, unit radius')}",
+        *_refine_line(meta.get("model_config") or {}),
         f"- parameters: {meta['parameters']}; {meta['flops_per_patch'] / 1e6:.1f} MFLOP per patch "
         "(matmuls; kNN top-k, gathers and pools not counted)",
+        "- pipeline figures (val and test splits, beside the baselines): `docs/results.md`",
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
         f"- trained from commit `{summary['commit']}` with "
@@ -135,15 +137,31 @@ def _loss_line(cfg: dict) -> list[str]:
     ]
 
 
+def _refine_line(model_cfg: dict) -> list[str]:
+    """The card line of the neighbour-aware refinement steps, when the model has them."""
+    steps = model_cfg.get("refine", 0)
+    if not steps:
+        return []
+    return [
+        f"- output: Q' = R' + offsets (paper Eq. 8), then {steps} neighbour-aware refinement "
+        "steps (`training/model.py` RefineStep, our addition: Gaussian-weighted neighbour "
+        f"count and mean shift of the other outputs at widths 0.1/0.2/0.4, MLP width "
+        f"{model_cfg.get('refine_width')})"
+    ]
+
+
 def _fine_tune(summary: dict, cfg: dict) -> list[str]:
     """The card line of a fine-tune: where its weights started, at which temperature."""
     init = summary.get("init_from")
     if not init:
         return []
     loss = cfg.get("loss", {})
+    only = cfg["run"].get("train_only")
     return [
-        f"- fine-tuned from `{cfg['run'].get('init_from')}` (its step {init.get('step')}), "
-        f"T-Softmax from t = {cfg['run'].get('t_start', 1.0)}; loss: "
+        f"- fine-tuned from `{cfg['run'].get('init_from')}` (its step {init.get('step')}, "
+        f"run `{init.get('run')}`), "
+        + (f"training only the parameters `{only}*`, " if only else "")
+        + f"T-Softmax from t = {cfg['run'].get('t_start', 1.0)}; loss: "
         + ("L_s (Eq. 13, saliency-weighted L_sp)" if loss.get("saliency_weighted") else "L_sp")
         + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
     ]

@@ -37,11 +37,16 @@ class ModelConfig:
     # Eq. 8); see :class:`RefineStep`
     refine: int = 0
     refine_width: int = 128
+    # the refinement moves points only in the patch's tangent plane (x, y of the principal
+    # frame): no move off a surface that curves at the patch's scale
+    refine_tangent: bool = False
 
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
+        if not out.get("refine_tangent"):
+            out.pop("refine_tangent", None)
         return out
 
 
@@ -169,8 +174,9 @@ class RefineStep(nn.Module):
     differently in torch and onnxruntime). The last layer starts at zero, so a model
     fine-tuned with new steps starts from the outputs it had."""
 
-    def __init__(self, c_in: int, width: int) -> None:
+    def __init__(self, c_in: int, width: int, tangent: bool = False) -> None:
         super().__init__()
+        self.tangent = tangent
         self.mlp = mlp([c_in + 4 * len(REFINE_SCALES), width, 64, 3])
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
@@ -183,7 +189,10 @@ class RefineStep(nn.Module):
             rho = w.sum(-1, keepdim=True)
             # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i; the self term (w_ii = 1) cancels in it
             parts += [rho - 1.0, torch.bmm(w, q) - rho * q]
-        return q + self.mlp(torch.cat(parts, dim=-1))
+        step = self.mlp(torch.cat(parts, dim=-1))
+        if self.tangent:  # x, y only: z is the patch normal in the principal frame
+            step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
+        return q + step
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -214,7 +223,9 @@ class PCSNet(nn.Module):
         self.score = mlp([2 * c, cfg.head, cfg.m])
         self.offset = mlp([2 * c, 128, 128, 64, 3])
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
-        self.refine = nn.ModuleList(RefineStep(2 * c, cfg.refine_width) for _ in range(cfg.refine))
+        self.refine = nn.ModuleList(
+            RefineStep(2 * c, cfg.refine_width, cfg.refine_tangent) for _ in range(cfg.refine)
+        )
 
     def sampling_matrix(
         self, feat: torch.Tensor, t: float | torch.Tensor, hard: bool

@@ -78,7 +78,8 @@ class Config:
     def to_dict(self) -> dict:
         """All sections as dicts. Fields added after the uniform model was trained are left
         out while they hold their default, so its checkpoints still resume."""
-        out = {k: asdict(getattr(self, k)) for k in ("run", "model", "loss")}
+        out = {k: asdict(getattr(self, k)) for k in ("run", "loss")}
+        out["model"] = self.model.to_dict()  # without the refinement fields when it has none
         if not out["run"]["init_from"]:
             del out["run"]["init_from"]
         if out["run"]["t_start"] == 1.0:
