@@ -302,3 +302,20 @@ def test_train_only_moves_only_the_named_parameters(tmp_path):
     cfg.run.train_only = "nothing."
     with pytest.raises(ValueError, match="matches no parameter"):
         train(cfg, quiet=True)
+
+
+def test_tangent_refine_step_moves_points_in_the_patch_plane_only():
+    from training.model import RefineStep
+
+    torch.manual_seed(7)
+    step = RefineStep(5, 16, tangent=True)
+    free = RefineStep(5, 16)
+    with torch.no_grad():
+        for p in list(step.mlp[-1].parameters()) + list(free.mlp[-1].parameters()):
+            p.normal_()
+        q = torch.rand(2, 9, 3)
+        feat = torch.randn(2, 9, 5)
+        moved = step(q, feat)
+        assert torch.equal(moved[..., 2], q[..., 2])
+        assert (moved[..., :2] - q[..., :2]).abs().max() > 1e-3
+        assert (free(q, feat)[..., 2] - q[..., 2]).abs().max() > 1e-3
