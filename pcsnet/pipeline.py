@@ -1,9 +1,10 @@
 """``simplify(points, params) -> Result``: the one pure function that the CLI, the service,
 the batch client, the benchmark and the tests call.
 
-read/validate → unit sphere → seeds (K = ceil(M / m)) → Voronoi cells → n points per cell →
-onnxruntime → patch frame → unit sphere → merge (own-cell filter, near-duplicate removal,
-exact M by FPS trim / farthest fill) → optional mesh → original frame.
+read/validate → unit sphere → seeds (K = ceil(oversample·M / m), FPS then Lloyd steps) →
+Voronoi cells → n points per cell → onnxruntime → patch frame → unit sphere → merge
+(own-cell filter, near-duplicate removal, exact M by weighted sample elimination / farthest
+fill) → relaxation → optional mesh → original frame.
 """
 
 from __future__ import annotations
@@ -338,7 +339,8 @@ def merge_patches(
     """Merge per-patch outputs ``cand : (K·m, 3)`` (``owner`` = patch of each) into exactly
     ``m_target`` points: drop points that left their own cell (a neighbouring patch covers
     that ground), drop near-duplicates (closer than 0.25× the median output spacing), then
-    trim by FPS or fill by farthest input points.
+    remove the surplus (``params.trim``: weighted sample elimination or FPS) or fill by
+    farthest input points.
 
     Adaptive mode passes the seeds' Poisson-disk ``radii : (K,)``: cells are then the weighted
     Voronoi cells (argmin |p − s_j| / r_j), the near-duplicate distance shrinks with the
