@@ -41,10 +41,10 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     each seed moves to the input point nearest the centroid of its Voronoi cell, every input
     point weighted by the surface area it stands for (the squared distance to its 8th nearest
     neighbour, so that a densely sampled region does not pull the centroids). The cells come
-    out of nearly equal area, so that the m outputs of every patch have the same spacing. On
-    clouds larger than ``SEED_SUBSAMPLE`` the steps run on a random subsample of that size.
-    A step whose seeds would collide (two snapped to one point) is not taken. Returns
-    ``(K,) int64`` indices into ``points``."""
+    out of nearly equal area, so that the m outputs of every patch have the same spacing. The
+    steps run on a random subsample of ``LLOYD_POINTS_PER_CELL`` points per cell (at least
+    ``LLOYD_MIN_POINTS``): enough for the centroids. A step whose seeds would collide (two
+    snapped to one point) is not taken. Returns ``(K,) int64`` indices into ``points``."""
     pts = as_points(points)
     idx = np.asarray(seeds, dtype=np.int64)
     if iterations <= 0 or len(idx) < 2:

@@ -270,12 +270,11 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)
     left = c
-    order = np.arange(c)
     while left > m:
         live = alive[a] & alive[b]
         pa, pb = a[live], b[live]
         # a point is a local maximum when no living neighbour outranks it (weight, then index)
-        a_wins = (w[pa] > w[pb]) | ((w[pa] == w[pb]) & (order[pa] > order[pb]))
+        a_wins = (w[pa] > w[pb]) | ((w[pa] == w[pb]) & (pa > pb))
         top = alive.copy()
         top[pa[~a_wins]] = False
         top[pb[a_wins]] = False

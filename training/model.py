@@ -37,8 +37,9 @@ class ModelConfig:
     # Eq. 8); see :class:`RefineStep`
     refine: int = 0
     refine_width: int = 128
-    # the refinement moves points only in the patch's tangent plane (x, y of the principal
-    # frame): no move off a surface that curves at the patch's scale
+    # the refinement moves points only in the patch's plane (x, y of the principal frame);
+    # tried against moves off surfaces that curve at the patch's scale, which it did not
+    # prevent (docs/results.md, "Validation split")
     refine_tangent: bool = False
 
     def to_dict(self) -> dict:
