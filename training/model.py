@@ -41,13 +41,17 @@ class ModelConfig:
     # tried against moves off surfaces that curve at the patch's scale, which it did not
     # prevent (docs/results.md, "Validation split")
     refine_tangent: bool = False
+    # each refinement step also sees the input points around its output point (their
+    # Gaussian-weighted count and mean shift at widths REFINE_INPUT_SCALES): where the surface is
+    refine_inputs: bool = False
 
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
-        if not out.get("refine_tangent"):
-            out.pop("refine_tangent", None)
+        for key in ("refine_tangent", "refine_inputs"):
+            if not out.get(key):
+                out.pop(key, None)
         return out
 
 
@@ -164,6 +168,8 @@ class FeatureExtractor(nn.Module):
 # Kernel widths of the refinement's spacing features, in the patch frame (unit radius; the m
 # output points of a patch lie about 0.2 apart)
 REFINE_SCALES = (0.1, 0.2, 0.4)
+# Kernel widths of the input-point features of a refinement step (``refine_inputs``)
+REFINE_INPUT_SCALES = (0.05, 0.1)
 
 
 class RefineStep(nn.Module):
@@ -175,14 +181,18 @@ class RefineStep(nn.Module):
     differently in torch and onnxruntime). The last layer starts at zero, so a model
     fine-tuned with new steps starts from the outputs it had."""
 
-    def __init__(self, c_in: int, width: int, tangent: bool = False) -> None:
+    def __init__(self, c_in: int, width: int, tangent: bool = False, inputs: bool = False) -> None:
         super().__init__()
         self.tangent = tangent
-        self.mlp = mlp([c_in + 4 * len(REFINE_SCALES), width, 64, 3])
+        self.inputs = inputs
+        extra = 4 * len(REFINE_SCALES) + (4 * len(REFINE_INPUT_SCALES) if inputs else 0)
+        self.mlp = mlp([c_in + extra, width, 64, 3])
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
 
-    def forward(self, q: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, q: torch.Tensor, feat: torch.Tensor, pts: torch.Tensor | None = None
+    ) -> torch.Tensor:
         d2 = ((q.unsqueeze(2) - q.unsqueeze(1)) ** 2).sum(-1)  # (B, m, m)
         parts = [feat]
         for s in REFINE_SCALES:
@@ -190,6 +200,14 @@ class RefineStep(nn.Module):
             rho = w.sum(-1, keepdim=True)
             # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i; the self term (w_ii = 1) cancels in it
             parts += [rho - 1.0, torch.bmm(w, q) - rho * q]
+        if self.inputs:
+            # the input points near q_i: their weighted count, and the move to their weighted
+            # mean (a mean-shift step toward the surface they sample)
+            d2p = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
+            for s in REFINE_INPUT_SCALES:
+                w = torch.exp(d2p * (-1.0 / (s * s)))
+                rho = w.sum(-1, keepdim=True)
+                parts += [rho, (torch.bmm(w, pts) - rho * q) / (rho + 1e-6)]
         step = self.mlp(torch.cat(parts, dim=-1))
         if self.tangent:  # x, y only: z is the patch normal in the principal frame
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
@@ -225,7 +243,8 @@ class PCSNet(nn.Module):
         self.offset = mlp([2 * c, 128, 128, 64, 3])
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
         self.refine = nn.ModuleList(
-            RefineStep(2 * c, cfg.refine_width, cfg.refine_tangent) for _ in range(cfg.refine)
+            RefineStep(2 * c, cfg.refine_width, cfg.refine_tangent, cfg.refine_inputs)
+            for _ in range(cfg.refine)
         )
 
     def sampling_matrix(
@@ -256,7 +275,7 @@ class PCSNet(nn.Module):
         fused = torch.cat([sf, self.f(r)], dim=-1)  # Eq. 7
         q = r + self.offset(fused)  # Eq. 8
         for step in self.refine:
-            q = step(q, fused)
+            q = step(q, fused, pts)
         return q, r, s
 
     def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:
