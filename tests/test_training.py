@@ -319,3 +319,31 @@ def test_tangent_refine_step_moves_points_in_the_patch_plane_only():
         assert torch.equal(moved[..., 2], q[..., 2])
         assert (moved[..., :2] - q[..., :2]).abs().max() > 1e-3
         assert (free(q, feat)[..., 2] - q[..., 2]).abs().max() > 1e-3
+
+
+def test_refine_step_input_features_match_a_naive_twin():
+    """With ``inputs``, a refinement step also sees, at each width, the Gaussian-weighted
+    count of the input points around its output point and the move to their weighted mean."""
+    from training.model import REFINE_INPUT_SCALES, REFINE_SCALES, RefineStep
+
+    torch.manual_seed(8)
+    step = RefineStep(4, 16, inputs=True).double()
+    q = torch.rand(1, 5, 3, dtype=torch.float64)
+    pts = torch.rand(1, 11, 3, dtype=torch.float64)
+    feat = torch.randn(1, 5, 4, dtype=torch.float64)
+    with torch.no_grad():
+        for p in step.mlp[-1].parameters():
+            p.normal_()
+        want = torch.zeros_like(q)
+        for i in range(5):
+            parts = [feat[0, i]]
+            for s in REFINE_SCALES:
+                w = torch.exp(-((q[0, i] - q[0]) ** 2).sum(-1) / s**2)
+                w[i] = 0.0
+                parts += [w.sum().view(1), (w[:, None] * (q[0] - q[0, i])).sum(0)]
+            for s in REFINE_INPUT_SCALES:
+                w = torch.exp(-((q[0, i] - pts[0]) ** 2).sum(-1) / s**2)
+                mean_shift = (w[:, None] * (pts[0] - q[0, i])).sum(0) / (w.sum() + 1e-6)
+                parts += [w.sum().view(1), mean_shift]
+            want[0, i] = q[0, i] + step.mlp(torch.cat(parts))
+        torch.testing.assert_close(step(q, feat, pts), want)
