@@ -142,10 +142,19 @@ def _refine_line(model_cfg: dict) -> list[str]:
     steps = model_cfg.get("refine", 0)
     if not steps:
         return []
+    from training.model import REFINE_INPUT_SCALES, REFINE_SCALES
+
+    widths = "/".join(f"{w:g}" for w in REFINE_SCALES)
+    extra = ""
+    if model_cfg.get("refine_inputs"):
+        near = "/".join(f"{w:g}" for w in REFINE_INPUT_SCALES)
+        extra += f", and the same of the input points at widths {near}"
+    if model_cfg.get("refine_tangent"):
+        extra += "; moves in the patch plane only"
     return [
         f"- output: Q' = R' + offsets (paper Eq. 8), then {steps} neighbour-aware refinement "
         "steps (`training/model.py` RefineStep, our addition: Gaussian-weighted neighbour "
-        f"count and mean shift of the other outputs at widths 0.1/0.2/0.4, MLP width "
+        f"count and mean shift of the other outputs at widths {widths}{extra}; MLP width "
         f"{model_cfg.get('refine_width')})"
     ]
 
