@@ -347,3 +347,57 @@ def test_refine_step_input_features_match_a_naive_twin():
                 parts += [w.sum().view(1), mean_shift]
             want[0, i] = q[0, i] + step.mlp(torch.cat(parts))
         torch.testing.assert_close(step(q, feat, pts), want)
+
+
+def test_local_normals_match_a_naive_weighted_pca():
+    """The normals of ``refine_surface`` are the smallest-eigenvalue eigenvectors of the
+    Gaussian-weighted covariance of the input points (numpy's eigh as the twin), on curved
+    and noisy inputs, up to sign."""
+    from training.model import local_normals
+
+    rng = np.random.default_rng(3)
+    # a bumpy height field, tilted: normals far from the z axis
+    xy = rng.uniform(-1, 1, (300, 2))
+    z = 0.3 * np.sin(2 * xy[:, 0]) + 0.2 * xy[:, 1] ** 2 + rng.normal(0, 0.02, 300)
+    pts = np.c_[xy, z]
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    pts = pts @ rot.T
+    q = pts[rng.choice(300, 20, replace=False)] + rng.normal(0, 0.05, (20, 3))
+    got = local_normals(
+        torch.tensor(q[None], dtype=torch.float32), torch.tensor(pts[None], dtype=torch.float32),
+        0.3,
+    )[0].numpy()
+    for i in range(20):
+        w = np.exp(-((pts - q[i]) ** 2).sum(1) / 0.09)
+        mean = (w[:, None] * pts).sum(0) / w.sum()
+        cov = ((w[:, None] * (pts - mean)).T @ (pts - mean)) / w.sum()
+        want = np.linalg.eigh(cov)[1][:, 0]
+        assert abs(abs(got[i] @ want) - 1.0) < 1e-4, i
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
+
+
+def test_surface_refine_step_moves_along_the_local_surface_only():
+    """With ``surface``, a refinement step keeps only the part of its move that lies in the
+    local tangent plane: on a sphere of input points the move of each point has no radial
+    part, where the same step without the option moves points off the sphere."""
+    from training.model import RefineStep
+
+    torch.manual_seed(9)
+    gen = torch.Generator().manual_seed(9)
+    pts = torch.randn(1, 2000, 3, generator=gen)
+    pts = pts / pts.norm(dim=-1, keepdim=True)  # unit sphere: radius = normal direction
+    q = pts[:, :40] * 1.02
+    feat = torch.randn(1, 40, 5, generator=gen)
+    surf = RefineStep(5, 16, surface=True)
+    free = RefineStep(5, 16)
+    with torch.no_grad():
+        for p in surf.mlp[-1].parameters():
+            p.normal_(0.0, 0.05)
+        free.load_state_dict(surf.state_dict())
+        radial = q / q.norm(dim=-1, keepdim=True)
+        move = surf(q, feat, pts) - q
+        free_move = free(q, feat, pts) - q
+        assert move.norm(dim=-1).min() > 1e-3  # it does move
+        # tangential: the radial part is what the sampled normal's tilt leaves (a few %)
+        assert ((move * radial).sum(-1).abs() / move.norm(dim=-1)).max() < 0.05
+        assert ((free_move * radial).sum(-1).abs() / free_move.norm(dim=-1)).max() > 0.1

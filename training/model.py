@@ -44,12 +44,17 @@ class ModelConfig:
     # each refinement step also sees the input points around its output point (their
     # Gaussian-weighted count and mean shift at widths REFINE_INPUT_SCALES): where the surface is
     refine_inputs: bool = False
+    # each refinement move keeps only its part in the local tangent plane of the input surface
+    # (normal from the Gaussian-weighted covariance of the input points around the output
+    # point, width REFINE_NORMAL_SCALE): the moves even the spacing along the surface and
+    # leave the network's height above it as it was
+    refine_surface: bool = False
 
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
-        for key in ("refine_tangent", "refine_inputs"):
+        for key in ("refine_tangent", "refine_inputs", "refine_surface"):
             if not out.get(key):
                 out.pop(key, None)
         return out
@@ -170,6 +175,39 @@ class FeatureExtractor(nn.Module):
 REFINE_SCALES = (0.1, 0.2, 0.4)
 # Kernel widths of the input-point features of a refinement step (``refine_inputs``)
 REFINE_INPUT_SCALES = (0.05, 0.1)
+# Kernel width of the local normals of ``refine_surface`` (patch frame): wide enough that the
+# input noise (about 0.1 of the patch radius at 1% of the shape's radius) does not tilt them
+REFINE_NORMAL_SCALE = 0.25
+# Repeated squarings of the normal's iteration matrix (2^5 = 32 power-iteration steps)
+REFINE_NORMAL_SQUARINGS = 5
+
+
+def local_normals(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
+    """Unit normals ``(B, m, 3)`` of the surface the input points ``pts : (B, n, 3)`` sample,
+    at each row of ``q : (B, m, 3)``: the eigenvector of the smallest eigenvalue of the
+    covariance C of the input points weighted by exp(−|q − p|² / scale²), by power iteration
+    on A = tr(C)·I − C (same eigenvectors, the order reversed; A is positive semi-definite),
+    run as repeated squarings of A scaled to unit trace. A ≈ c·n nᵀ after them, so its column
+    of largest diagonal entry is along n. The sign is arbitrary. No gradient flows through
+    the normals: they are geometry of the input, not a learned quantity."""
+    b, m, _ = q.shape
+    d2 = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
+    w = torch.exp(d2 * (-1.0 / (scale * scale)))
+    rho = w.sum(-1, keepdim=True) + 1e-12
+    outer = (pts.unsqueeze(-1) * pts.unsqueeze(-2)).reshape(b, -1, 9)
+    moments = torch.bmm(w, torch.cat([pts, outer], -1)) / rho  # (B, m, 12)
+    mean = moments[..., :3]
+    cov = moments[..., 3:].reshape(b, m, 3, 3) - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    trace = cov[..., 0, 0] + cov[..., 1, 1] + cov[..., 2, 2]
+    a = trace[..., None, None] * eye - cov
+    for _ in range(REFINE_NORMAL_SQUARINGS):
+        a = a / (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2] + 1e-20)[..., None, None]
+        a = a @ a
+    diag = torch.stack([a[..., 0, 0], a[..., 1, 1], a[..., 2, 2]], -1)  # (B, m, 3)
+    j = diag.argmax(-1, keepdim=True).unsqueeze(-1).expand(b, m, 1, 3)
+    col = torch.gather(a.transpose(-1, -2), 2, j).squeeze(2)  # column j of A
+    return (col / (col.norm(dim=-1, keepdim=True) + 1e-20)).detach()
 
 
 class RefineStep(nn.Module):
@@ -181,10 +219,18 @@ class RefineStep(nn.Module):
     differently in torch and onnxruntime). The last layer starts at zero, so a model
     fine-tuned with new steps starts from the outputs it had."""
 
-    def __init__(self, c_in: int, width: int, tangent: bool = False, inputs: bool = False) -> None:
+    def __init__(
+        self,
+        c_in: int,
+        width: int,
+        tangent: bool = False,
+        inputs: bool = False,
+        surface: bool = False,
+    ) -> None:
         super().__init__()
         self.tangent = tangent
         self.inputs = inputs
+        self.surface = surface
         extra = 4 * len(REFINE_SCALES) + (4 * len(REFINE_INPUT_SCALES) if inputs else 0)
         self.mlp = mlp([c_in + extra, width, 64, 3])
         nn.init.zeros_(self.mlp[-1].weight)
@@ -211,6 +257,9 @@ class RefineStep(nn.Module):
         step = self.mlp(torch.cat(parts, dim=-1))
         if self.tangent:  # x, y only: z is the patch normal in the principal frame
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
+        if self.surface:  # the move's part in the local tangent plane of the input surface
+            nrm = local_normals(q, pts, REFINE_NORMAL_SCALE)
+            step = step - (step * nrm).sum(-1, keepdim=True) * nrm
         return q + step
 
 
@@ -243,7 +292,9 @@ class PCSNet(nn.Module):
         self.offset = mlp([2 * c, 128, 128, 64, 3])
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
         self.refine = nn.ModuleList(
-            RefineStep(2 * c, cfg.refine_width, cfg.refine_tangent, cfg.refine_inputs)
+            RefineStep(
+                2 * c, cfg.refine_width, cfg.refine_tangent, cfg.refine_inputs, cfg.refine_surface
+            )
             for _ in range(cfg.refine)
         )
 
