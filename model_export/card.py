@@ -142,7 +142,7 @@ def _refine_line(model_cfg: dict) -> list[str]:
     steps = model_cfg.get("refine", 0)
     if not steps:
         return []
-    from training.model import REFINE_INPUT_SCALES, REFINE_SCALES
+    from training.model import REFINE_INPUT_SCALES, REFINE_NORMAL_SCALE, REFINE_SCALES
 
     widths = "/".join(f"{w:g}" for w in REFINE_SCALES)
     extra = ""
@@ -151,6 +151,11 @@ def _refine_line(model_cfg: dict) -> list[str]:
         extra += f", and the same of the input points at widths {near}"
     if model_cfg.get("refine_tangent"):
         extra += "; moves in the patch plane only"
+    if model_cfg.get("refine_surface"):
+        extra += (
+            "; moves held to the local tangent plane of the input points (normal from their "
+            f"covariance at width {REFINE_NORMAL_SCALE:g})"
+        )
     return [
         f"- output: Q' = R' + offsets (paper Eq. 8), then {steps} neighbour-aware refinement "
         "steps (`training/model.py` RefineStep, our addition: Gaussian-weighted neighbour "

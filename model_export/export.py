@@ -3,7 +3,8 @@ torch, and write the metadata the runtime reads.
 
 Graph: ``points : (B, n, 3) float32`` in the patch frame → ``simplified : (B, m, 3) float32``
 (Q') and ``selected : (B, m) int64`` (row-wise argmax of the sampling matrix S, indices into
-the n input points). The point counts n and m are fixed by the model; only B is dynamic.
+the n input points), ``sampled`` (R') and, for a model with refinement steps, ``resampled``
+(Q' before them): see :func:`output_names`. The point counts n and m are fixed by the model; only B is dynamic.
 """
 
 from __future__ import annotations
@@ -34,9 +35,19 @@ class PatchGraph(nn.Module):
         self.temperature = temperature
         self.hard = hard
 
-    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        q, r, s = self.net(points, self.temperature, hard=self.hard)
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        q, q0, r, s = self.net.outputs(points, self.temperature, hard=self.hard)
+        if self.net.cfg.refine:
+            return q, s.argmax(dim=-1), r, q0
         return q, s.argmax(dim=-1), r
+
+
+def output_names(cfg: ModelConfig) -> list[str]:
+    """The graph's outputs. simplified: Q' (what the pipeline uses); selected: the row-wise
+    argmax of S; sampled: R' = S·P' before the resampling offsets (the ablation's baseline);
+    with refinement steps also resampled: Q' before them (R' + offsets, paper Eq. 8), which
+    the pipeline takes when the cloud is cut into few, large patches."""
+    return ["simplified", "selected", "sampled"] + (["resampled"] if cfg.refine else [])
 
 
 def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
@@ -64,14 +75,17 @@ def flops_per_patch(net: PCSNet) -> int:
 def parity(
     net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray
 ) -> float:
-    """Max abs difference of Q' between onnxruntime and torch on ``patches : (B, n, 3)``."""
+    """Max abs difference of Q' (and of Q' before the refinement steps, when the model has
+    them) between onnxruntime and torch on ``patches : (B, n, 3)``."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = sess.run(None, {"points": patches.astype(np.float32)})[0]
+    names = ["simplified"] + (["resampled"] if net.cfg.refine else [])
+    got = sess.run(names, {"points": patches.astype(np.float32)})
     with torch.no_grad():
-        want = net(torch.from_numpy(patches.astype(np.float32)), temperature, hard=hard)[0].numpy()
-    return float(np.abs(got - want).max())
+        q, q0, _, _ = net.outputs(torch.from_numpy(patches.astype(np.float32)), temperature, hard)
+    want = [q.numpy(), q0.numpy()][: len(names)]
+    return float(max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)))
 
 
 def export(
@@ -99,15 +113,8 @@ def export(
         (example,),
         str(tmp),
         input_names=["points"],
-        # simplified: Q' (what the pipeline uses); selected: the row-wise argmax of S;
-        # sampled: R' = S·P' before the resampling offsets (the ablation's baseline)
-        output_names=["simplified", "selected", "sampled"],
-        dynamic_axes={
-            "points": {0: "batch"},
-            "simplified": {0: "batch"},
-            "selected": {0: "batch"},
-            "sampled": {0: "batch"},
-        },
+        output_names=output_names(cfg),
+        dynamic_axes={name: {0: "batch"} for name in ["points", *output_names(cfg)]},
         opset_version=OPSET,
         dynamo=False,
     )

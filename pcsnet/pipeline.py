@@ -47,6 +47,11 @@ SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's
 # and the elimination trim (the evenest network output of 1.1, 1.2 and 1.35); adaptive: 1.5
 # (it halved the share of thin triangles for a 10% rise in p2f).
 OVERSAMPLE = {"uniform": 1.2, "adaptive": 1.5}
+# Fewest patches at which the network's refinement steps are used (``refine="auto"``): with
+# fewer, each patch covers over an eighth of the shape (training patches: about 1/235), and
+# the steps, trained on such small patches, moved points off a torus cut into two
+# (docs/results.md); Q' before the steps is used then
+REFINE_MIN_PATCHES = 8
 
 
 @dataclass
@@ -86,6 +91,9 @@ class SimplifyParams:
     # elimination: the most crowded points go, pcsnet.sampling.eliminate) or "fps"
     # (farthest-point trimming, which keeps the points covering holes)
     trim: str = "elimination"
+    # the network's refinement steps (models that have them): "auto" uses them when the cloud
+    # is cut into at least REFINE_MIN_PATCHES patches, "on" always, "off" never
+    refine: str = "auto"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -124,6 +132,8 @@ class SimplifyParams:
             )
         if not 0 <= self.lloyd <= 20:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
+        if self.refine not in ("auto", "on", "off"):
+            raise ParameterError(f"refine must be auto, on or off, got {self.refine!r}")
         if self.trim not in ("fps", "elimination"):
             raise ParameterError(f"trim must be fps or elimination, got {self.trim!r}")
         if self.saliency not in ("geometric", "network"):
@@ -281,13 +291,14 @@ def _network(
     batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
     timings["patch"] = time.perf_counter() - t
     t = time.perf_counter()
-    q = run_lanes(
-        model,
-        batch,
-        lanes,
-        "simplified" if params.resample else "sampled",
-        lambda f: report("infer", f),
-    ).astype(np.float64)
+    refinable = "resampled" in model.outputs
+    refined = refinable and (
+        params.refine == "on" or (params.refine == "auto" and k >= REFINE_MIN_PATCHES)
+    )
+    output = "sampled" if not params.resample else "simplified"
+    if params.resample and refinable and not refined:
+        output = "resampled"
+    q = run_lanes(model, batch, lanes, output, lambda f: report("infer", f)).astype(np.float64)
     timings["infer"] = time.perf_counter() - t
     t = time.perf_counter()
     scale = np.array([f.scale for f in frames])[:, None, None]
@@ -320,6 +331,7 @@ def _network(
             "providers": model.meta.get("providers"),
             "merge": stats,
             "relax_iterations": params.relax,
+            **({"refined": bool(refined and params.resample)} if refinable else {}),
             "oversample": params.oversampling(),
             **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
         }

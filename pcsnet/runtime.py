@@ -39,6 +39,12 @@ class PatchModel:
     def m(self) -> int:
         return int(self.meta["m"])
 
+    @property
+    def outputs(self) -> list[str]:
+        """Names of the graph's outputs (``simplified``, ``selected``, ``sampled``, and
+        ``resampled`` for a model with refinement steps)."""
+        return [o.name for o in self.session.get_outputs()]
+
     def batch_size(self) -> int:
         """Patches per run call so that the n×n and n×k×C intermediates stay ~BATCH_BYTES."""
         cfg = self.meta.get("model_config", {})
@@ -49,7 +55,8 @@ class PatchModel:
     def run(self, patches: np.ndarray, output: str = "simplified") -> np.ndarray:
         """``patches : (B, n, 3)`` float32 in patch frames → ``(B, m, 3) float32``, run in
         bounded batches: Q' (``output="simplified"``), or R' = S·P' before the resampling
-        offsets (``"sampled"``, for the ablation; models exported before it lack it). A model
+        offsets (``"sampled"``, for the ablation; models exported before it lack it), or Q'
+        before the refinement steps (``"resampled"``, models with such steps). A model
         with ``frame = principal`` in its metadata gets each patch turned into its principal
         frame, and its outputs turned back.
         """
@@ -61,7 +68,7 @@ class PatchModel:
         that :meth:`finish` undoes (None for a seed-frame model)."""
         if patches.ndim != 3 or patches.shape[1:] != (self.n, 3):
             raise ValueError(f"patches must be (B, {self.n}, 3), got {patches.shape}")
-        names = [o.name for o in self.session.get_outputs()]
+        names = self.outputs
         if output not in names:
             raise ModelError(
                 f"model {self.path.name} has no output {output!r} ({', '.join(names)})"

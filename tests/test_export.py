@@ -202,8 +202,9 @@ def test_shared_knn_model_searches_once_per_extractor(tmp_path):
     assert counts == {False: 4, True: 2}
 
 
-def test_refined_model_exports_with_parity(tmp_path):
-    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16})
+@pytest.mark.parametrize("options", [{}, {"refine_surface": True, "refine_gate": True}])
+def test_refined_model_exports_with_parity(tmp_path, options):
+    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16, **options})
     torch.manual_seed(6)
     net = PCSNet(cfg)
     with torch.no_grad():  # move the zero-initialised last layers so that the steps act
@@ -217,6 +218,11 @@ def test_refined_model_exports_with_parity(tmp_path):
     assert meta["model_config"]["refine"] == 2
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     x = real_patches(cfg.n)[:3].astype(np.float32)
-    got = sess.run(["simplified", "sampled"], {"points": x})
+    got = sess.run(["simplified", "sampled", "resampled"], {"points": x})
     assert got[0].shape == (3, cfg.m, 3)
     assert np.abs(got[0] - got[1]).max() > 1e-3  # the steps moved the points
+    assert np.abs(got[0] - got[2]).max() > 1e-3  # resampled: Q' before the steps
+    with torch.no_grad():
+        unrefined = net.outputs(torch.from_numpy(x), 0.1)[1].numpy()
+    assert np.abs(got[2] - unrefined).max() <= 1e-4
+    assert meta["model_config"].get("refine_gate", False) == bool(options)

@@ -49,12 +49,17 @@ class ModelConfig:
     # point, width REFINE_NORMAL_SCALE): the moves even the spacing along the surface and
     # leave the network's height above it as it was
     refine_surface: bool = False
+    # with refine_surface: each move is scaled by a gate that is 1 where the input points
+    # around the output point spread in two directions (a surface at the kernel's width) and
+    # 0 where they spread in one (a strip or a thin tube seen from afar, unlike any training
+    # patch): smoothstep of λ2/λ3 of their covariance over REFINE_GATE
+    refine_gate: bool = False
 
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
-        for key in ("refine_tangent", "refine_inputs", "refine_surface"):
+        for key in ("refine_tangent", "refine_inputs", "refine_surface", "refine_gate"):
             if not out.get(key):
                 out.pop(key, None)
         return out
@@ -180,6 +185,45 @@ REFINE_INPUT_SCALES = (0.05, 0.1)
 REFINE_NORMAL_SCALE = 0.25
 # Repeated squarings of the normal's iteration matrix (2^5 = 32 power-iteration steps)
 REFINE_NORMAL_SQUARINGS = 5
+# Range of λ2/λ3 over which ``refine_gate`` opens (0 below, 1 above). On val patches 99% of
+# the output points have λ2/λ3 > 0.38 (σ = 0) and > 0.45 (σ = 1%); along a torus of tube
+# 0.3 and major radius 2-5 cut into two patches, the median is 0.08-0.24
+REFINE_GATE = (0.2, 0.35)
+
+
+def local_covariance(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
+    """Covariance ``(B, m, 3, 3)`` of the input points ``pts : (B, n, 3)`` weighted by
+    exp(−|q − p|² / scale²) around each row of ``q : (B, m, 3)``."""
+    b, m, _ = q.shape
+    d2 = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
+    w = torch.exp(d2 * (-1.0 / (scale * scale)))
+    rho = w.sum(-1, keepdim=True) + 1e-12
+    outer = (pts.unsqueeze(-1) * pts.unsqueeze(-2)).reshape(b, -1, 9)
+    moments = torch.bmm(w, torch.cat([pts, outer], -1)) / rho  # (B, m, 12)
+    mean = moments[..., :3]
+    return moments[..., 3:].reshape(b, m, 3, 3) - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+
+
+def planar_gate(cov: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
+    """``refine_gate``'s factor ``(B, m, 1)`` from the covariance ``cov : (B, m, 3, 3)`` and
+    its smallest-eigenvalue eigenvector ``nrm``: λ1 = nᵀ C n, then λ2 and λ3 as the roots of
+    x² − (tr C − λ1)·x + (E2 − λ1·(tr C − λ1)) (E2: the sum of C's principal 2×2 minors),
+    and the smoothstep of λ2/λ3 over REFINE_GATE."""
+    c = cov
+    lam1 = (nrm.unsqueeze(-1) * c * nrm.unsqueeze(-2)).sum((-1, -2))
+    trace = c[..., 0, 0] + c[..., 1, 1] + c[..., 2, 2]
+    e2 = (
+        c[..., 0, 0] * c[..., 1, 1] - c[..., 0, 1] * c[..., 1, 0]
+        + c[..., 0, 0] * c[..., 2, 2] - c[..., 0, 2] * c[..., 2, 0]
+        + c[..., 1, 1] * c[..., 2, 2] - c[..., 1, 2] * c[..., 2, 1]
+    )
+    rest = trace - lam1  # λ2 + λ3
+    prod = e2 - lam1 * rest  # λ2·λ3
+    disc = torch.sqrt(torch.clamp(rest * rest - 4.0 * prod, min=0.0))
+    ratio = (rest - disc) / (rest + disc + 1e-20)  # λ2 / λ3
+    lo, hi = REFINE_GATE
+    t = torch.clamp((ratio - lo) / (hi - lo), 0.0, 1.0)
+    return (t * t * (3.0 - 2.0 * t)).unsqueeze(-1).detach()
 
 
 def local_normals(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
@@ -190,15 +234,14 @@ def local_normals(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Ten
     run as repeated squarings of A scaled to unit trace. A ≈ c·n nᵀ after them, so its column
     of largest diagonal entry is along n. The sign is arbitrary. No gradient flows through
     the normals: they are geometry of the input, not a learned quantity."""
-    b, m, _ = q.shape
-    d2 = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
-    w = torch.exp(d2 * (-1.0 / (scale * scale)))
-    rho = w.sum(-1, keepdim=True) + 1e-12
-    outer = (pts.unsqueeze(-1) * pts.unsqueeze(-2)).reshape(b, -1, 9)
-    moments = torch.bmm(w, torch.cat([pts, outer], -1)) / rho  # (B, m, 12)
-    mean = moments[..., :3]
-    cov = moments[..., 3:].reshape(b, m, 3, 3) - mean.unsqueeze(-1) * mean.unsqueeze(-2)
-    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    return normal_of(local_covariance(q, pts, scale))
+
+
+def normal_of(cov: torch.Tensor) -> torch.Tensor:
+    """The smallest-eigenvalue unit eigenvectors ``(B, m, 3)`` of ``cov : (B, m, 3, 3)``
+    (see :func:`local_normals`)."""
+    b, m = cov.shape[:2]
+    eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
     trace = cov[..., 0, 0] + cov[..., 1, 1] + cov[..., 2, 2]
     a = trace[..., None, None] * eye - cov
     for _ in range(REFINE_NORMAL_SQUARINGS):
@@ -226,11 +269,13 @@ class RefineStep(nn.Module):
         tangent: bool = False,
         inputs: bool = False,
         surface: bool = False,
+        gate: bool = False,
     ) -> None:
         super().__init__()
         self.tangent = tangent
         self.inputs = inputs
         self.surface = surface
+        self.gate = gate
         extra = 4 * len(REFINE_SCALES) + (4 * len(REFINE_INPUT_SCALES) if inputs else 0)
         self.mlp = mlp([c_in + extra, width, 64, 3])
         nn.init.zeros_(self.mlp[-1].weight)
@@ -258,8 +303,11 @@ class RefineStep(nn.Module):
         if self.tangent:  # x, y only: z is the patch normal in the principal frame
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
         if self.surface:  # the move's part in the local tangent plane of the input surface
-            nrm = local_normals(q, pts, REFINE_NORMAL_SCALE)
+            cov = local_covariance(q, pts, REFINE_NORMAL_SCALE)
+            nrm = normal_of(cov)
             step = step - (step * nrm).sum(-1, keepdim=True) * nrm
+            if self.gate:
+                step = step * planar_gate(cov, nrm)
         return q + step
 
 
@@ -293,7 +341,12 @@ class PCSNet(nn.Module):
         self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
         self.refine = nn.ModuleList(
             RefineStep(
-                2 * c, cfg.refine_width, cfg.refine_tangent, cfg.refine_inputs, cfg.refine_surface
+                2 * c,
+                cfg.refine_width,
+                cfg.refine_tangent,
+                cfg.refine_inputs,
+                cfg.refine_surface,
+                cfg.refine_gate,
             )
             for _ in range(cfg.refine)
         )
@@ -318,16 +371,24 @@ class PCSNet(nn.Module):
     def forward(
         self, pts: torch.Tensor, t: float | torch.Tensor = 0.1, hard: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, _, r, s = self.outputs(pts, t, hard)
+        return q, r, s
+
+    def outputs(
+        self, pts: torch.Tensor, t: float | torch.Tensor = 0.1, hard: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(Q', Q'₀, R', S)``: Q'₀ = R' + offsets (Eq. 8) before the refinement steps
+        (Q' itself when the model has none)."""
         feat = self.f(pts)  # F1 = F2 = f(P')
         s = self.sampling_matrix(feat, t, hard)
         # Eq. 3 (R' = S P') and S·F2 of Eq. 7 in one matmul
         sp = torch.bmm(s, torch.cat([pts, feat], dim=-1))
         r, sf = sp[..., :3], sp[..., 3:]
         fused = torch.cat([sf, self.f(r)], dim=-1)  # Eq. 7
-        q = r + self.offset(fused)  # Eq. 8
+        q0 = q = r + self.offset(fused)  # Eq. 8
         for step in self.refine:
             q = step(q, fused, pts)
-        return q, r, s
+        return q, q0, r, s
 
     def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:
         """Saliency regressor (paper Fig. 6): ``(B, n, 3) → (B, n)``."""
