@@ -9,6 +9,7 @@ ort = pytest.importorskip("onnxruntime")
 
 from model_export.export import export, load_checkpoint  # noqa: E402
 from training.model import ModelConfig, PCSNet  # noqa: E402
+from pcsnet.errors import ParameterError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ModelConfig(n=96, m=12, k=8, base=8, growth=6, layers=2, blocks=2, compress=12, head=32)
@@ -226,3 +227,42 @@ def test_refined_model_exports_with_parity(tmp_path, options):
         unrefined = net.outputs(torch.from_numpy(x), 0.1)[1].numpy()
     assert np.abs(got[2] - unrefined).max() <= 1e-4
     assert meta["model_config"].get("refine_gate", False) == bool(options)
+
+
+def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus):
+    """``refine="auto"``: a model with refinement steps gives Q' after them when the cloud is
+    cut into at least REFINE_MIN_PATCHES patches and Q' before them ("resampled") below;
+    "on" and "off" force either; a model without steps ignores the setting."""
+    from pcsnet.pipeline import REFINE_MIN_PATCHES, SimplifyParams, simplify
+
+    cfg = ModelConfig(
+        **{**TINY.to_dict(), "canonical": True, "refine": 2, "refine_width": 16,
+           "refine_surface": True, "refine_gate": True}
+    )
+    torch.manual_seed(11)
+    net = PCSNet(cfg)
+    with torch.no_grad():
+        for p in net.refine.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ck = tmp_path / "refined.pt"
+    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    model = tmp_path / "refined.onnx"
+    export(ck, model)
+    cloud = torus(4000, seed=2)
+
+    def run(points, refine):
+        p = SimplifyParams(points=points, model=str(model), threads=1, relax=0, refine=refine)
+        return simplify(cloud, p)
+
+    # patches = ceil(1.2 M / m): just below and at the threshold
+    few = (REFINE_MIN_PATCHES - 1) * cfg.m * 10 // 12
+    many = REFINE_MIN_PATCHES * cfg.m * 10 // 12
+    for points, auto_refines in ((few, False), (many, True)):
+        auto, on, off = (run(points, r) for r in ("auto", "on", "off"))
+        assert auto.meta["patches"] == (REFINE_MIN_PATCHES - 1 if not auto_refines else
+                                        REFINE_MIN_PATCHES)
+        assert auto.meta["refined"] is auto_refines and on.meta["refined"] and not off.meta["refined"]
+        assert np.array_equal(auto.points, (on if auto_refines else off).points)
+        assert not np.allclose(on.points, off.points)
+    with pytest.raises(ParameterError, match="refine must be"):
+        run(many, "yes")

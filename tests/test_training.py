@@ -401,3 +401,52 @@ def test_surface_refine_step_moves_along_the_local_surface_only():
         # tangential: the radial part is what the sampled normal's tilt leaves (a few %)
         assert ((move * radial).sum(-1).abs() / move.norm(dim=-1)).max() < 0.05
         assert ((free_move * radial).sum(-1).abs() / free_move.norm(dim=-1)).max() > 0.1
+
+
+def test_planar_gate_matches_eigenvalues_and_closes_on_strips():
+    """``refine_gate``: the smoothstep of λ2/λ3 of the local covariance (numpy's eigvalsh
+    as the twin); 1 inside a disc of input points, 0 along a thin strip."""
+    from training.model import REFINE_GATE, local_covariance, normal_of, planar_gate
+
+    rng = np.random.default_rng(4)
+    disc = rng.uniform(-1, 1, (4000, 2))
+    disc = disc[np.hypot(*disc.T) < 1]
+    disc = np.c_[disc, rng.normal(0, 0.01, len(disc))]
+    strip = np.c_[
+        rng.uniform(-1, 1, 2000), rng.uniform(-0.03, 0.03, 2000), rng.normal(0, 0.01, 2000)
+    ]
+    for pts, want_gate in ((disc, 1.0), (strip, 0.0)):
+        q = pts[rng.choice(len(pts), 16, replace=False)]
+        qt, pt = (torch.tensor(a[None], dtype=torch.float32) for a in (q, pts))
+        cov = local_covariance(qt, pt, 0.25)
+        gate = planar_gate(cov, normal_of(cov))[0, :, 0].numpy()
+        lam = np.linalg.eigvalsh(cov[0].double().numpy())
+        lo, hi = REFINE_GATE
+        t = np.clip((lam[:, 1] / lam[:, 2] - lo) / (hi - lo), 0, 1)
+        np.testing.assert_allclose(gate, t * t * (3 - 2 * t), atol=1e-3)
+        assert np.all(np.abs(gate - want_gate) < 0.01)
+
+
+def test_follow_refine_step_keeps_the_height_above_a_curved_surface():
+    """With ``follow``, a moved point is put back at the height it had above the local input
+    surface: on a unit sphere of input points, points 0.02 above it stay 0.02 above it after
+    large moves (up to the kernel's sagitta error), where the tangential move alone leaves
+    the sphere by its sagitta."""
+    from training.model import RefineStep
+
+    gen = torch.Generator().manual_seed(10)
+    pts = torch.randn(1, 3000, 3, generator=gen)
+    pts = pts / pts.norm(dim=-1, keepdim=True)
+    q = pts[:, :40] * 1.02
+    feat = torch.randn(1, 40, 5, generator=gen)
+    follow = RefineStep(5, 16, surface=True, follow=True)
+    with torch.no_grad():
+        for p in follow.mlp[-1].parameters():
+            p.normal_(0.0, 0.05, generator=gen)
+        tangent = RefineStep(5, 16, surface=True)
+        tangent.load_state_dict(follow.state_dict())
+        moved = follow(q, feat, pts)
+        assert (moved - q).norm(dim=-1).mean() > 0.05
+        off = (moved.norm(dim=-1) - 1.02).abs()
+        off_tangent = (tangent(q, feat, pts).norm(dim=-1) - 1.02).abs()
+        assert off.max() < 0.01 and off_tangent.max() > 2 * off.max()

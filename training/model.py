@@ -54,12 +54,22 @@ class ModelConfig:
     # 0 where they spread in one (a strip or a thin tube seen from afar, unlike any training
     # patch): smoothstep of λ2/λ3 of their covariance over REFINE_GATE
     refine_gate: bool = False
+    # with refine_surface: after the tangential move, the point is put back at the height it
+    # had above the local input surface (the weighted mean and normal of the input points,
+    # re-estimated where the move ends), so a move follows the surface where it curves
+    refine_follow: bool = False
 
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
-        for key in ("refine_tangent", "refine_inputs", "refine_surface", "refine_gate"):
+        for key in (
+            "refine_tangent",
+            "refine_inputs",
+            "refine_surface",
+            "refine_gate",
+            "refine_follow",
+        ):
             if not out.get(key):
                 out.pop(key, None)
         return out
@@ -194,6 +204,14 @@ REFINE_GATE = (0.2, 0.35)
 def local_covariance(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
     """Covariance ``(B, m, 3, 3)`` of the input points ``pts : (B, n, 3)`` weighted by
     exp(−|q − p|² / scale²) around each row of ``q : (B, m, 3)``."""
+    return local_moments(q, pts, scale)[1]
+
+
+def local_moments(
+    q: torch.Tensor, pts: torch.Tensor, scale: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted mean ``(B, m, 3)`` and covariance ``(B, m, 3, 3)`` of the input points
+    around each row of ``q`` (see :func:`local_covariance`)."""
     b, m, _ = q.shape
     d2 = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
     w = torch.exp(d2 * (-1.0 / (scale * scale)))
@@ -201,7 +219,8 @@ def local_covariance(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.
     outer = (pts.unsqueeze(-1) * pts.unsqueeze(-2)).reshape(b, -1, 9)
     moments = torch.bmm(w, torch.cat([pts, outer], -1)) / rho  # (B, m, 12)
     mean = moments[..., :3]
-    return moments[..., 3:].reshape(b, m, 3, 3) - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+    cov = moments[..., 3:].reshape(b, m, 3, 3) - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+    return mean, cov
 
 
 def planar_gate(cov: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
@@ -270,12 +289,14 @@ class RefineStep(nn.Module):
         inputs: bool = False,
         surface: bool = False,
         gate: bool = False,
+        follow: bool = False,
     ) -> None:
         super().__init__()
         self.tangent = tangent
         self.inputs = inputs
         self.surface = surface
         self.gate = gate
+        self.follow = follow
         extra = 4 * len(REFINE_SCALES) + (4 * len(REFINE_INPUT_SCALES) if inputs else 0)
         self.mlp = mlp([c_in + extra, width, 64, 3])
         nn.init.zeros_(self.mlp[-1].weight)
@@ -303,11 +324,20 @@ class RefineStep(nn.Module):
         if self.tangent:  # x, y only: z is the patch normal in the principal frame
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
         if self.surface:  # the move's part in the local tangent plane of the input surface
-            cov = local_covariance(q, pts, REFINE_NORMAL_SCALE)
+            mean, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
             nrm = normal_of(cov)
             step = step - (step * nrm).sum(-1, keepdim=True) * nrm
             if self.gate:
                 step = step * planar_gate(cov, nrm)
+            if self.follow:
+                height = ((q - mean) * nrm).sum(-1, keepdim=True).detach()
+                moved = q + step
+                mean2, cov2 = local_moments(moved, pts, REFINE_NORMAL_SCALE)
+                nrm2 = normal_of(cov2)
+                # the sign of a normal is arbitrary: turn the new one to the old one's side
+                nrm2 = nrm2 * torch.where((nrm2 * nrm).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+                drift = ((moved - mean2) * nrm2).sum(-1, keepdim=True).detach() - height
+                return moved - drift * nrm2
         return q + step
 
 
@@ -347,6 +377,7 @@ class PCSNet(nn.Module):
                 cfg.refine_inputs,
                 cfg.refine_surface,
                 cfg.refine_gate,
+                cfg.refine_follow,
             )
             for _ in range(cfg.refine)
         )
