@@ -142,7 +142,13 @@ def _refine_line(model_cfg: dict) -> list[str]:
     steps = model_cfg.get("refine", 0)
     if not steps:
         return []
-    from training.model import REFINE_INPUT_SCALES, REFINE_NORMAL_SCALE, REFINE_SCALES
+    from pcsnet.pipeline import REFINE_MIN_PATCHES
+    from training.model import (
+        REFINE_GATE,
+        REFINE_INPUT_SCALES,
+        REFINE_NORMAL_SCALE,
+        REFINE_SCALES,
+    )
 
     widths = "/".join(f"{w:g}" for w in REFINE_SCALES)
     extra = ""
@@ -156,11 +162,17 @@ def _refine_line(model_cfg: dict) -> list[str]:
             "; moves held to the local tangent plane of the input points (normal from their "
             f"covariance at width {REFINE_NORMAL_SCALE:g})"
         )
+    if model_cfg.get("refine_gate"):
+        lo, hi = REFINE_GATE
+        extra += f", gated off where they spread in one direction (λ2/λ3 from {lo:g} to {hi:g})"
+    if model_cfg.get("refine_follow"):
+        extra += ", each moved point kept at its height above that surface"
     return [
         f"- output: Q' = R' + offsets (paper Eq. 8), then {steps} neighbour-aware refinement "
         "steps (`training/model.py` RefineStep, our addition: Gaussian-weighted neighbour "
         f"count and mean shift of the other outputs at widths {widths}{extra}; MLP width "
-        f"{model_cfg.get('refine_width')})"
+        f"{model_cfg.get('refine_width')}). The pipeline uses them when a cloud is cut into "
+        f"at least {REFINE_MIN_PATCHES} patches and Q' before them below (`refine` setting)"
     ]
 
 
