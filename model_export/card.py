@@ -188,6 +188,10 @@ def _fine_tune(summary: dict, cfg: dict) -> list[str]:
         f"run `{init.get('run')}`), "
         + (f"training only the parameters `{only}*`, " if only else "")
         + f"T-Softmax from t = {cfg['run'].get('t_start', 1.0)}; loss: "
-        + ("L_s (Eq. 13, saliency-weighted L_sp)" if loss.get("saliency_weighted") else "L_sp")
-        + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
+        + (
+            "the one above"  # with a uniformity term the loss line states it whole
+            if loss.get("gamma")
+            else ("L_s (Eq. 13, saliency-weighted L_sp)" if loss.get("saliency_weighted") else "L_sp")
+            + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
+        )
     ]

@@ -97,12 +97,15 @@ def test_runtime_rejects_missing_and_corrupt_models(tmp_path):
 
 
 SHIPPED = ROOT / "models" / "pcsnet-uniform.onnx"
+BASE = ROOT / "models" / "pcsnet-uniform-base.onnx"
 
 
-@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model")
-def test_shipped_model_matches_shipped_weights():
-    weights = SHIPPED.with_suffix(".pt")
-    sess = ort.InferenceSession(str(SHIPPED), providers=["CPUExecutionProvider"])
+@pytest.mark.parametrize("shipped", [SHIPPED, BASE], ids=["uniform", "base"])
+def test_shipped_model_matches_shipped_weights(shipped):
+    if not shipped.is_file():
+        pytest.skip("no shipped model")
+    weights = shipped.with_suffix(".pt")
+    sess = ort.InferenceSession(str(shipped), providers=["CPUExecutionProvider"])
     props = {
         k: json.loads(v) if v[:1] in "[{0123456789tf" else v
         for k, v in sess.get_modelmeta().custom_metadata_map.items()
@@ -114,6 +117,21 @@ def test_shipped_model_matches_shipped_weights():
         with torch.no_grad():
             want = net(torch.from_numpy(x), props["temperature"], hard=props["hard_selection"])[0]
         np.testing.assert_allclose(sess.run(None, {"points": x})[0], want.numpy(), atol=1e-4)
+
+
+@pytest.mark.skipif(
+    not (SHIPPED.with_suffix(".pt").is_file() and BASE.with_suffix(".pt").is_file()),
+    reason="no shipped weights",
+)
+def test_shipped_refinement_sits_on_the_unchanged_base_network():
+    """The shipped model's refinement steps were trained alone (``train_only``): every other
+    weight equals the base network's."""
+    refined = torch.load(SHIPPED.with_suffix(".pt"), weights_only=False)
+    base = torch.load(BASE.with_suffix(".pt"), weights_only=False)
+    assert refined["model_config"]["refine"] == 2 and "refine" not in base["model_config"]
+    assert {k for k in refined["model"] if not k.startswith("refine.")} == set(base["model"])
+    for name, value in base["model"].items():
+        assert torch.equal(refined["model"][name], value), name
 
 
 def test_export_command_line(checkpoint, tmp_path):
