@@ -201,6 +201,16 @@ REFINE_NORMAL_SQUARINGS = 5
 REFINE_GATE = (0.2, 0.35)
 
 
+def sq_dists(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances ``(B, A, N)`` of the rows of ``a : (B, A, 3)`` and ``b : (B, N, 3)``
+    as |a|² − 2a·b + |b|² (one matmul; the broadcast difference builds a (B, A, N, 3) tensor
+    that costs onnxruntime several times more), clamped at 0 against rounding. The
+    refinement's kernels only need them to a few digits."""
+    ab = torch.bmm(a, b.transpose(1, 2))
+    d2 = (a * a).sum(-1, keepdim=True) - 2.0 * ab + (b * b).sum(-1).unsqueeze(1)
+    return torch.clamp(d2, min=0.0)
+
+
 def local_covariance(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
     """Covariance ``(B, m, 3, 3)`` of the input points ``pts : (B, n, 3)`` weighted by
     exp(−|q − p|² / scale²) around each row of ``q : (B, m, 3)``."""
@@ -213,7 +223,7 @@ def local_moments(
     """Weighted mean ``(B, m, 3)`` and covariance ``(B, m, 3, 3)`` of the input points
     around each row of ``q`` (see :func:`local_covariance`)."""
     b, m, _ = q.shape
-    d2 = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
+    d2 = sq_dists(q, pts)  # (B, m, n)
     w = torch.exp(d2 * (-1.0 / (scale * scale)))
     rho = w.sum(-1, keepdim=True) + 1e-12
     outer = (pts.unsqueeze(-1) * pts.unsqueeze(-2)).reshape(b, -1, 9)
@@ -305,7 +315,7 @@ class RefineStep(nn.Module):
     def forward(
         self, q: torch.Tensor, feat: torch.Tensor, pts: torch.Tensor | None = None
     ) -> torch.Tensor:
-        d2 = ((q.unsqueeze(2) - q.unsqueeze(1)) ** 2).sum(-1)  # (B, m, m)
+        d2 = sq_dists(q, q)  # (B, m, m)
         parts = [feat]
         for s in REFINE_SCALES:
             w = torch.exp(d2 * (-1.0 / (s * s)))
@@ -315,7 +325,7 @@ class RefineStep(nn.Module):
         if self.inputs:
             # the input points near q_i: their weighted count, and the move to their weighted
             # mean (a mean-shift step toward the surface they sample)
-            d2p = ((q.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, m, n)
+            d2p = sq_dists(q, pts)  # (B, m, n)
             for s in REFINE_INPUT_SCALES:
                 w = torch.exp(d2p * (-1.0 / (s * s)))
                 rho = w.sum(-1, keepdim=True)
