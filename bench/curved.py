@@ -39,8 +39,9 @@ def spacing_cv(pts: np.ndarray) -> float:
 
 
 def run(models: list[str], relax: int) -> list[dict]:
-    torus = trimesh.creation.torus(major_radius=MAJOR, minor_radius=TUBE, major_sections=128,
-                                   minor_sections=64)
+    torus = trimesh.creation.torus(
+        major_radius=MAJOR, minor_radius=TUBE, major_sections=128, minor_sections=64
+    )
     rows = []
     for n, m in CASES:
         pts, _ = sample_surface(torus.vertices, torus.faces, n, seed=0)
@@ -51,12 +52,23 @@ def run(models: list[str], relax: int) -> list[dict]:
         for model in models:
             res = simplify(pts, SimplifyParams(points=m, model=model, relax=relax, threads=1))
             d = tube_distance(res.points)
-            rows.append({"model": model, "n": n, "m": m, "relax": relax,
-                         "mean": float(d.mean()), "p90": float(np.quantile(d, 0.9)),
-                         "cv": spacing_cv(res.points)})
+            rows.append(
+                {
+                    "model": model,
+                    "n": n,
+                    "m": m,
+                    "relax": relax,
+                    "mean": float(d.mean()),
+                    "p90": float(np.quantile(d, 0.9)),
+                    "cv": spacing_cv(res.points),
+                }
+            )
             r = rows[-1]
-            print(f"{Path(model).name:40s} {n:>6d} → {m:<5d} mean {r['mean']:.4f} "
-                  f"p90 {r['p90']:.4f} cv {r['cv']:.3f}", flush=True)
+            print(
+                f"{Path(model).name:40s} {n:>6d} → {m:<5d} mean {r['mean']:.4f} "
+                f"p90 {r['p90']:.4f} cv {r['cv']:.3f}",
+                flush=True,
+            )
     return rows
 
 

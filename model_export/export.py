@@ -4,7 +4,8 @@ torch, and write the metadata the runtime reads.
 Graph: ``points : (B, n, 3) float32`` in the patch frame → ``simplified : (B, m, 3) float32``
 (Q') and ``selected : (B, m) int64`` (row-wise argmax of the sampling matrix S, indices into
 the n input points), ``sampled`` (R') and, for a model with refinement steps, ``resampled``
-(Q' before them): see :func:`output_names`. The point counts n and m are fixed by the model; only B is dynamic.
+(Q' before them): see :func:`output_names`. The point counts n and m are fixed by the
+model; only B is dynamic.
 """
 
 from __future__ import annotations

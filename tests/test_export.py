@@ -8,8 +8,8 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
 from model_export.export import export, load_checkpoint  # noqa: E402
-from training.model import ModelConfig, PCSNet  # noqa: E402
 from pcsnet.errors import ParameterError  # noqa: E402
+from training.model import ModelConfig, PCSNet  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ModelConfig(n=96, m=12, k=8, base=8, growth=6, layers=2, blocks=2, compress=12, head=32)
@@ -254,8 +254,14 @@ def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus):
     from pcsnet.pipeline import REFINE_MIN_PATCHES, SimplifyParams, simplify
 
     cfg = ModelConfig(
-        **{**TINY.to_dict(), "canonical": True, "refine": 2, "refine_width": 16,
-           "refine_surface": True, "refine_gate": True}
+        **{
+            **TINY.to_dict(),
+            "canonical": True,
+            "refine": 2,
+            "refine_width": 16,
+            "refine_surface": True,
+            "refine_gate": True,
+        }
     )
     torch.manual_seed(11)
     net = PCSNet(cfg)
@@ -277,9 +283,12 @@ def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus):
     many = REFINE_MIN_PATCHES * cfg.m * 10 // 12
     for points, auto_refines in ((few, False), (many, True)):
         auto, on, off = (run(points, r) for r in ("auto", "on", "off"))
-        assert auto.meta["patches"] == (REFINE_MIN_PATCHES - 1 if not auto_refines else
-                                        REFINE_MIN_PATCHES)
-        assert auto.meta["refined"] is auto_refines and on.meta["refined"] and not off.meta["refined"]
+        assert auto.meta["patches"] == (
+            REFINE_MIN_PATCHES - 1 if not auto_refines else REFINE_MIN_PATCHES
+        )
+        assert (
+            auto.meta["refined"] is auto_refines and on.meta["refined"] and not off.meta["refined"]
+        )
         assert np.array_equal(auto.points, (on if auto_refines else off).points)
         assert not np.allclose(on.points, off.points)
     with pytest.raises(ParameterError, match="refine must be"):

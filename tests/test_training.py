@@ -364,7 +364,8 @@ def test_local_normals_match_a_naive_weighted_pca():
     pts = pts @ rot.T
     q = pts[rng.choice(300, 20, replace=False)] + rng.normal(0, 0.05, (20, 3))
     got = local_normals(
-        torch.tensor(q[None], dtype=torch.float32), torch.tensor(pts[None], dtype=torch.float32),
+        torch.tensor(q[None], dtype=torch.float32),
+        torch.tensor(pts[None], dtype=torch.float32),
         0.3,
     )[0].numpy()
     for i in range(20):
