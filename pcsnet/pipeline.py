@@ -292,12 +292,15 @@ def _network(
     timings["patch"] = time.perf_counter() - t
     t = time.perf_counter()
     refinable = "resampled" in model.outputs
-    refined = refinable and (
-        params.refine == "on" or (params.refine == "auto" and k >= REFINE_MIN_PATCHES)
+    refined = (
+        params.resample
+        and refinable
+        and (params.refine == "on" or (params.refine == "auto" and k >= REFINE_MIN_PATCHES))
     )
-    output = "sampled" if not params.resample else "simplified"
-    if params.resample and refinable and not refined:
-        output = "resampled"
+    if not params.resample:
+        output = "sampled"
+    else:
+        output = "simplified" if refined or not refinable else "resampled"
     q = run_lanes(model, batch, lanes, output, lambda f: report("infer", f)).astype(np.float64)
     timings["infer"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -331,7 +334,7 @@ def _network(
             "providers": model.meta.get("providers"),
             "merge": stats,
             "relax_iterations": params.relax,
-            **({"refined": bool(refined and params.resample)} if refinable else {}),
+            **({"refined": bool(refined)} if refinable else {}),
             "oversample": params.oversampling(),
             **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
         }

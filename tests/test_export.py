@@ -247,7 +247,7 @@ def test_refined_model_exports_with_parity(tmp_path, options):
     assert meta["model_config"].get("refine_gate", False) == bool(options)
 
 
-def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus):
+def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus, checkpoint):
     """``refine="auto"``: a model with refinement steps gives Q' after them when the cloud is
     cut into at least REFINE_MIN_PATCHES patches and Q' before them ("resampled") below;
     "on" and "off" force either; a model without steps ignores the setting."""
@@ -293,3 +293,11 @@ def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus):
         assert not np.allclose(on.points, off.points)
     with pytest.raises(ParameterError, match="refine must be"):
         run(many, "yes")
+    # a model without steps: the same points whatever the setting, and no "refined" entry
+    plain = tmp_path / "plain.onnx"
+    export(checkpoint, plain)
+    p_on, p_off = (
+        simplify(cloud, SimplifyParams(points=few, model=str(plain), threads=1, relax=0, refine=r))
+        for r in ("on", "off")
+    )
+    assert np.array_equal(p_on.points, p_off.points) and "refined" not in p_on.meta

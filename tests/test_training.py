@@ -353,7 +353,7 @@ def test_local_normals_match_a_naive_weighted_pca():
     """The normals of ``refine_surface`` are the smallest-eigenvalue eigenvectors of the
     Gaussian-weighted covariance of the input points (numpy's eigh as the twin), on curved
     and noisy inputs, up to sign."""
-    from training.model import local_normals
+    from training.model import local_moments, normal_of
 
     rng = np.random.default_rng(3)
     # a bumpy height field, tilted: normals far from the z axis
@@ -363,11 +363,8 @@ def test_local_normals_match_a_naive_weighted_pca():
     rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     pts = pts @ rot.T
     q = pts[rng.choice(300, 20, replace=False)] + rng.normal(0, 0.05, (20, 3))
-    got = local_normals(
-        torch.tensor(q[None], dtype=torch.float32),
-        torch.tensor(pts[None], dtype=torch.float32),
-        0.3,
-    )[0].numpy()
+    qt, pt = (torch.tensor(a[None], dtype=torch.float32) for a in (q, pts))
+    got = normal_of(local_moments(qt, pt, 0.3)[1])[0].numpy()
     for i in range(20):
         w = np.exp(-((pts - q[i]) ** 2).sum(1) / 0.09)
         mean = (w[:, None] * pts).sum(0) / w.sum()
@@ -407,7 +404,7 @@ def test_surface_refine_step_moves_along_the_local_surface_only():
 def test_planar_gate_matches_eigenvalues_and_closes_on_strips():
     """``refine_gate``: the smoothstep of λ2/λ3 of the local covariance (numpy's eigvalsh
     as the twin); 1 inside a disc of input points, 0 along a thin strip."""
-    from training.model import REFINE_GATE, local_covariance, normal_of, planar_gate
+    from training.model import REFINE_GATE, local_moments, normal_of, planar_gate
 
     rng = np.random.default_rng(4)
     disc = rng.uniform(-1, 1, (4000, 2))
@@ -419,7 +416,7 @@ def test_planar_gate_matches_eigenvalues_and_closes_on_strips():
     for pts, want_gate in ((disc, 1.0), (strip, 0.0)):
         q = pts[rng.choice(len(pts), 16, replace=False)]
         qt, pt = (torch.tensor(a[None], dtype=torch.float32) for a in (q, pts))
-        cov = local_covariance(qt, pt, 0.25)
+        cov = local_moments(qt, pt, 0.25)[1]
         gate = planar_gate(cov, normal_of(cov))[0, :, 0].numpy()
         lam = np.linalg.eigvalsh(cov[0].double().numpy())
         lo, hi = REFINE_GATE

@@ -211,17 +211,12 @@ def sq_dists(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.clamp(d2, min=0.0)
 
 
-def local_covariance(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
-    """Covariance ``(B, m, 3, 3)`` of the input points ``pts : (B, n, 3)`` weighted by
-    exp(−|q − p|² / scale²) around each row of ``q : (B, m, 3)``."""
-    return local_moments(q, pts, scale)[1]
-
-
 def local_moments(
     q: torch.Tensor, pts: torch.Tensor, scale: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weighted mean ``(B, m, 3)`` and covariance ``(B, m, 3, 3)`` of the input points
-    around each row of ``q`` (see :func:`local_covariance`)."""
+    """Mean ``(B, m, 3)`` and covariance ``(B, m, 3, 3)`` of the input points
+    ``pts : (B, n, 3)`` weighted by exp(−|q − p|² / scale²) around each row of
+    ``q : (B, m, 3)``."""
     b, m, _ = q.shape
     d2 = sq_dists(q, pts)  # (B, m, n)
     w = torch.exp(d2 * (-1.0 / (scale * scale)))
@@ -233,12 +228,11 @@ def local_moments(
     return mean, cov
 
 
-def planar_gate(cov: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
-    """``refine_gate``'s factor ``(B, m, 1)`` from the covariance ``cov : (B, m, 3, 3)`` and
-    its smallest-eigenvalue eigenvector ``nrm``: λ1 = nᵀ C n, then λ2 and λ3 as the roots of
+def planar_gate(c: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
+    """``refine_gate``'s factor ``(B, m, 1)`` from the covariance ``c : (B, m, 3, 3)`` and its
+    smallest-eigenvalue eigenvector ``nrm``: λ1 = nᵀ C n, then λ2 and λ3 as the roots of
     x² − (tr C − λ1)·x + (E2 − λ1·(tr C − λ1)) (E2: the sum of C's principal 2×2 minors),
     and the smoothstep of λ2/λ3 over REFINE_GATE."""
-    c = cov
     lam1 = (nrm.unsqueeze(-1) * c * nrm.unsqueeze(-2)).sum((-1, -2))
     trace = c[..., 0, 0] + c[..., 1, 1] + c[..., 2, 2]
     e2 = (
@@ -258,20 +252,13 @@ def planar_gate(cov: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
     return (t * t * (3.0 - 2.0 * t)).unsqueeze(-1).detach()
 
 
-def local_normals(q: torch.Tensor, pts: torch.Tensor, scale: float) -> torch.Tensor:
-    """Unit normals ``(B, m, 3)`` of the surface the input points ``pts : (B, n, 3)`` sample,
-    at each row of ``q : (B, m, 3)``: the eigenvector of the smallest eigenvalue of the
-    covariance C of the input points weighted by exp(−|q − p|² / scale²), by power iteration
-    on A = tr(C)·I − C (same eigenvectors, the order reversed; A is positive semi-definite),
-    run as repeated squarings of A scaled to unit trace. A ≈ c·n nᵀ after them, so its column
-    of largest diagonal entry is along n. The sign is arbitrary. No gradient flows through
-    the normals: they are geometry of the input, not a learned quantity."""
-    return normal_of(local_covariance(q, pts, scale))
-
-
 def normal_of(cov: torch.Tensor) -> torch.Tensor:
-    """The smallest-eigenvalue unit eigenvectors ``(B, m, 3)`` of ``cov : (B, m, 3, 3)``
-    (see :func:`local_normals`)."""
+    """Unit normals ``(B, m, 3)``: the smallest-eigenvalue eigenvectors of the local
+    covariances ``cov : (B, m, 3, 3)`` (:func:`local_moments`), by power iteration on
+    A = tr(C)·I − C (same eigenvectors, the order reversed; A is positive semi-definite), run
+    as repeated squarings of A scaled to unit trace. A ≈ c·n nᵀ after them, so its column of
+    largest diagonal entry is along n. The sign is arbitrary. No gradient flows through the
+    normals: they are geometry of the input, not a learned quantity."""
     b, m = cov.shape[:2]
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
     trace = cov[..., 0, 0] + cov[..., 1, 1] + cov[..., 2, 2]
