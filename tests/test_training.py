@@ -212,6 +212,41 @@ def test_edge_blocks_and_score_head_match_a_naive_twin():
         )
 
 
+def test_pooled_edge_block_matches_a_naive_edgeconv_twin():
+    """``edge = "pooled"``: each layer is max_j ReLU(W·[u_c, u_j − u_c] + b) on the pooled
+    features u of the layers before it, computed on the concatenated edge feature itself."""
+    from dataclasses import replace
+
+    torch.manual_seed(4)
+    cfg = replace(TINY, edge="pooled")
+    net = PCSNet(cfg).double().eval()
+    x = torch.randn(2, 64, 3, dtype=torch.float64)
+    block = net.f.blocks[0]
+    feat = torch.relu(net.f.stem(x))
+    k = cfg.k
+    nn_idx = torch.cdist(feat, feat).argsort(-1)[..., :k]
+    want = torch.zeros(2, 64, feat.shape[-1] + cfg.layers * cfg.growth, dtype=torch.float64)
+    for b in range(2):
+        u = feat[b]
+        for lay in range(cfg.layers):
+            # W = [W_a, W_b] on [u_c, u_j − u_c]: W_b = W_n and W_a − W_b = W_c
+            wn = block.neigh[lay].weight
+            w = torch.cat([block.center[lay].weight + wn, wn], 1)
+            y = torch.zeros(64, cfg.growth, dtype=torch.float64)
+            for i in range(64):
+                nb = u[nn_idx[b, i]]
+                edge = torch.cat([u[i].expand(k, -1), nb - u[i]], -1)
+                y[i] = torch.relu(edge @ w.t() + block.center[lay].bias).amax(0)
+            u = torch.cat([u, y], -1)
+        want[b] = u
+    with torch.no_grad():
+        torch.testing.assert_close(block(feat), want)
+        assert net(x, 0.1)[0].shape == (2, cfg.m, 3)
+    with pytest.raises(ValueError, match="edge"):
+        ModelConfig(edge="sparse")
+    assert "edge" not in TINY.to_dict() and cfg.to_dict()["edge"] == "pooled"
+
+
 def test_neighbor_rows_are_the_knn_in_neighbour_major_order():
     from training.model import neighbor_rows
 

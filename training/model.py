@@ -33,6 +33,11 @@ class ModelConfig:
     # one kNN search per extractor (on the first block's input), reused by every block: the
     # n×n top-k is the dearest operation of inference
     share_knn: bool = False
+    # edge layers: "dense" (MPU-style: each layer of a block sees the edge features of the
+    # layers before it, :class:`DenseEdgeBlock`) or "pooled" (each layer is one EdgeConv whose
+    # input is the point features pooled by the layers before it, :class:`PooledEdgeBlock`:
+    # no edge tensor but one gathered projection per layer, reduced at once)
+    edge: str = "dense"
     # neighbour-aware refinement steps after the resampling offsets (0: Q' of the paper's
     # Eq. 8); see :class:`RefineStep`
     refine: int = 0
@@ -59,10 +64,16 @@ class ModelConfig:
     # re-estimated where the move ends), so a move follows the surface where it curves
     refine_follow: bool = False
 
+    def __post_init__(self) -> None:
+        if self.edge not in ("dense", "pooled"):
+            raise ValueError(f'model.edge must be "dense" or "pooled", not {self.edge!r}')
+
     def to_dict(self) -> dict:
         out = asdict(self)
         if not out["refine"]:  # configs without refinement read as they always have
             del out["refine"], out["refine_width"]
+        if out["edge"] == "dense":
+            del out["edge"]
         for key in (
             "refine_tangent",
             "refine_inputs",
@@ -151,6 +162,39 @@ class DenseEdgeBlock(nn.Module):
         return torch.cat([x, *(h.amax(dim=1) for h in grown)], dim=-1)
 
 
+class PooledEdgeBlock(nn.Module):
+    """DGCNN-style block with dense connections between pooled layers: layer i sees
+    u = cat(x, y_1, …, y_{i−1}) and gives y_i = max_j ReLU(W·[u_c, u_j − u_c] + b) over the k
+    neighbours j of each point c. ``(B, n, C_in) → (B, n, C_in + layers·g)``.
+
+    In split form W·[u_c, u_j − u_c] = W_c·u_c + W_n·u_j, and since ReLU(a + ·) is monotone
+    the maximum moves inside it: y_i = ReLU(W_c·u_c + b + max_j W_n·u_j). So a layer costs
+    one gathered (B, k, n, g) projection and its maximum; no edge feature is ever built."""
+
+    def __init__(self, c_in: int, growth: int, layers: int, k: int) -> None:
+        super().__init__()
+        self.k = k
+        widths = [c_in + i * growth for i in range(layers)]
+        self.center = nn.ModuleList(nn.Linear(c, growth) for c in widths)
+        self.neigh = nn.ModuleList(nn.Linear(c, growth, bias=False) for c in widths)
+
+    def forward(
+        self, x: torch.Tensor, rows: torch.Tensor | None = None, k: int | None = None
+    ) -> torch.Tensor:
+        if rows is None:
+            k = min(self.k, x.shape[1])
+            rows = neighbor_rows(x, k)
+        feats = [x]
+        for wc, wn in zip(self.center, self.neigh, strict=True):
+            u = torch.cat(feats, dim=-1) if len(feats) > 1 else x
+            pooled = gather_neighbors(wn(u), rows, k).amax(dim=1)
+            feats.append(torch.relu(wc(u) + pooled))
+        return torch.cat(feats, dim=-1)
+
+
+EDGE_BLOCKS = {"dense": DenseEdgeBlock, "pooled": PooledEdgeBlock}
+
+
 class FeatureExtractor(nn.Module):
     """f(·): 1x1 layer to ``base`` channels, then dense blocks with compression layers
     between them; all block outputs concatenated. ``(B, n, 3) → (B, n, out_channels)``."""
@@ -166,7 +210,7 @@ class FeatureExtractor(nn.Module):
             c_in = c if b == 0 else cfg.compress
             if b > 0:
                 self.compress.append(nn.Linear(c, cfg.compress))
-            self.blocks.append(DenseEdgeBlock(c_in, cfg.growth, cfg.layers, cfg.k))
+            self.blocks.append(EDGE_BLOCKS[cfg.edge](c_in, cfg.growth, cfg.layers, cfg.k))
             c = c_in + cfg.layers * cfg.growth
             total += c
         self.out_channels = total
