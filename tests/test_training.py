@@ -247,6 +247,27 @@ def test_pooled_edge_block_matches_a_naive_edgeconv_twin():
     assert "edge" not in TINY.to_dict() and cfg.to_dict()["edge"] == "pooled"
 
 
+def test_strata_neighbours_are_the_nearest_point_of_each_strided_stratum():
+    from training.model import neighbor_rows, strata_indices
+
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(3, 48, 5, generator=gen, dtype=torch.float64)
+    idx = strata_indices(x, 6)
+    d = torch.cdist(x, x)
+    for b in range(3):
+        for i in range(48):
+            for g in range(6):
+                members = torch.arange(g, 48, 6)
+                assert idx[b, i, g] == members[d[b, i, members].argmin()]
+            assert idx[b, i, i % 6] == i  # the point is the nearest of its own stratum
+    rows = neighbor_rows(x, 6, "strata").view(3, 6, 48)
+    assert torch.equal(rows - (torch.arange(3) * 48).view(3, 1, 1), idx.transpose(1, 2))
+    with pytest.raises(ValueError, match="divisible"):
+        ModelConfig(n=100, m=10, k=8, knn="strata")
+    assert ModelConfig(knn="strata", k=8).to_dict()["knn"] == "strata"
+    assert "knn" not in ModelConfig().to_dict()
+
+
 def test_neighbor_rows_are_the_knn_in_neighbour_major_order():
     from training.model import neighbor_rows
 
@@ -434,6 +455,38 @@ def test_surface_refine_step_moves_along_the_local_surface_only():
         # tangential: the radial part is what the sampled normal's tilt leaves (a few %)
         assert ((move * radial).sum(-1).abs() / move.norm(dim=-1)).max() < 0.05
         assert ((free_move * radial).sum(-1).abs() / free_move.norm(dim=-1)).max() > 0.1
+
+
+def test_refine_frame_once_reuses_the_normal_and_gate_of_the_first_step():
+    """``refine_frame = "once"``: every step is held to the tangent plane (and gate) estimated
+    at Q'₀, so the whole refinement moves each point orthogonally to that normal; "step"
+    re-estimates them where each step starts and gives other outputs."""
+    from dataclasses import replace
+
+    from training.model import surface_frame
+
+    torch.manual_seed(11)
+    cfg = replace(TINY, refine=2, refine_surface=True, refine_gate=True, refine_frame="once")
+    net = PCSNet(cfg).double().eval()
+    per_step = PCSNet(replace(cfg, refine_frame="step")).double().eval()
+    with torch.no_grad():
+        for step in net.refine:
+            for p in step.mlp[-1].parameters():
+                p.normal_(0.0, 0.05)
+        per_step.load_state_dict(net.state_dict())
+        x = torch.randn(2, TINY.n, 3, dtype=torch.float64)
+        x[..., 2] *= 0.1  # a noisy slab: a surface at the kernel's width
+        q, q0, _, _ = net.outputs(x)
+        nrm, gate = surface_frame(q0, x, True)
+        move = q - q0
+        assert move.norm(dim=-1).max() > 1e-3 and gate.max() > 0.5
+        assert (move * nrm).sum(-1).abs().max() < 1e-9
+        q_step = per_step.outputs(x)[0]
+        assert (q_step - q).abs().max() > 1e-6
+    with pytest.raises(ValueError, match="refine_frame"):
+        ModelConfig(refine_frame="twice")
+    with pytest.raises(ValueError, match="refine_follow"):
+        ModelConfig(refine_frame="once", refine_follow=True)
 
 
 def test_planar_gate_matches_eigenvalues_and_closes_on_strips():

@@ -38,6 +38,11 @@ class ModelConfig:
     # input is the point features pooled by the layers before it, :class:`PooledEdgeBlock`:
     # no edge tensor but one gathered projection per layer, reduced at once)
     edge: str = "dense"
+    # neighbourhoods: "exact" (the k nearest points, one n×n top-k) or "strata" (the points
+    # split by index into k strided strata, j ≡ g mod k; the nearest point of each stratum:
+    # an argmin over n/k entries, which onnxruntime runs about three times faster than the
+    # top-k; the point itself is the nearest of its own stratum). See :func:`strata_indices`
+    knn: str = "exact"
     # neighbour-aware refinement steps after the resampling offsets (0: Q' of the paper's
     # Eq. 8); see :class:`RefineStep`
     refine: int = 0
@@ -63,10 +68,26 @@ class ModelConfig:
     # had above the local input surface (the weighted mean and normal of the input points,
     # re-estimated where the move ends), so a move follows the surface where it curves
     refine_follow: bool = False
+    # with refine_surface: "step" estimates the local normal (and gate) where each step
+    # starts; "once" estimates them at Q'₀ and every step reuses them (the steps move points
+    # a fraction of their spacing along the surface: half the graph of two steps goes)
+    refine_frame: str = "step"
 
     def __post_init__(self) -> None:
         if self.edge not in ("dense", "pooled"):
             raise ValueError(f'model.edge must be "dense" or "pooled", not {self.edge!r}')
+        if self.knn not in ("exact", "strata"):
+            raise ValueError(f'model.knn must be "exact" or "strata", not {self.knn!r}')
+        if self.knn == "strata" and (self.n % self.k or self.m % self.k):
+            raise ValueError(
+                f"model.knn = strata needs n ({self.n}) and m ({self.m}) divisible by k ({self.k})"
+            )
+        if self.refine_frame not in ("step", "once"):
+            raise ValueError(
+                f'model.refine_frame must be "step" or "once", not {self.refine_frame!r}'
+            )
+        if self.refine_frame == "once" and self.refine_follow:
+            raise ValueError('model.refine_follow needs refine_frame = "step"')
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -74,6 +95,10 @@ class ModelConfig:
             del out["refine"], out["refine_width"]
         if out["edge"] == "dense":
             del out["edge"]
+        if out["knn"] == "exact":
+            del out["knn"]
+        if out["refine_frame"] == "step":
+            del out["refine_frame"]
         for key in (
             "refine_tangent",
             "refine_inputs",
@@ -105,13 +130,39 @@ def knn_indices(x: torch.Tensor, k: int, sort: bool = True) -> torch.Tensor:
     return torch.topk(d, k, dim=-1, largest=False, sorted=sort).indices
 
 
-def neighbor_rows(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Flat row numbers ``(B·k·n,)`` of the k nearest neighbours of each row of
-    ``x : (B, n, C)`` in the ``(B·n, C)`` table of a per-point tensor, neighbour-major:
-    entry ``(b, j, i)`` is the j-th neighbour of point i of patch b. Computed once per kNN
-    and shared by every gather that uses it."""
+def strata_indices(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``(B, n, k) int64``: entry (b, i, g) is the point nearest to row i of
+    ``x : (B, n, C)`` among the points j ≡ g (mod k), the g-th of k strided strata (n must be a
+    multiple of k). Row i's own stratum gives i itself. Strided strata sample the whole patch
+    whatever the order of its points; the pipeline's patches are in random order anyway.
+
+    The distances are those of :func:`knn_indices` (float64, |x_j|² − 2·x_i·x_j), with the
+    columns in stratum-major order (the right-hand operand reordered before the matmul, so
+    the n×n matrix is never permuted); an argmin over each stratum's n/k columns then picks
+    its nearest point (ties only between equal points, whose features are equal too)."""
+    b, n, c = x.shape
+    s = n // k
+    x = x.double()
+    sq = (x * x).sum(-1, keepdim=True)
+    ones = torch.ones_like(sq)
+    rhs = torch.cat([x * -2.0, sq], -1)  # (B, n, C + 1), point j = a·k + g
+    rhs = rhs.reshape(b, s, k, c + 1).transpose(1, 2).reshape(b, n, c + 1)  # row g·s + a
+    d = torch.bmm(torch.cat([x, ones], -1), rhs.transpose(1, 2)).reshape(b, n, k, s)
+    member = d.argmin(-1)  # (B, n, k): a of the nearest point of stratum g
+    return member * k + torch.arange(k, device=x.device)
+
+
+def neighbor_rows(x: torch.Tensor, k: int, knn: str = "exact") -> torch.Tensor:
+    """Flat row numbers ``(B·k·n,)`` of the k neighbours of each row of ``x : (B, n, C)``
+    (``knn``: "exact" the k nearest, "strata" :func:`strata_indices`) in the ``(B·n, C)``
+    table of a per-point tensor, neighbour-major: entry ``(b, j, i)`` is the j-th neighbour
+    of point i of patch b. Computed once per search and shared by every gather that uses
+    it."""
     b, n, _ = x.shape
-    idx = knn_indices(x, k, sort=False).transpose(1, 2)  # (B, k, n)
+    if knn == "strata":
+        idx = strata_indices(x, k).transpose(1, 2)  # (B, k, n)
+    else:
+        idx = knn_indices(x, k, sort=False).transpose(1, 2)
     offset = (torch.arange(b, device=x.device) * n).view(-1, 1, 1)
     return (idx + offset).reshape(-1)
 
@@ -132,9 +183,10 @@ class DenseEdgeBlock(nn.Module):
     """MPU-style dense block: kNN in feature space, ``layers`` edge layers with growth rate g
     and dense concatenation, max over neighbours. ``(B, n, C_in) → (B, n, C_in + layers·g)``."""
 
-    def __init__(self, c_in: int, growth: int, layers: int, k: int) -> None:
+    def __init__(self, c_in: int, growth: int, layers: int, k: int, knn: str = "exact") -> None:
         super().__init__()
         self.k = k
+        self.knn = knn
         self.center = nn.ModuleList(nn.Linear(c_in, growth) for _ in range(layers))
         self.neigh = nn.ModuleList(nn.Linear(c_in, growth, bias=False) for _ in range(layers))
         self.dense = nn.ModuleList(
@@ -146,7 +198,7 @@ class DenseEdgeBlock(nn.Module):
     ) -> torch.Tensor:
         if rows is None:
             k = min(self.k, x.shape[1])
-            rows = neighbor_rows(x, k)
+            rows = neighbor_rows(x, k, self.knn)
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
             # edge (b, j, i) = W_n·x_nb(j) + W_c·x_i: the centre term broadcast over j
@@ -171,9 +223,10 @@ class PooledEdgeBlock(nn.Module):
     the maximum moves inside it: y_i = ReLU(W_c·u_c + b + max_j W_n·u_j). So a layer costs
     one gathered (B, k, n, g) projection and its maximum; no edge feature is ever built."""
 
-    def __init__(self, c_in: int, growth: int, layers: int, k: int) -> None:
+    def __init__(self, c_in: int, growth: int, layers: int, k: int, knn: str = "exact") -> None:
         super().__init__()
         self.k = k
+        self.knn = knn
         widths = [c_in + i * growth for i in range(layers)]
         self.center = nn.ModuleList(nn.Linear(c, growth) for c in widths)
         self.neigh = nn.ModuleList(nn.Linear(c, growth, bias=False) for c in widths)
@@ -183,7 +236,7 @@ class PooledEdgeBlock(nn.Module):
     ) -> torch.Tensor:
         if rows is None:
             k = min(self.k, x.shape[1])
-            rows = neighbor_rows(x, k)
+            rows = neighbor_rows(x, k, self.knn)
         feats = [x]
         for wc, wn in zip(self.center, self.neigh, strict=True):
             u = torch.cat(feats, dim=-1) if len(feats) > 1 else x
@@ -210,18 +263,19 @@ class FeatureExtractor(nn.Module):
             c_in = c if b == 0 else cfg.compress
             if b > 0:
                 self.compress.append(nn.Linear(c, cfg.compress))
-            self.blocks.append(EDGE_BLOCKS[cfg.edge](c_in, cfg.growth, cfg.layers, cfg.k))
+            self.blocks.append(EDGE_BLOCKS[cfg.edge](c_in, cfg.growth, cfg.layers, cfg.k, cfg.knn))
             c = c_in + cfg.layers * cfg.growth
             total += c
         self.out_channels = total
         self.share_knn = cfg.share_knn
         self.k = cfg.k
+        self.knn = cfg.knn
 
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.stem(pts))
         outs = [x]
         k = min(self.k, x.shape[1])
-        rows = neighbor_rows(x, k) if self.share_knn else None
+        rows = neighbor_rows(x, k, self.knn) if self.share_knn else None
         for b, block in enumerate(self.blocks):
             inp = x if b == 0 else torch.relu(self.compress[b - 1](x))
             x = block(inp, rows, k)
@@ -272,21 +326,21 @@ def local_moments(
     return mean, cov
 
 
+def trace_of(c: torch.Tensor) -> torch.Tensor:
+    """Traces ``(...)`` of ``c : (..., 3, 3)`` (one product with the identity and a sum)."""
+    return (c * torch.eye(3, dtype=c.dtype, device=c.device)).sum((-1, -2))
+
+
 def planar_gate(c: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
     """``refine_gate``'s factor ``(B, m, 1)`` from the covariance ``c : (B, m, 3, 3)`` and its
     smallest-eigenvalue eigenvector ``nrm``: λ1 = nᵀ C n, then λ2 and λ3 as the roots of
     x² − (tr C − λ1)·x + (E2 − λ1·(tr C − λ1)) (E2: the sum of C's principal 2×2 minors),
     and the smoothstep of λ2/λ3 over REFINE_GATE."""
     lam1 = (nrm.unsqueeze(-1) * c * nrm.unsqueeze(-2)).sum((-1, -2))
-    trace = c[..., 0, 0] + c[..., 1, 1] + c[..., 2, 2]
-    e2 = (
-        c[..., 0, 0] * c[..., 1, 1]
-        - c[..., 0, 1] * c[..., 1, 0]
-        + c[..., 0, 0] * c[..., 2, 2]
-        - c[..., 0, 2] * c[..., 2, 0]
-        + c[..., 1, 1] * c[..., 2, 2]
-        - c[..., 1, 2] * c[..., 2, 1]
-    )
+    # as whole-matrix reductions (a handful of graph nodes instead of one per entry): the
+    # trace, and E2 = ((tr C)² − tr(C·C))/2 with tr(C·C) = Σ_ij c_ij c_ji
+    trace = trace_of(c)
+    e2 = 0.5 * (trace * trace - (c * c.transpose(-1, -2)).sum((-1, -2)))
     rest = trace - lam1  # λ2 + λ3
     prod = e2 - lam1 * rest  # λ2·λ3
     disc = torch.sqrt(torch.clamp(rest * rest - 4.0 * prod, min=0.0))
@@ -294,6 +348,16 @@ def planar_gate(c: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
     lo, hi = REFINE_GATE
     t = torch.clamp((ratio - lo) / (hi - lo), 0.0, 1.0)
     return (t * t * (3.0 - 2.0 * t)).unsqueeze(-1).detach()
+
+
+def surface_frame(
+    q: torch.Tensor, pts: torch.Tensor, gate: bool
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Local normal ``(B, m, 3)`` of the input surface ``pts`` at each row of ``q`` and, with
+    ``gate``, the :func:`planar_gate` factor ``(B, m, 1)`` there (else None)."""
+    _, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
+    nrm = normal_of(cov)
+    return nrm, (planar_gate(cov, nrm) if gate else None)
 
 
 def normal_of(cov: torch.Tensor) -> torch.Tensor:
@@ -305,12 +369,11 @@ def normal_of(cov: torch.Tensor) -> torch.Tensor:
     normals: they are geometry of the input, not a learned quantity."""
     b, m = cov.shape[:2]
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
-    trace = cov[..., 0, 0] + cov[..., 1, 1] + cov[..., 2, 2]
-    a = trace[..., None, None] * eye - cov
+    a = trace_of(cov)[..., None, None] * eye - cov
     for _ in range(REFINE_NORMAL_SQUARINGS):
-        a = a / (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2] + 1e-20)[..., None, None]
+        a = a / (trace_of(a)[..., None, None] + 1e-20)
         a = a @ a
-    diag = torch.stack([a[..., 0, 0], a[..., 1, 1], a[..., 2, 2]], -1)  # (B, m, 3)
+    diag = (a * eye).sum(-1)  # (B, m, 3)
     j = diag.argmax(-1, keepdim=True).unsqueeze(-1).expand(b, m, 1, 3)
     col = torch.gather(a.transpose(-1, -2), 2, j).squeeze(2)  # column j of A
     return (col / (col.norm(dim=-1, keepdim=True) + 1e-20)).detach()
@@ -347,8 +410,14 @@ class RefineStep(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(
-        self, q: torch.Tensor, feat: torch.Tensor, pts: torch.Tensor | None = None
+        self,
+        q: torch.Tensor,
+        feat: torch.Tensor,
+        pts: torch.Tensor | None = None,
+        frame: tuple[torch.Tensor, torch.Tensor | None] | None = None,
     ) -> torch.Tensor:
+        """``frame``: (normal, gate) from :func:`surface_frame` to use instead of estimating
+        them at ``q`` (``refine_frame = "once"``)."""
         d2 = sq_dists(q, q)  # (B, m, m)
         parts = [feat]
         for s in REFINE_SCALES:
@@ -368,11 +437,15 @@ class RefineStep(nn.Module):
         if self.tangent:  # x, y only: z is the patch normal in the principal frame
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
         if self.surface:  # the move's part in the local tangent plane of the input surface
-            mean, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
-            nrm = normal_of(cov)
+            if frame is None:
+                mean, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
+                nrm = normal_of(cov)
+                gate = planar_gate(cov, nrm) if self.gate else None
+            else:
+                nrm, gate = frame
             step = step - (step * nrm).sum(-1, keepdim=True) * nrm
-            if self.gate:
-                step = step * planar_gate(cov, nrm)
+            if gate is not None:
+                step = step * gate
             if self.follow:
                 height = ((q - mean) * nrm).sum(-1, keepdim=True).detach()
                 moved = q + step
@@ -461,8 +534,11 @@ class PCSNet(nn.Module):
         r, sf = sp[..., :3], sp[..., 3:]
         fused = torch.cat([sf, self.f(r)], dim=-1)  # Eq. 7
         q0 = q = r + self.offset(fused)  # Eq. 8
+        frame = None
+        if self.refine and self.cfg.refine_surface and self.cfg.refine_frame == "once":
+            frame = surface_frame(q0, pts, self.cfg.refine_gate)
         for step in self.refine:
-            q = step(q, fused, pts)
+            q = step(q, fused, pts, frame)
         return q, q0, r, s
 
     def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:
