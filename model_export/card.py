@@ -35,9 +35,10 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"- inference: T-Softmax at t = {meta['temperature']}, "
         f"{'hard argmax' if meta['hard_selection'] else 'soft'} selection",
         f"- {meta.get('normalization', 'patch frame: centre at the seed, unit radius')}",
+        *_features_line(meta.get("model_config") or {}),
         *_refine_line(meta.get("model_config") or {}),
         f"- parameters: {meta['parameters']}; {meta['flops_per_patch'] / 1e6:.1f} MFLOP per patch "
-        "(matmuls; kNN top-k, gathers and pools not counted)",
+        "(matmuls; the neighbour search's top-k or argmin, gathers and pools not counted)",
         "- pipeline figures (val and test splits, beside the baselines): `docs/results.md`",
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs, patch frame): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
@@ -137,6 +138,27 @@ def _loss_line(cfg: dict) -> list[str]:
     ]
 
 
+def _features_line(model_cfg: dict) -> list[str]:
+    """The card line of the feature extractor's neighbourhoods and edge layers."""
+    if not model_cfg:
+        return []
+    k = model_cfg.get("k")
+    if model_cfg.get("knn", "exact") == "strata":
+        hood = f"the nearest point of each of {k} strided strata of the patch (`knn = strata`)"
+    else:
+        hood = f"the {k} nearest points"
+    layers = (
+        "pooled EdgeConv layers (`edge = pooled`, `training/model.py` PooledEdgeBlock)"
+        if model_cfg.get("edge", "dense") == "pooled"
+        else "MPU-style dense edge layers (`training/model.py` DenseEdgeBlock)"
+    )
+    search = "one search per extractor" if model_cfg.get("share_knn") else "one search per block"
+    return [
+        f"- features: {model_cfg.get('blocks')} blocks of {model_cfg.get('layers')} {layers}; "
+        f"neighbourhoods in feature space: {hood}, {search}"
+    ]
+
+
 def _refine_line(model_cfg: dict) -> list[str]:
     """The card line of the neighbour-aware refinement steps, when the model has them."""
     steps = model_cfg.get("refine", 0)
@@ -165,6 +187,8 @@ def _refine_line(model_cfg: dict) -> list[str]:
     if model_cfg.get("refine_gate"):
         lo, hi = REFINE_GATE
         extra += f", gated off where they spread in one direction (λ2/λ3 from {lo:g} to {hi:g})"
+    if model_cfg.get("refine_surface") and model_cfg.get("refine_frame") == "once":
+        extra += "; normal and gate estimated once, at Q' before the steps"
     if model_cfg.get("refine_follow"):
         extra += ", each moved point kept at its height above that surface"
     return [

@@ -221,8 +221,20 @@ def test_shared_knn_model_searches_once_per_extractor(tmp_path):
     assert counts == {False: 4, True: 2}
 
 
-@pytest.mark.parametrize("options", [{}, {"refine_surface": True, "refine_gate": True}])
+FAST = {"edge": "pooled", "knn": "strata", "k": 4, "share_knn": True, "refine_frame": "once"}
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"refine_surface": True, "refine_gate": True},
+        {"refine_surface": True, "refine_gate": True, **FAST},
+    ],
+)
 def test_refined_model_exports_with_parity(tmp_path, options):
+    import onnx
+
     cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16, **options})
     torch.manual_seed(6)
     net = PCSNet(cfg)
@@ -245,6 +257,10 @@ def test_refined_model_exports_with_parity(tmp_path, options):
         unrefined = net.outputs(torch.from_numpy(x), 0.1)[1].numpy()
     assert np.abs(got[2] - unrefined).max() <= 1e-4
     assert meta["model_config"].get("refine_gate", False) == bool(options)
+    ops = [node.op_type for node in onnx.load(str(out)).graph.node]
+    if options.get("knn") == "strata":  # one argmin search per extractor, no top-k
+        assert ops.count("TopK") == 0 and ops.count("ArgMin") == 2
+        assert meta["model_config"]["edge"] == "pooled"
 
 
 def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus, checkpoint):

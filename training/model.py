@@ -153,7 +153,7 @@ def strata_indices(x: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def neighbor_rows(x: torch.Tensor, k: int, knn: str = "exact") -> torch.Tensor:
-    """Flat row numbers ``(B·k·n,)`` of the k neighbours of each row of ``x : (B, n, C)``
+    """Row numbers ``(B, k, n)`` of the k neighbours of each row of ``x : (B, n, C)``
     (``knn``: "exact" the k nearest, "strata" :func:`strata_indices`) in the ``(B·n, C)``
     table of a per-point tensor, neighbour-major: entry ``(b, j, i)`` is the j-th neighbour
     of point i of patch b. Computed once per search and shared by every gather that uses
@@ -164,19 +164,20 @@ def neighbor_rows(x: torch.Tensor, k: int, knn: str = "exact") -> torch.Tensor:
     else:
         idx = knn_indices(x, k, sort=False).transpose(1, 2)
     offset = (torch.arange(b, device=x.device) * n).view(-1, 1, 1)
-    return (idx + offset).reshape(-1)
+    return idx + offset
 
 
-def gather_neighbors(feat: torch.Tensor, rows: torch.Tensor, k: int) -> torch.Tensor:
-    """``feat : (B, n, C)``, ``rows`` from :func:`neighbor_rows` → edge tensor
-    ``(B, k, n, C)`` (neighbour axis before the point axis).
+def gather_neighbors(feat: torch.Tensor, rows: torch.Tensor, channels: int) -> torch.Tensor:
+    """``feat : (B, n, C)`` with C = ``channels``, ``rows`` from :func:`neighbor_rows` → edge
+    tensor ``(B, k, n, C)`` (neighbour axis before the point axis).
 
     One Gather from the flattened table; the neighbour-major layout makes the per-point
     terms that are added to every edge a broadcast over an outer axis, and the pooling a
     reduction over an outer axis, both of which onnxruntime runs at the speed of a plain
-    elementwise pass (a broadcast over the inner neighbour axis is several times slower)."""
-    n, c = feat.shape[1], feat.shape[2]
-    return feat.reshape(-1, c).index_select(0, rows).reshape(-1, k, n, c)
+    elementwise pass (a broadcast over the inner neighbour axis is several times slower).
+    ``channels`` is the module's own width, not read from the tensor, so that the exported
+    graph has a constant table shape instead of shape arithmetic around every gather."""
+    return torch.nn.functional.embedding(rows, feat.reshape(-1, channels))
 
 
 class DenseEdgeBlock(nn.Module):
@@ -202,7 +203,7 @@ class DenseEdgeBlock(nn.Module):
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
             # edge (b, j, i) = W_n·x_nb(j) + W_c·x_i: the centre term broadcast over j
-            z = gather_neighbors(wn(x), rows, k) + wc(x).unsqueeze(1)
+            z = gather_neighbors(wn(x), rows, wn.out_features) + wc(x).unsqueeze(1)
             if grown:
                 # dense[i-1] applied to cat(grown), one column slice per earlier layer: the
                 # same sum without building the (B, k, n, i·g) concatenation
@@ -240,7 +241,7 @@ class PooledEdgeBlock(nn.Module):
         feats = [x]
         for wc, wn in zip(self.center, self.neigh, strict=True):
             u = torch.cat(feats, dim=-1) if len(feats) > 1 else x
-            pooled = gather_neighbors(wn(u), rows, k).amax(dim=1)
+            pooled = gather_neighbors(wn(u), rows, wn.out_features).amax(dim=1)
             feats.append(torch.relu(wc(u) + pooled))
         return torch.cat(feats, dim=-1)
 
@@ -419,12 +420,15 @@ class RefineStep(nn.Module):
         """``frame``: (normal, gate) from :func:`surface_frame` to use instead of estimating
         them at ``q`` (``refine_frame = "once"``)."""
         d2 = sq_dists(q, q)  # (B, m, m)
-        parts = [feat]
-        for s in REFINE_SCALES:
-            w = torch.exp(d2 * (-1.0 / (s * s)))
-            rho = w.sum(-1, keepdim=True)
-            # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i; the self term (w_ii = 1) cancels in it
-            parts += [rho - 1.0, torch.bmm(w, q) - rho * q]
+        # all kernel widths at once, as a (B, widths, m, m) stack (a few graph nodes for all
+        # of them); per width and point: ρ_i − 1 (the self term w_ii = 1 left out) and
+        # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i, in the order ρ, shift of each width
+        inv = torch.tensor([-1.0 / (s * s) for s in REFINE_SCALES], dtype=q.dtype)
+        w = torch.exp(d2.unsqueeze(1) * inv.to(q.device).view(1, -1, 1, 1))
+        rho = w.sum(-1, keepdim=True)  # (B, widths, m, 1)
+        qs = q.unsqueeze(1)
+        spacing = torch.cat([rho - 1.0, torch.matmul(w, qs) - rho * qs], -1)  # (.., m, 4)
+        parts = [feat, spacing.transpose(1, 2).flatten(2)]  # (B, m, 4·widths)
         if self.inputs:
             # the input points near q_i: their weighted count, and the move to their weighted
             # mean (a mean-shift step toward the surface they sample)
