@@ -222,7 +222,7 @@ def matmul_peak(size: int = 1024, repeats: int = 10) -> float:
 
 
 def patch_speed(
-    model_path: str | None = None, batches: tuple[int, ...] = (1, 4, 16), repeats: int = 3
+    model_path: str | None = None, batches: tuple[int, ...] = (1, 2, 4, 8, 16), repeats: int = 3
 ) -> dict:
     """Milliseconds per patch of the network on one onnxruntime thread, on 64 real patches of
     a noisy torus cut as the pipeline cuts them (best of ``repeats`` passes per batch size),

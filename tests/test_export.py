@@ -97,13 +97,13 @@ def test_runtime_rejects_missing_and_corrupt_models(tmp_path):
 
 
 SHIPPED = ROOT / "models" / "pcsnet-uniform.onnx"
-BASE = ROOT / "models" / "pcsnet-uniform-base.onnx"
+# the shipped uniform model, the networks it and the other shipped uniform models build on, and
+# the model shipped before it (pcsnet-uniform-k16)
+UNIFORM = sorted((ROOT / "models").glob("pcsnet-uniform*.onnx"))
 
 
-@pytest.mark.parametrize("shipped", [SHIPPED, BASE], ids=["uniform", "base"])
+@pytest.mark.parametrize("shipped", UNIFORM, ids=[p.stem for p in UNIFORM])
 def test_shipped_model_matches_shipped_weights(shipped):
-    if not shipped.is_file():
-        pytest.skip("no shipped model")
     weights = shipped.with_suffix(".pt")
     sess = ort.InferenceSession(str(shipped), providers=["CPUExecutionProvider"])
     props = {
@@ -113,21 +113,33 @@ def test_shipped_model_matches_shipped_weights(shipped):
     assert props["mode"] == "uniform"
     if weights.is_file():
         net, _ = load_checkpoint(weights)
+        assert props["model_config"] == net.cfg.to_dict()
         x = real_patches(net.cfg.n, 4).astype(np.float32)
         with torch.no_grad():
             want = net(torch.from_numpy(x), props["temperature"], hard=props["hard_selection"])[0]
         np.testing.assert_allclose(sess.run(None, {"points": x})[0], want.numpy(), atol=1e-4)
 
 
-@pytest.mark.skipif(
-    not (SHIPPED.with_suffix(".pt").is_file() and BASE.with_suffix(".pt").is_file()),
-    reason="no shipped weights",
-)
-def test_shipped_refinement_sits_on_the_unchanged_base_network():
-    """The shipped model's refinement steps were trained alone (``train_only``): every other
-    weight equals the base network's."""
-    refined = torch.load(SHIPPED.with_suffix(".pt"), weights_only=False)
-    base = torch.load(BASE.with_suffix(".pt"), weights_only=False)
+def _has_refinement(onnx_path: Path) -> bool:
+    weights = onnx_path.with_suffix(".pt")
+    return weights.is_file() and bool(
+        torch.load(weights, weights_only=False)["model_config"].get("refine")
+    )
+
+
+REFINED = [p for p in UNIFORM if _has_refinement(p)]
+
+
+@pytest.mark.skipif(not REFINED, reason="no shipped weights")
+@pytest.mark.parametrize("refined_path", REFINED, ids=[p.stem for p in REFINED])
+def test_shipped_refinement_sits_on_the_unchanged_base_network(refined_path):
+    """The refinement steps of the shipped refined models were trained alone
+    (``train_only``) on a shipped base network (``init_from``): every other weight equals the
+    base's."""
+    refined = torch.load(refined_path.with_suffix(".pt"), weights_only=False)
+    run = refined["config"]["run"]
+    assert run["train_only"] == "refine."
+    base = torch.load(ROOT / run["init_from"], weights_only=False)
     assert refined["model_config"]["refine"] == 2 and "refine" not in base["model_config"]
     assert {k for k in refined["model"] if not k.startswith("refine.")} == set(base["model"])
     for name, value in base["model"].items():
