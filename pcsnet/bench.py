@@ -225,7 +225,8 @@ def patch_speed(
     model_path: str | None = None, batches: tuple[int, ...] = (1, 2, 4, 8, 16), repeats: int = 3
 ) -> dict:
     """Milliseconds per patch of the network on one onnxruntime thread, on 64 real patches of
-    a noisy torus cut as the pipeline cuts them (best of ``repeats`` passes per batch size),
+    a noisy torus cut as the pipeline cuts them and run as it runs them (best of ``repeats``
+    passes per batch size; the frame turns included),
     against the compute floor: the model's FLOPs per patch at :func:`matmul_peak`."""
     import trimesh
 
@@ -243,9 +244,12 @@ def patch_speed(
     for b in batches:
         best = float("inf")
         for _ in range(repeats):
+            # as the pipeline runs it (pcsnet.runtime.run_lanes): the frame turns once for
+            # all patches, then the graph batch by batch, then the turns back
             t = time.perf_counter()
-            for lo in range(0, len(batch), b):
-                model.run(batch[lo : lo + b])
+            x, rot = model.prepare(batch, "simplified")
+            y = [model.run_prepared(x[lo : lo + b], "simplified") for lo in range(0, len(x), b)]
+            model.finish(np.concatenate(y), rot)
             best = min(best, (time.perf_counter() - t) / len(batch))
         per[b] = best * 1e3
     # the floor takes the best rate this engine reaches on a square MatMul (512³ runs faster
