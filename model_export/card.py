@@ -154,8 +154,8 @@ def _features_line(model_cfg: dict) -> list[str]:
     )
     search = "one search per extractor" if model_cfg.get("share_knn") else "one search per block"
     return [
-        f"- features: {model_cfg.get('blocks')} blocks of {model_cfg.get('layers')} {layers}; "
-        f"neighbourhoods in feature space: {hood}, {search}"
+        f"- features: {model_cfg.get('blocks')} blocks of {model_cfg.get('layers')} {layers}, "
+        f"growth {model_cfg.get('growth')}; neighbourhoods in feature space: {hood}, {search}"
     ]
 
 
