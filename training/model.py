@@ -180,14 +180,31 @@ def gather_neighbors(feat: torch.Tensor, rows: torch.Tensor, channels: int) -> t
     return torch.nn.functional.embedding(rows, feat.reshape(-1, channels))
 
 
-class DenseEdgeBlock(nn.Module):
+class EdgeBlock(nn.Module):
+    """What the edge blocks share: their neighbourhood size and search, and the neighbour rows
+    of a forward pass (searched on the block's input unless the extractor passes shared
+    ones)."""
+
+    def __init__(self, k: int, knn: str) -> None:
+        super().__init__()
+        self.k = k
+        self.knn = knn
+
+    def neighbour_rows(
+        self, x: torch.Tensor, rows: torch.Tensor | None, k: int | None
+    ) -> tuple[torch.Tensor, int]:
+        if rows is None:
+            k = min(self.k, x.shape[1])
+            rows = neighbor_rows(x, k, self.knn)
+        return rows, k
+
+
+class DenseEdgeBlock(EdgeBlock):
     """MPU-style dense block: kNN in feature space, ``layers`` edge layers with growth rate g
     and dense concatenation, max over neighbours. ``(B, n, C_in) → (B, n, C_in + layers·g)``."""
 
     def __init__(self, c_in: int, growth: int, layers: int, k: int, knn: str = "exact") -> None:
-        super().__init__()
-        self.k = k
-        self.knn = knn
+        super().__init__(k, knn)
         self.center = nn.ModuleList(nn.Linear(c_in, growth) for _ in range(layers))
         self.neigh = nn.ModuleList(nn.Linear(c_in, growth, bias=False) for _ in range(layers))
         self.dense = nn.ModuleList(
@@ -197,9 +214,7 @@ class DenseEdgeBlock(nn.Module):
     def forward(
         self, x: torch.Tensor, rows: torch.Tensor | None = None, k: int | None = None
     ) -> torch.Tensor:
-        if rows is None:
-            k = min(self.k, x.shape[1])
-            rows = neighbor_rows(x, k, self.knn)
+        rows, k = self.neighbour_rows(x, rows, k)
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
             # edge (b, j, i) = W_n·x_nb(j) + W_c·x_i: the centre term broadcast over j
@@ -215,7 +230,7 @@ class DenseEdgeBlock(nn.Module):
         return torch.cat([x, *(h.amax(dim=1) for h in grown)], dim=-1)
 
 
-class PooledEdgeBlock(nn.Module):
+class PooledEdgeBlock(EdgeBlock):
     """DGCNN-style block with dense connections between pooled layers: layer i sees
     u = cat(x, y_1, …, y_{i−1}) and gives y_i = max_j ReLU(W·[u_c, u_j − u_c] + b) over the k
     neighbours j of each point c. ``(B, n, C_in) → (B, n, C_in + layers·g)``.
@@ -225,9 +240,7 @@ class PooledEdgeBlock(nn.Module):
     one gathered (B, k, n, g) projection and its maximum; no edge feature is ever built."""
 
     def __init__(self, c_in: int, growth: int, layers: int, k: int, knn: str = "exact") -> None:
-        super().__init__()
-        self.k = k
-        self.knn = knn
+        super().__init__(k, knn)
         widths = [c_in + i * growth for i in range(layers)]
         self.center = nn.ModuleList(nn.Linear(c, growth) for c in widths)
         self.neigh = nn.ModuleList(nn.Linear(c, growth, bias=False) for c in widths)
@@ -235,9 +248,7 @@ class PooledEdgeBlock(nn.Module):
     def forward(
         self, x: torch.Tensor, rows: torch.Tensor | None = None, k: int | None = None
     ) -> torch.Tensor:
-        if rows is None:
-            k = min(self.k, x.shape[1])
-            rows = neighbor_rows(x, k, self.knn)
+        rows, k = self.neighbour_rows(x, rows, k)
         feats = [x]
         for wc, wn in zip(self.center, self.neigh, strict=True):
             u = torch.cat(feats, dim=-1) if len(feats) > 1 else x
