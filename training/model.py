@@ -418,6 +418,9 @@ class RefineStep(nn.Module):
         self.follow = follow
         extra = 4 * len(REFINE_SCALES) + (4 * len(REFINE_INPUT_SCALES) if inputs else 0)
         self.mlp = mlp([c_in + extra, width, 64, 3])
+        # −1/s² of each kernel width, shaped to scale a (B, widths, m, m) stack; not a weight
+        inv = torch.tensor([-1.0 / (s * s) for s in REFINE_SCALES]).view(1, -1, 1, 1)
+        self.register_buffer("inv_scales", inv, persistent=False)
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
 
@@ -434,8 +437,7 @@ class RefineStep(nn.Module):
         # all kernel widths at once, as a (B, widths, m, m) stack (a few graph nodes for all
         # of them); per width and point: ρ_i − 1 (the self term w_ii = 1 left out) and
         # Σ_j w_ij (q_j − q_i) = (W q)_i − ρ_i q_i, in the order ρ, shift of each width
-        inv = torch.tensor([-1.0 / (s * s) for s in REFINE_SCALES], dtype=q.dtype)
-        w = torch.exp(d2.unsqueeze(1) * inv.to(q.device).view(1, -1, 1, 1))
+        w = torch.exp(d2.unsqueeze(1) * self.inv_scales.to(q.dtype))
         rho = w.sum(-1, keepdim=True)  # (B, widths, m, 1)
         qs = q.unsqueeze(1)
         spacing = torch.cat([rho - 1.0, torch.matmul(w, qs) - rho * qs], -1)  # (.., m, 4)
