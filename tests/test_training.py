@@ -477,7 +477,7 @@ def test_refine_frame_once_reuses_the_normal_and_gate_of_the_first_step():
         x = torch.randn(2, TINY.n, 3, dtype=torch.float64)
         x[..., 2] *= 0.1  # a noisy slab: a surface at the kernel's width
         q, q0, _, _ = net.outputs(x)
-        nrm, gate = surface_frame(q0, x, True)
+        _, nrm, gate = surface_frame(q0, x, True)
         move = q - q0
         assert move.norm(dim=-1).max() > 1e-3 and gate.max() > 0.5
         assert (move * nrm).sum(-1).abs().max() < 1e-9

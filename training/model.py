@@ -364,12 +364,13 @@ def planar_gate(c: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
 
 def surface_frame(
     q: torch.Tensor, pts: torch.Tensor, gate: bool
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Local normal ``(B, m, 3)`` of the input surface ``pts`` at each row of ``q`` and, with
-    ``gate``, the :func:`planar_gate` factor ``(B, m, 1)`` there (else None)."""
-    _, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The input surface ``pts`` around each row of ``q``: its local weighted mean
+    ``(B, m, 3)`` and normal ``(B, m, 3)`` at width REFINE_NORMAL_SCALE and, with ``gate``,
+    the :func:`planar_gate` factor ``(B, m, 1)`` there (else None)."""
+    mean, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
     nrm = normal_of(cov)
-    return nrm, (planar_gate(cov, nrm) if gate else None)
+    return mean, nrm, (planar_gate(cov, nrm) if gate else None)
 
 
 def normal_of(cov: torch.Tensor) -> torch.Tensor:
@@ -431,7 +432,7 @@ class RefineStep(nn.Module):
         pts: torch.Tensor | None = None,
         frame: tuple[torch.Tensor, torch.Tensor | None] | None = None,
     ) -> torch.Tensor:
-        """``frame``: (normal, gate) from :func:`surface_frame` to use instead of estimating
+        """``frame``: (normal, gate) of :func:`surface_frame` to use instead of estimating
         them at ``q`` (``refine_frame = "once"``)."""
         d2 = sq_dists(q, q)  # (B, m, m)
         # all kernel widths at once, as a (B, widths, m, m) stack (a few graph nodes for all
@@ -455,9 +456,7 @@ class RefineStep(nn.Module):
             step = step * torch.tensor([1.0, 1.0, 0.0], dtype=step.dtype, device=step.device)
         if self.surface:  # the move's part in the local tangent plane of the input surface
             if frame is None:
-                mean, cov = local_moments(q, pts, REFINE_NORMAL_SCALE)
-                nrm = normal_of(cov)
-                gate = planar_gate(cov, nrm) if self.gate else None
+                mean, nrm, gate = surface_frame(q, pts, self.gate)
             else:
                 nrm, gate = frame
             step = step - (step * nrm).sum(-1, keepdim=True) * nrm
@@ -553,7 +552,7 @@ class PCSNet(nn.Module):
         q0 = q = r + self.offset(fused)  # Eq. 8
         frame = None
         if self.refine and self.cfg.refine_surface and self.cfg.refine_frame == "once":
-            frame = surface_frame(q0, pts, self.cfg.refine_gate)
+            frame = surface_frame(q0, pts, self.cfg.refine_gate)[1:]
         for step in self.refine:
             q = step(q, fused, pts, frame)
         return q, q0, r, s
