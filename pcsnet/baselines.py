@@ -5,8 +5,8 @@ is an ``(N, 3)`` float array and exactly ``m`` points (``1 <= m <= N``) come bac
 method yields a different count, :func:`pcsnet.sampling.exact_count` fixes it: a surplus is
 trimmed by farthest point sampling (FPS), a shortfall is filled greedily with the input
 points farthest from those kept. A cloud with fewer than ``m`` distinct points therefore
-yields repeated points. Methods needing open3d (``ms``) or the ``cgal`` bindings (``wlop``)
-import them lazily and raise :class:`~pcsnet.errors.DependencyError` when missing.
+yields repeated points. Methods needing open3d (``ms``) or the ``cgal`` bindings (``wlop``,
+``jetwlop``) import them lazily and raise :class:`~pcsnet.errors.DependencyError` when missing.
 """
 
 from __future__ import annotations
@@ -313,6 +313,76 @@ def wlop(points: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
     return wlop_with_params(points, m, seed)[0]
 
 
+@dataclass(frozen=True)
+class JetParams:
+    """Parameters of one CGAL ``jet_smooth_point_set`` call."""
+
+    k: int  # neighbours of each fit
+    neighbor_radius: float  # 0: the k nearest neighbours, no radius bound
+    degree_fitting: int  # degree of the local polynomial (CGAL's default 2)
+    degree_monge: int  # degree of the Monge form (CGAL's default 2)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def jet_smooth(
+    points: np.ndarray, k: int = 48, degree_fitting: int = 2, degree_monge: int = 2
+) -> tuple[np.ndarray, JetParams]:
+    """Jet smoothing (Cazals & Pouget 2003) through CGAL's
+    ``CGAL.CGAL_Point_set_processing_3.jet_smooth_point_set``: every point of ``points : (N,
+    3)`` moves onto the degree-``degree_fitting`` polynomial fitted to its ``k`` nearest
+    neighbours (no radius bound). Runs in the unit-sphere frame; returns the smoothed ``(N,
+    3) float64`` in the input's order and frame, and the parameters used."""
+    pts = as_points(points)
+    if not 2 <= k < len(pts):
+        raise ParameterError(f"k must be in [2, {len(pts) - 1}] for {len(pts)} points, got {k}")
+    try:
+        from CGAL.CGAL_Kernel import Point_3
+        from CGAL.CGAL_Point_set_3 import Point_set_3
+        from CGAL.CGAL_Point_set_processing_3 import jet_smooth_point_set
+    except ImportError as err:
+        raise DependencyError(
+            f"the jetwlop baseline needs the cgal bindings ({err}): pip install pcsnet[wlop]"
+        ) from None
+    frame = unit_sphere_frame(pts)
+    cloud = Point_set_3()
+    cloud.reserve(len(pts))
+    for x, y, z in frame.forward(pts).tolist():
+        cloud.insert(Point_3(x, y, z))
+    jet_smooth_point_set(cloud, k, 0.0, degree_fitting, degree_monge)
+    out = np.array([[p.x(), p.y(), p.z()] for p in cloud.points()], dtype=np.float64)
+    params = JetParams(
+        k=k, neighbor_radius=0.0, degree_fitting=degree_fitting, degree_monge=degree_monge
+    )
+    return frame.inverse(out.reshape(-1, 3)), params
+
+
+def jetwlop_with_params(
+    points: np.ndarray, m: int, seed: int = 0, *, k: int = 48
+) -> tuple[np.ndarray, JetParams, WlopParams]:
+    """The classical pipeline: :func:`jet_smooth` of the whole input (``k`` neighbours,
+    CGAL's default degrees), then WLOP exactly as the ``wlop`` baseline
+    (:func:`wlop_with_params`). Non-finite smoothed points (a degenerate fit) keep their
+    input position. Returns ``(m, 3) float64`` and both parameter sets."""
+    pts = _validate(points, m)
+    k = min(k, len(pts) - 1)
+    if k < 2:  # too few points to fit anything: WLOP alone
+        out, wp = wlop_with_params(pts, m, seed)
+        return out, JetParams(k=0, neighbor_radius=0.0, degree_fitting=2, degree_monge=2), wp
+    smooth, jp = jet_smooth(pts, k)
+    bad = ~np.isfinite(smooth).all(axis=1)
+    smooth[bad] = pts[bad]
+    out, wp = wlop_with_params(smooth, m, seed)
+    return out, jp, wp
+
+
+def jetwlop(points: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
+    """Jet smoothing (k = 48) then WLOP, see :func:`jetwlop_with_params`. Returns ``(m, 3)
+    float64``."""
+    return jetwlop_with_params(points, m, seed)[0]
+
+
 def orient_normals(points: np.ndarray, normals: np.ndarray, k: int = 10) -> np.ndarray:
     """Consistently orient ``normals : (N, 3)`` of ``points : (N, 3)`` (Hoppe et al. 1992):
     propagate signs along a minimum spanning tree of the kNN graph weighted 1 - |nᵢ·nⱼ|,
@@ -462,10 +532,15 @@ BASELINES: dict[str, Baseline] = {
     "voxel": voxel,
     "pdisk": poisson_disk,
     "wlop": wlop,
+    "jetwlop": jetwlop,
     "ms": ms,
 }
 
-_REQUIRES = {"wlop": "CGAL.CGAL_Point_set_processing_3", "ms": "open3d"}
+_REQUIRES = {
+    "wlop": "CGAL.CGAL_Point_set_processing_3",
+    "jetwlop": "CGAL.CGAL_Point_set_processing_3",
+    "ms": "open3d",
+}
 
 
 @functools.cache

@@ -38,7 +38,7 @@ from pcsnet.sampling import (
 )
 
 Progress = Callable[[str, float], None]
-METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms")
+METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "jetwlop", "ms")
 MIN_POINTS = 32
 SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
 

@@ -165,7 +165,15 @@ def test_input_validation(name, sphere):
 
 
 def test_registry_and_availability():
-    assert list(baselines.BASELINES) == ["random", "fps", "voxel", "pdisk", "wlop", "ms"]
+    assert list(baselines.BASELINES) == [
+        "random",
+        "fps",
+        "voxel",
+        "pdisk",
+        "wlop",
+        "jetwlop",
+        "ms",
+    ]
     available = baselines.available_baselines()
     assert available[:4] == SUBSAMPLERS
     assert set(available) <= set(baselines.BASELINES)
@@ -173,7 +181,11 @@ def test_registry_and_availability():
 
 @pytest.mark.parametrize(
     ("name", "module", "hint"),
-    [("wlop", "CGAL.CGAL_Point_set_processing_3", "pcsnet\\[wlop\\]"), ("ms", "open3d", "open3d")],
+    [
+        ("wlop", "CGAL.CGAL_Point_set_processing_3", "pcsnet\\[wlop\\]"),
+        ("jetwlop", "CGAL.CGAL_Point_set_processing_3", "pcsnet\\[wlop\\]"),
+        ("ms", "open3d", "open3d"),
+    ],
 )
 def test_missing_dependency_is_one_readable_error(name, module, hint, sphere, monkeypatch):
     monkeypatch.setitem(sys.modules, module, None)  # makes the lazy import fail
@@ -224,6 +236,32 @@ def test_wlop_exact_count_extremes(duplicated):
         assert out.shape == (m, 3) and np.isfinite(out).all()
         if m > 1:  # a single WLOP sample moves to the cloud's L1 median, off the surface
             assert np.abs(np.linalg.norm(out, axis=1) - 1).max() < 0.1
+
+
+def test_jet_smooth_keeps_order_and_denoises(noisy_sphere):
+    pytest.importorskip("CGAL.CGAL_Point_set_processing_3")
+    shifted = noisy_sphere * 3.0 + 7.0  # smoothing runs in the unit-sphere frame
+    smooth, params = baselines.jet_smooth(shifted, k=48)
+    smooth = (smooth - 7.0) / 3.0
+    assert smooth.shape == noisy_sphere.shape and np.isfinite(smooth).all()
+    assert params.k == 48 and params.degree_fitting == 2 and params.degree_monge == 2
+    # each point moves along its normal by about the noise, not to another point's place
+    assert np.linalg.norm(smooth - noisy_sphere, axis=1).max() < 0.05
+    assert _radial_rms(smooth) < 0.5 * _radial_rms(noisy_sphere)
+    with pytest.raises(ParameterError, match="k must be"):
+        baselines.jet_smooth(noisy_sphere[:10], k=48)
+
+
+def test_jetwlop_beats_wlop_on_noise_and_is_seeded(noisy_sphere):
+    pytest.importorskip("CGAL.CGAL_Point_set_processing_3")
+    m = 800
+    out, jet, wp = baselines.jetwlop_with_params(noisy_sphere, m, seed=0)
+    assert out.shape == (m, 3) and np.isfinite(out).all()
+    assert jet.k == 48 and wp.number_of_iterations == 35 and wp.output_count == m
+    assert _radial_rms(out) < _radial_rms(baselines.wlop(noisy_sphere, m, seed=0))
+    np.testing.assert_array_equal(out, baselines.jetwlop(noisy_sphere, m, seed=0))
+    small = _sphere(40, seed=5)  # fewer points than k: the fit uses all of them
+    assert baselines.jetwlop(small, 10).shape == (10, 3)
 
 
 # --- MS (open3d) ------------------------------------------------------------------------
