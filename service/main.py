@@ -13,7 +13,7 @@ from pcsnet.errors import PcsnetError
 from service.auth import ApiKeyMiddleware, require_api_key
 from service.errors import ERROR_RESPONSES, install_error_handlers
 from service.request_log import RequestLogMiddleware, configure_logging
-from service.routes import health, jobs, model, simplify
+from service.routes import health, jobs, model, simplify, viewer
 from service.settings import Settings
 from service.state import lifespan, load_service_model
 from service.uploads import FORM_OVERHEAD, BodyLimitMiddleware
@@ -32,6 +32,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(ApiKeyMiddleware, key=settings.api_key)  # before any body is read
     app.add_middleware(RequestLogMiddleware)  # added last, so outermost: sees every answer
     app.include_router(health.router, responses=ERROR_RESPONSES)
+    app.include_router(viewer.router, responses=ERROR_RESPONSES)  # GET /: the viewer page
     for resource in (simplify, jobs, model):
         app.include_router(
             resource.router,

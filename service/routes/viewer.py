@@ -1,0 +1,64 @@
+"""The viewer page: GET / (``viewer/index.html``), its own script and style under
+``/viewer/``, and three.js from ``viewer/node_modules/three`` under ``/viewer/three/`` (the
+page's import map points there, so it loads nothing from another origin). The page uses only
+the /v1 API. Without ``npm ci --prefix viewer`` these routes answer 503 with one line that
+says so."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import APIRouter
+from fastapi.responses import FileResponse
+
+from service.errors import ApiError
+
+VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
+PAGE_FILES = {
+    "app.js": "text/javascript",
+    "clouds.js": "text/javascript",
+    "geometry.js": "text/javascript",
+    "viewer.css": "text/css",
+}
+# the parts of the three package the page imports (three.module.js imports three.core.js)
+THREE_PARTS = ("build", "examples/jsm")
+NOT_BUILT = "the viewer's JavaScript is not installed: run `npm ci --prefix viewer` and restart"
+
+
+def make_router(root: Path = VIEWER_DIR) -> APIRouter:
+    """The viewer's routes serving the files of ``root`` (the ``viewer/`` folder)."""
+    router = APIRouter(tags=["viewer"], include_in_schema=False)
+    three = root / "node_modules" / "three"
+
+    def require_built() -> None:
+        if not (three / "build" / "three.module.js").is_file():
+            raise ApiError(503, "viewer_not_built", NOT_BUILT)
+
+    @router.get("/")
+    def page() -> FileResponse:
+        require_built()
+        return FileResponse(root / "index.html", media_type="text/html", headers=_NO_CACHE)
+
+    @router.get("/viewer/{name}")
+    def page_file(name: str) -> FileResponse:
+        if name not in PAGE_FILES:
+            raise ApiError(404, "not_found", f"no viewer file {name[:64]!r}")
+        return FileResponse(root / name, media_type=PAGE_FILES[name], headers=_NO_CACHE)
+
+    @router.get("/viewer/three/{path:path}")
+    def three_file(path: str) -> FileResponse:
+        require_built()
+        base = three.resolve()
+        target = (three / path).resolve()
+        allowed = any(target.is_relative_to(base / part) for part in THREE_PARTS)
+        if not (allowed and target.suffix == ".js" and target.is_file()):
+            raise ApiError(404, "not_found", f"no three.js module {path[:64]!r}")
+        return FileResponse(target, media_type="text/javascript")
+
+    return router
+
+
+# the page and its script change with the checkout: always revalidate
+_NO_CACHE = {"Cache-Control": "no-cache"}
+
+router = make_router()
