@@ -342,10 +342,8 @@ def test_pcd_ascii_and_binary(tmp_path):
         np.testing.assert_allclose(cloud.normals, normals, atol=1e-6)
         assert cloud.source_format == "pcd"
     compressed = (head + "DATA binary_compressed\n").encode() + b"\0" * 16
-    (tmp_path / "c.pcd").write_bytes(compressed)
-    assert "binary_compressed" in _raises(
-        UnsupportedFormatError, pio.read_points, tmp_path / "c.pcd"
-    )
+    (tmp_path / "c.pcd").write_bytes(compressed)  # sizes that do not match the header
+    assert "compressed" in _raises(InputError, pio.read_points, tmp_path / "c.pcd")
 
 
 def test_pcd_binary_nan_points_are_dropped(tmp_path):
@@ -437,7 +435,7 @@ def test_unknown_extension_lists_supported(tmp_path):
     assert ".ply" in message and ".pcd" in message
     _raises(UnsupportedFormatError, pio.read_mesh, tmp_path / "a.xyz")
     _raises(UnsupportedFormatError, pio.read_points_bytes, b"1 2 3", "noext")
-    _raises(UnsupportedFormatError, pio.write_points, tmp_path / "a.pcd", np.zeros((1, 3)))
+    _raises(UnsupportedFormatError, pio.write_points, tmp_path / "a.off", np.zeros((1, 3)))
     (tmp_path / "b.off").write_text("OFF BINARY\n1 0 0\n")
     assert "binary OFF" in _raises(UnsupportedFormatError, pio.read_points, tmp_path / "b.off")
 

@@ -8,8 +8,15 @@ Shapes and dtypes at this boundary:
 - faces    : (F, 3) int64, zero-based indices into vertices (polygons fan-triangulated)
 
 Point formats read: .ply (ascii, binary little/big endian), .xyz .txt .pts .csv (text),
-.obj and .off (vertices), .pcd (ascii, binary), .npy, .las/.laz (needs laspy).
-Mesh formats read: .ply .obj .off. Written: points to .ply/.xyz, meshes to .ply/.obj.
+.obj and .off (vertices), .pcd (ascii, binary, binary_compressed), .npy, .las/.laz 1.0-1.4,
+point formats 0-10 (the ``las`` extra: laspy and the lazrs LAZ backend).
+Mesh formats read: .ply .obj .off. Written: points to .ply/.xyz/.pcd/.las/.laz, meshes to
+.ply/.obj.
+
+Per-point attributes (colour, intensity, classification, any scalar field) are read from
+PLY, PCD, LAS/LAZ and named text columns into ``PointCloud.attributes``, and written to
+PLY, PCD and LAS/LAZ (points) and PLY/OBJ (mesh vertex colour and normals);
+``attribute_support`` says which a format holds.
 
 Every reader raises only InputError, UnsupportedFormatError, TooLargeError or
 DependencyError, each with a one-line message that names the file. Binary bodies are
@@ -57,10 +64,12 @@ from pcsnet.io._ply import _PlyElement as _PlyElement  # noqa: F401
 from pcsnet.io._ply import _PlyProp as _PlyProp  # noqa: F401
 from pcsnet.io._write import (
     _atomic_write,
+    _check_attributes,
     _check_mesh,
     _check_points,
     _encode_mesh,
     _encode_points,
+    attribute_support,
 )
 
 __all__ = [
@@ -69,6 +78,7 @@ __all__ = [
     "POINT_READ_FORMATS",
     "POINT_WRITE_FORMATS",
     "PointCloud",
+    "attribute_support",
     "mesh_to_bytes",
     "points_to_bytes",
     "read_mesh",
@@ -182,17 +192,25 @@ def write_points(
     points: np.ndarray,
     *,
     normals: np.ndarray | None = None,
+    attributes: dict[str, np.ndarray] | None = None,
+    las_header: bytes | None = None,
     ascii: bool = False,
 ) -> None:
-    """Write points (N, 3) float and optional normals (N, 3) to .ply or .xyz, atomically.
+    """Write points (N, 3) float, optional normals (N, 3) and attributes (each (N,)
+    numeric) to .ply, .xyz, .pcd, .las or .laz, atomically.
 
     PLY is binary little-endian unless ascii=True; coordinates are stored as double,
-    normals as float. .xyz is always text: "x y z" or "x y z nx ny nz" per line.
+    normals as float, colour ("red", "green", "blue") as uchar, other attributes in their
+    own type. .xyz is always text: "x y z" or "x y z nx ny nz" per line (no attributes).
+    PCD is binary with colour packed into "rgb". LAS/LAZ start from ``las_header`` (a
+    ``PointCloud.las_header``: version, point format, scale, offset, VLRs and EVLRs kept)
+    or LAS 1.4 point format 6/7; fields the point format lacks are stored as extra bytes.
     """
     path = Path(path)
     fmt = _extension(path.name, POINT_WRITE_FORMATS)
     pts, nrm = _check_points(points, normals)
-    _atomic_write(path, lambda fh: _encode_points(fh, pts, nrm, fmt, ascii))
+    attrs = _check_attributes(attributes, pts.shape[0])
+    _atomic_write(path, lambda fh: _encode_points(fh, pts, nrm, fmt, ascii, attrs, las_header))
 
 
 def write_mesh(
@@ -200,17 +218,23 @@ def write_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,
     *,
+    normals: np.ndarray | None = None,
+    attributes: dict[str, np.ndarray] | None = None,
     ascii: bool = False,
 ) -> None:
-    """Write vertices (V, 3) float and faces (F, 3) int to .ply or .obj, atomically.
+    """Write vertices (V, 3) float and faces (F, 3) int to .ply or .obj, atomically, with
+    optional vertex normals (V, 3) and attributes (each (V,)).
 
-    PLY is binary little-endian unless ascii=True (vertices double, indices int32);
-    OBJ is always text with one-based indices.
+    PLY is binary little-endian unless ascii=True (vertices double, indices int32, every
+    attribute as a vertex property); OBJ is always text with one-based indices, colour as
+    "v x y z r g b" (0..1) and normals as "vn" lines.
     """
     path = Path(path)
     fmt = _extension(path.name, MESH_WRITE_FORMATS)
     verts, tris = _check_mesh(vertices, faces)
-    _atomic_write(path, lambda fh: _encode_mesh(fh, verts, tris, fmt, ascii))
+    _, nrm = _check_points(verts, normals)
+    attrs = _check_attributes(attributes, verts.shape[0])
+    _atomic_write(path, lambda fh: _encode_mesh(fh, verts, tris, fmt, ascii, nrm, attrs))
 
 
 def points_to_bytes(
@@ -218,22 +242,35 @@ def points_to_bytes(
     fmt: str,
     *,
     normals: np.ndarray | None = None,
+    attributes: dict[str, np.ndarray] | None = None,
+    las_header: bytes | None = None,
     ascii: bool = False,
 ) -> bytes:
-    """Encode points (N, 3) float (normals (N, 3) optional) as "ply" or "xyz" file bytes."""
+    """Encode points (N, 3) float (normals (N, 3), attributes (N,) optional) as the bytes
+    of a "ply", "xyz", "pcd", "las" or "laz" file (as write_points)."""
     ext = _format_name(fmt, POINT_WRITE_FORMATS)
     pts, nrm = _check_points(points, normals)
+    attrs = _check_attributes(attributes, pts.shape[0])
     buf = io.BytesIO()
-    _encode_points(buf, pts, nrm, ext, ascii)
+    _encode_points(buf, pts, nrm, ext, ascii, attrs, las_header)
     return buf.getvalue()
 
 
 def mesh_to_bytes(
-    vertices: np.ndarray, faces: np.ndarray, fmt: str, *, ascii: bool = False
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    fmt: str,
+    *,
+    normals: np.ndarray | None = None,
+    attributes: dict[str, np.ndarray] | None = None,
+    ascii: bool = False,
 ) -> bytes:
-    """Encode vertices (V, 3) float and faces (F, 3) int as "ply" or "obj" file bytes."""
+    """Encode vertices (V, 3) float and faces (F, 3) int (vertex normals and attributes
+    optional) as "ply" or "obj" file bytes (as write_mesh)."""
     ext = _format_name(fmt, MESH_WRITE_FORMATS)
     verts, tris = _check_mesh(vertices, faces)
+    _, nrm = _check_points(verts, normals)
+    attrs = _check_attributes(attributes, verts.shape[0])
     buf = io.BytesIO()
-    _encode_mesh(buf, verts, tris, ext, ascii)
+    _encode_mesh(buf, verts, tris, ext, ascii, nrm, attrs)
     return buf.getvalue()

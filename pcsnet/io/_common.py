@@ -7,7 +7,7 @@ import io
 import struct
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ POINT_READ_FORMATS = (
     ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".off", ".pcd", ".npy", ".las", ".laz",
 )  # fmt: skip
 MESH_READ_FORMATS = (".ply", ".obj", ".off")
-POINT_WRITE_FORMATS = (".ply", ".xyz")
+POINT_WRITE_FORMATS = (".ply", ".xyz", ".pcd", ".las", ".laz")
 MESH_WRITE_FORMATS = (".ply", ".obj")
 
 _TEXT_FORMATS = (".xyz", ".txt", ".pts", ".csv")
@@ -40,12 +40,19 @@ class PointCloud:
     normals : (N, 3) float32 aligned with points, or None.
     dropped_nonfinite : number of points removed because a coordinate was NaN or infinite.
     source_format : the file's extension without the dot, e.g. "ply".
+    attributes : per-point scalar fields by name, each (N,) in the file's own dtype: colour
+        as "red", "green", "blue" (uint8 from PLY/PCD, uint16 from LAS), "intensity",
+        "classification" and any other scalar field the file holds.
+    las_header : for LAS/LAZ input, an empty LAS file with its version, point format,
+        scale, offset, VLRs and EVLRs (CRS records): the template of a LAS output.
     """
 
     points: np.ndarray
     normals: np.ndarray | None
     dropped_nonfinite: int
     source_format: str
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+    las_header: bytes | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -58,6 +65,8 @@ class _Raw:
     points: np.ndarray
     normals: np.ndarray | None = None
     faces: tuple[np.ndarray, np.ndarray] | None = None
+    attributes: dict[str, np.ndarray] | None = None
+    las_header: bytes | None = None
 
 
 def _check_read_params(max_points: int | None, min_points: int, on_nonfinite: str) -> None:
@@ -131,6 +140,7 @@ def _finish_points(
 ) -> PointCloud:
     points = np.ascontiguousarray(raw.points, dtype=np.float64)
     normals = raw.normals
+    attributes = dict(raw.attributes or {})
     n = points.shape[0]
     _check_max(n, max_points)
     finite = np.isfinite(points).all(axis=1)
@@ -143,6 +153,7 @@ def _finish_points(
             )
         points = points[finite]
         normals = None if normals is None else normals[finite]
+        attributes = {k: v[finite] for k, v in attributes.items()}
     if points.shape[0] < min_points:
         raise InputError(
             f"only {points.shape[0]} valid point(s) after dropping {dropped} non-finite; "
@@ -150,7 +161,8 @@ def _finish_points(
         )
     if normals is not None:
         normals = np.ascontiguousarray(normals, dtype=np.float32)
-    return PointCloud(points, normals, dropped, ext.lstrip("."))
+    attributes = {k: np.ascontiguousarray(v) for k, v in attributes.items()}
+    return PointCloud(points, normals, dropped, ext.lstrip("."), attributes, raw.las_header)
 
 
 def _decode_text(data: bytes) -> str:

@@ -10,10 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from pcsnet.errors import (
-    DependencyError,
     InputError,
-    PcsnetError,
-    UnsupportedFormatError,
 )
 from pcsnet.io._common import (
     _HEADER_LIMIT,
@@ -24,6 +21,7 @@ from pcsnet.io._common import (
     _Raw,
     _unit_normals,
 )
+from pcsnet.io._las import _read_las
 from pcsnet.io._ply import (
     _read_ply,
     _stack_columns,
@@ -39,7 +37,7 @@ _PCD_TYPES |= {("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", (
 
 
 def _read_pcd(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
-    """Point Cloud Library PCD v0.7 (DATA ascii or binary, little-endian)."""
+    """Point Cloud Library PCD v0.7 (DATA ascii, binary or binary_compressed, little-endian)."""
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
@@ -72,10 +70,6 @@ def _read_pcd(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
         if axis not in fields or counts[fields.index(axis)] != 1:
             raise InputError(f"PCD file has no scalar '{axis}' field")
     _check_max(n, limit)
-    if mode == "binary_compressed":
-        raise UnsupportedFormatError(
-            "PCD 'binary_compressed' data is not supported; save as binary or ascii PCD"
-        )
     if mode == "ascii":
         table = _loadtxt(data[pos:].decode("ascii", errors="replace"), comments=None)
         if n == 0:
@@ -88,26 +82,23 @@ def _read_pcd(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
             )
         offsets = np.cumsum([0] + counts)
         cols = {f: table[:, offsets[i]] for i, f in enumerate(fields) if counts[i] == 1}
-    elif mode == "binary":
-        parts = []
+        for i, f in enumerate(fields):  # ascii holds numbers: restore the declared type
+            code = _PCD_TYPES.get((types[i], sizes[i]))
+            if f in cols and code is not None and f not in ("x", "y", "z"):
+                cols[f] = cols[f].astype(code)
+    elif mode in ("binary", "binary_compressed"):
+        codes = []
         for i, f in enumerate(fields):
             code = _PCD_TYPES.get((types[i], sizes[i]))
             if code is None:
                 raise InputError(
                     f"PCD header: unknown type {types[i][:20] + str(sizes[i])!r} for {f!r}"
                 )
-            parts.append(
-                (f"p{i}", "<" + code, (counts[i],)) if counts[i] > 1 else (f"p{i}", "<" + code)
-            )
-        dtype = np.dtype(parts)
-        need, remaining = n * dtype.itemsize, len(data) - pos
-        if need > remaining:
-            raise InputError(
-                f"truncated PCD body: header declares {n} points ({need} bytes) "
-                f"but only {remaining} bytes remain"
-            )
-        arr = np.frombuffer(data, dtype, n, pos)
-        cols = {f: arr[f"p{i}"] for i, f in enumerate(fields) if counts[i] == 1}
+            codes.append("<" + code)
+        if mode == "binary":
+            cols = _pcd_binary(data, pos, n, fields, codes, counts)
+        else:
+            cols = _pcd_compressed(data, pos, n, fields, codes, counts)
     else:
         raise InputError(f"PCD header: unknown DATA mode {mode[:20]!r}")
     points = _stack_columns([cols[a] for a in "xyz"], np.float64)
@@ -115,10 +106,111 @@ def _read_pcd(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
     normals = None
     if all(k in cols for k in keys):
         normals = _stack_columns([cols[k] for k in keys], np.float32)
-    return _Raw(points, normals)
+    used = {"x", "y", "z", *(keys if normals is not None else ())}
+    attributes: dict[str, np.ndarray] = {}
+    for f, values in cols.items():
+        if f in used or f == "_":
+            continue
+        if f in ("rgb", "rgba"):  # PCL packs 8-bit colour into the bits of one 4-byte field
+            packed = np.ascontiguousarray(values).view(np.uint32) if values.itemsize == 4 else None
+            if packed is None:
+                packed = np.asarray(values).astype(np.uint32)
+            for shift, name in ((16, "red"), (8, "green"), (0, "blue")):
+                attributes[name] = ((packed >> shift) & 0xFF).astype(np.uint8)
+            continue
+        attributes[f] = values
+    return _Raw(points, normals, None, attributes)
 
 
-# ------------------------------------------------------------------------ NPY and LAS
+def _pcd_binary(data, pos, n, fields, codes, counts) -> dict[str, np.ndarray]:
+    """DATA binary: one record per point, fields interleaved."""
+    parts = [
+        (f"p{i}", code, (counts[i],)) if counts[i] > 1 else (f"p{i}", code)
+        for i, code in enumerate(codes)
+    ]
+    dtype = np.dtype(parts)
+    need, remaining = n * dtype.itemsize, len(data) - pos
+    if need > remaining:
+        raise InputError(
+            f"truncated PCD body: header declares {n} points ({need} bytes) "
+            f"but only {remaining} bytes remain"
+        )
+    arr = np.frombuffer(data, dtype, n, pos)
+    return {f: arr[f"p{i}"] for i, f in enumerate(fields) if counts[i] == 1}
+
+
+def _pcd_compressed(data, pos, n, fields, codes, counts) -> dict[str, np.ndarray]:
+    """DATA binary_compressed (PCL, Open3D): two uint32 sizes, then LZF of the fields laid
+    out one after another (all x, then all y, ...)."""
+    if len(data) - pos < 8:
+        raise InputError("truncated PCD body: no compressed-size words")
+    packed_size, size = struct.unpack_from("<II", data, pos)
+    widths = [np.dtype(code).itemsize * counts[i] for i, code in enumerate(codes)]
+    if size != n * sum(widths):
+        raise InputError(
+            f"PCD compressed body holds {size} bytes; {n} points of the header's fields "
+            f"need {n * sum(widths)}"
+        )
+    if packed_size > len(data) - pos - 8:
+        raise InputError(
+            f"truncated PCD body: {packed_size} compressed bytes declared, "
+            f"{len(data) - pos - 8} present"
+        )
+    raw = _lzf_decompress(data[pos + 8 : pos + 8 + packed_size], size)
+    cols, at = {}, 0
+    for i, f in enumerate(fields):
+        if counts[i] == 1:
+            cols[f] = np.frombuffer(raw, codes[i], n, at)
+        at += n * widths[i]
+    return cols
+
+
+def _lzf_decompress(src: bytes, size: int) -> bytes:
+    """LZF (liblzf's format, which PCL uses) → exactly ``size`` bytes, else InputError.
+
+    Each control byte starts a literal run (< 32: that many + 1 bytes follow) or a back
+    reference (length in the top 3 bits, extended by a byte when 7; offset in the low 5
+    bits and the next byte); a reference may overlap what it copies.
+    """
+    out = bytearray()
+    i, end = 0, len(src)
+    while i < end:
+        c = src[i]
+        i += 1
+        if c < 32:
+            run = c + 1
+            if i + run > end:
+                raise InputError("corrupt PCD compressed body (literal run past the end)")
+            out += src[i : i + run]
+            i += run
+        else:
+            length = c >> 5
+            if length == 7:
+                if i >= end:
+                    raise InputError("corrupt PCD compressed body (cut back reference)")
+                length += src[i]
+                i += 1
+            if i >= end:
+                raise InputError("corrupt PCD compressed body (cut back reference)")
+            ref = len(out) - ((c & 0x1F) << 8) - src[i] - 1
+            i += 1
+            length += 2
+            if ref < 0:
+                raise InputError("corrupt PCD compressed body (reference before the start)")
+            distance = len(out) - ref
+            if length <= distance:
+                out += out[ref : ref + length]
+            else:  # an overlapping reference repeats the last `distance` bytes
+                pattern = out[ref:]
+                out += (pattern * (length // distance + 1))[:length]
+        if len(out) > size:
+            raise InputError(f"corrupt PCD compressed body (more than the {size} bytes declared)")
+    if len(out) != size:
+        raise InputError(f"corrupt PCD compressed body ({len(out)} bytes, {size} declared)")
+    return bytes(out)
+
+
+# --------------------------------------------------------------------------------- NPY
 
 
 def _read_npy(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
@@ -147,51 +239,6 @@ def _read_npy(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
     flat = np.frombuffer(data, dtype, count, fh.tell())
     table = flat.reshape(shape, order="F" if fortran else "C").astype(np.float64)
     return _Raw(table[:, :3], _unit_normals(table))
-
-
-def _read_las(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
-    """ASPRS LAS/LAZ through laspy (LAZ also needs a laspy backend such as lazrs)."""
-    try:
-        import laspy
-    except ImportError as exc:
-        raise DependencyError("reading LAS/LAZ needs laspy: pip install 'pcsnet[las]'") from exc
-    _check_las_header(data)
-    try:
-        with laspy.open(io.BytesIO(data)) as reader:
-            header = reader.header
-            n = int(header.point_count)
-            _check_max(n, limit)
-            need, avail = n * header.point_format.size, len(data) - header.offset_to_point_data
-            if not header.are_points_compressed and need > avail:
-                raise InputError(
-                    f"truncated LAS body: header declares {n} points ({need} bytes) "
-                    f"but only {max(avail, 0)} bytes follow"
-                )
-            las = reader.read()
-    except PcsnetError:
-        raise
-    except laspy.errors.LaspyException as exc:
-        if "backend" in str(exc).lower():
-            raise DependencyError(
-                "reading LAZ needs a laspy backend: pip install 'laspy[lazrs]'"
-            ) from exc
-        raise InputError(f"malformed LAS file ({_one_line(exc)})") from exc
-    except Exception as exc:  # laspy's parsers raise assorted types on corrupt input
-        raise InputError(f"malformed LAS file ({_one_line(exc)})") from exc
-    points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
-    return _Raw(points.astype(np.float64))
-
-
-def _check_las_header(data: bytes) -> None:
-    """Bound the record counts laspy would loop over, so a corrupt header fails fast."""
-    if len(data) < 227 or not data.startswith(b"LASF"):
-        raise InputError("not a LAS file (missing 'LASF' signature or header too short)")
-    (n_vlrs,) = struct.unpack_from("<I", data, 100)
-    n_evlrs = struct.unpack_from("<I", data, 243)[0] if len(data) >= 247 else 0
-    if n_vlrs * 54 > len(data) or n_evlrs * 60 > len(data):
-        raise InputError(
-            f"LAS header declares {n_vlrs} VLRs and {n_evlrs} EVLRs, more than the file holds"
-        )
 
 
 _POINT_READERS: dict[str, Callable[[bytes, bool, int | None], _Raw]] = {

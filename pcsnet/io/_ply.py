@@ -26,6 +26,9 @@ _PLY_TYPES = {
 }  # fmt: skip
 _STRUCT_CHARS = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I"}
 _STRUCT_CHARS |= {"f4": "f", "f8": "d"}
+# colour property spellings of other writers → the names used here (and by LAS)
+_COLOUR_NAMES = {"r": "red", "g": "green", "b": "blue", "diffuse_red": "red"}
+_COLOUR_NAMES |= {"diffuse_green": "green", "diffuse_blue": "blue"}
 _PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
 
 
@@ -121,10 +124,18 @@ def _read_ply(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
             raise InputError(f"PLY vertex element has no scalar '{axis}' property")
     points = _stack_columns([vertex[a] for a in "xyz"], np.float64)
     normals = None
+    used = {"x", "y", "z"}
     for keys in (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z")):
         if all(k in vertex and not isinstance(vertex[k], tuple) for k in keys):
             normals = _stack_columns([vertex[k] for k in keys], np.float32)
+            used.update(keys)
             break
+    attributes = {}
+    for prop in elements[vi].props:
+        if prop.name in used or prop.count_code is not None:
+            continue
+        name = _COLOUR_NAMES.get(prop.name.lower(), prop.name)
+        attributes.setdefault(name, np.asarray(vertex[prop.name]).astype(prop.code, copy=False))
     faces = None
     if fi is not None:
         face = parsed[fi]
@@ -134,7 +145,7 @@ def _read_ply(data: bytes, want_faces: bool, limit: int | None) -> _Raw:
         if key is None:
             raise InputError("PLY face element has no list property")
         faces = face[key]
-    return _Raw(points, normals, faces)
+    return _Raw(points, normals, faces, attributes)
 
 
 def _stack_columns(columns: list[np.ndarray], dtype: type) -> np.ndarray:
