@@ -15,7 +15,7 @@ from pathlib import Path
 from pcsnet.errors import PcsnetError
 from pcsnet.pipeline import METHODS, SimplifyParams
 
-POINT_OUTPUTS = (".ply", ".xyz")
+POINT_OUTPUTS = (".ply", ".xyz", ".pcd", ".las", ".laz")
 MESH_OUTPUTS = (".ply", ".obj")
 
 
@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "input", help="input cloud: .ply .xyz .txt .pts .csv .obj .off .pcd .npy .las .laz"
     )
-    s.add_argument("-o", "--output", required=True, help="output points (.ply or .xyz)")
+    s.add_argument("-o", "--output", required=True, help="output points (.ply .xyz .pcd .las .laz)")
     size = s.add_mutually_exclusive_group()
     size.add_argument("--points", type=int, help="number of output points M")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
@@ -61,6 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--json", action="store_true", help="print the result's metadata as JSON")
+    s.add_argument(
+        "--attributes",
+        choices=["keep", "drop"],
+        default="keep",
+        help="keep (default): each output point takes the colour, intensity, classification "
+        "and other fields of its nearest input point, plus an oriented normal; drop: x y z only",
+    )
 
     v = sub.add_parser("serve", help="run the HTTP service")
     v.add_argument("--host", default=None, help="default $PCSNET_HOST or 127.0.0.1")
@@ -144,7 +151,7 @@ def _check_output(path: str, allowed: tuple[str, ...], what: str) -> Path:
 
 
 def cmd_simplify(args: argparse.Namespace) -> int:
-    from pcsnet.io import read_points, write_mesh, write_points
+    from pcsnet.io import read_points
     from pcsnet.pipeline import simplify
 
     out = _check_output(args.output, POINT_OUTPUTS, "output")
@@ -183,9 +190,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
     result.timings["read"] = read_s
     result.meta["nonfinite_dropped"] = cloud.dropped_nonfinite
     t = time.perf_counter()
-    write_points(out, result.points)
-    if mesh_out is not None:
-        write_mesh(mesh_out, result.mesh_vertices, result.faces)
+    _write_outputs(args.attributes, cloud, result, out, mesh_out)
     result.timings["write"] = time.perf_counter() - t
     if args.json:
         print(json.dumps({"meta": result.meta, "timings": result.timings}, indent=1, default=str))
@@ -202,6 +207,34 @@ def cmd_simplify(args: argparse.Namespace) -> int:
             f"in {result.timings['total'] + read_s + result.timings['write']:.2f} s{note}"
         )
     return 0
+
+
+def _write_outputs(mode: str, cloud, result, out: Path, mesh_out: Path | None) -> None:
+    """Write the points (and mesh) with the input's attributes carried (pcsnet.attributes);
+    one stderr line names what was kept and what was dropped."""
+    from pcsnet.attributes import for_outputs, select
+    from pcsnet.io import write_mesh, write_points
+
+    t = time.perf_counter()
+    formats = [(out.suffix.lower(), False)]
+    formats += [(mesh_out.suffix.lower(), True)] if mesh_out is not None else []
+    on_points, on_mesh, line = for_outputs(
+        cloud.points,
+        cloud.attributes,
+        cloud.normals,
+        result.points,
+        result.mesh_vertices,
+        mode,
+        formats,
+    )
+    result.timings["attributes"] = time.perf_counter() - t
+    result.meta["attributes"] = line
+    print(f"pcsnet: {line}", file=sys.stderr)
+    normals, attrs = select(on_points, on_points.names()) if on_points else (None, None)
+    write_points(out, result.points, normals=normals, attributes=attrs, las_header=cloud.las_header)
+    if mesh_out is not None:
+        normals, attrs = select(on_mesh, on_mesh.names()) if on_mesh else (None, None)
+        write_mesh(mesh_out, result.mesh_vertices, result.faces, normals=normals, attributes=attrs)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

@@ -1,0 +1,194 @@
+"""Per-point attributes of the input carried onto the simplified points and mesh vertices.
+
+Every output point takes the attributes (colour, intensity, classification and any other
+scalar field) of its nearest input point, so that a class or a colour is always one that
+exists in the input, never a blend. Each output point also gets an oriented unit normal:
+the nearest input point's normal when the input has normals, otherwise the normal of the
+plane fitted to its 16 nearest input points (PCA), oriented consistently by propagation
+along a minimum spanning tree of the outputs' kNN graph (Hoppe et al. 1992), each
+connected part turned to face away from the cloud's centre (or, for a flat tile, up along
+its thinnest axis). The points themselves are never moved.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+from pcsnet.errors import ParameterError
+
+ATTRIBUTE_MODES = ("keep", "drop")
+NORMAL_NEIGHBOURS = 16  # input points in each output point's fitted plane
+ORIENT_NEIGHBOURS = 8  # outputs linked to each other in the orientation graph
+FLAT_RATIO = 0.1  # thinnest / widest spread below which a cloud is a flat tile (oriented up)
+
+
+@dataclass
+class Carried:
+    """Attributes of a set of output points: normals (M, 3) float32 (unit, oriented), the
+    scalar fields by name, each (M,) in the input's dtype, and how the normals were got."""
+
+    normals: np.ndarray
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+    normal_source: str = "input"  # "input" (nearest input normal) or "estimated" (PCA)
+
+    def names(self) -> list[str]:
+        """The attribute names with "normals" last, as listed to the user."""
+        return [*self.attributes, "normals"]
+
+
+class AttributeMap:
+    """The input cloud's attributes, ready to be looked up at any output positions.
+
+    source : (N, 3) float input points (the frame of the outputs).
+    attributes : scalar fields by name, each (N,) numeric.
+    normals : (N, 3) input normals, or None to estimate them.
+    """
+
+    def __init__(
+        self,
+        source: np.ndarray,
+        attributes: Mapping[str, np.ndarray] | None = None,
+        normals: np.ndarray | None = None,
+    ) -> None:
+        source = np.asarray(source, dtype=np.float64)
+        if source.ndim != 2 or source.shape[1] != 3 or len(source) == 0:
+            raise ParameterError(f"source must be a non-empty (N, 3) array, got {source.shape}")
+        n = len(source)
+        attrs = {k: np.asarray(v) for k, v in (attributes or {}).items()}
+        for name, values in attrs.items():
+            if values.shape != (n,):
+                raise ParameterError(f"attribute {name!r} must be ({n},), got {values.shape}")
+        if normals is not None and np.asarray(normals).shape != (n, 3):
+            raise ParameterError(f"normals must be ({n}, 3), got {np.asarray(normals).shape}")
+        self.source, self.attributes = source, attrs
+        self.normals = None if normals is None else np.asarray(normals, dtype=np.float32)
+        self.tree = cKDTree(source)
+        self.centre = source.mean(axis=0)
+        spread, axes = np.linalg.eigh(np.cov((source - self.centre).T) if n > 3 else np.eye(3))
+        self.up = None
+        if spread[-1] > 0 and np.sqrt(max(spread[0], 0) / spread[-1]) < FLAT_RATIO:
+            up = axes[:, 0]
+            self.up = up if up[np.argmax(np.abs(up))] > 0 else -up  # e.g. +z for a terrain tile
+
+    def at(self, points: np.ndarray, workers: int = -1) -> Carried:
+        """Attributes at ``points : (M, 3)``: nearest input point's fields, oriented normals."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ParameterError(f"points must be (M, 3), got {pts.shape}")
+        k = min(NORMAL_NEIGHBOURS, len(self.source))
+        if self.normals is not None:
+            nearest = self.tree.query(pts, k=1, workers=workers)[1]
+            normals = _unit(self.normals[nearest].astype(np.float64))
+            source = "input"
+        else:
+            idx = self.tree.query(pts, k=k, workers=workers)[1].reshape(len(pts), k)
+            nearest = idx[:, 0]
+            normals = self._orient(pts, _pca_normals(self.source[idx]), workers)
+            source = "estimated"
+        attrs = {name: values[nearest] for name, values in self.attributes.items()}
+        return Carried(normals.astype(np.float32), attrs, source)
+
+    def _orient(self, pts: np.ndarray, normals: np.ndarray, workers: int) -> np.ndarray:
+        """Consistent signs along the MST of the kNN graph; each part faces outwards/up."""
+        m = len(pts)
+        if m > 1:
+            k = min(ORIENT_NEIGHBOURS + 1, m)
+            _, idx = cKDTree(pts).query(pts, k=k, workers=workers)
+            rows = np.repeat(np.arange(m), k - 1)
+            cols = idx[:, 1:].reshape(-1)
+            # weight 1 - |cos|: the tree follows the smoothest changes of direction
+            dots = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
+            graph = coo_matrix((1.0 - dots + 1e-9, (rows, cols)), shape=(m, m)).tocsr()
+            tree = minimum_spanning_tree(graph + graph.T)
+            tree = tree + tree.T
+            n_parts, part = connected_components(tree, directed=False)
+            for root in np.unique(part, return_index=True)[1]:
+                order, pred = breadth_first_order(tree, int(root), directed=False)
+                _propagate(normals, order, pred)
+        else:
+            part, n_parts = np.zeros(m, dtype=np.int64), 1
+        # each connected part as a whole faces away from the centre (or up, for a tile)
+        outward = pts - self.centre if self.up is None else np.broadcast_to(self.up, pts.shape)
+        score = np.einsum("ij,ij->i", normals, outward)
+        votes = np.bincount(part, weights=score, minlength=n_parts)
+        return normals * np.where(votes[part] < 0, -1.0, 1.0)[:, None]
+
+
+def _propagate(normals: np.ndarray, order: np.ndarray, pred: np.ndarray) -> None:
+    """Flip each node to agree with its tree parent, parents before children (BFS order)."""
+    for node in order[1:]:
+        parent = pred[node]
+        if normals[node] @ normals[parent] < 0:
+            normals[node] = -normals[node]
+
+
+def _pca_normals(neighbourhoods: np.ndarray) -> np.ndarray:
+    """(M, k, 3) → (M, 3) unit normals: the smallest principal axis of each neighbourhood."""
+    centred = neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True)
+    cov = np.einsum("mki,mkj->mij", centred, centred)
+    _, vectors = np.linalg.eigh(cov)
+    return _unit(vectors[:, :, 0])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
+
+
+def subset(carried: Carried, index: np.ndarray) -> Carried:
+    """The carried values of the points at ``index`` (e.g. mesh vertex → output point)."""
+    attrs = {k: v[index] for k, v in carried.attributes.items()}
+    return Carried(carried.normals[index], attrs, carried.normal_source)
+
+
+def select(carried: Carried, names: list[str]) -> tuple[np.ndarray | None, dict]:
+    """(normals or None, attributes) restricted to ``names`` (what a format can hold)."""
+    normals = carried.normals if "normals" in names else None
+    return normals, {k: v for k, v in carried.attributes.items() if k in names}
+
+
+def for_outputs(
+    cloud_points: np.ndarray,
+    attributes: Mapping[str, np.ndarray],
+    normals: np.ndarray | None,
+    points: np.ndarray,
+    mesh_vertices: np.ndarray | None,
+    mode: str,
+    formats: list[tuple[str, bool]],
+) -> tuple[Carried | None, Carried | None, str]:
+    """What the outputs of one run carry: (for the points, for the mesh vertices, the line
+    naming what was kept and dropped). ``formats`` lists each output written as
+    (extension, is_mesh); a field one of them cannot hold is listed as dropped.
+
+    Mesh vertices take the values of their nearest output point (Co3Ne and ball pivoting
+    keep the points as vertices, so these are the points' own values).
+    """
+    from pcsnet.io import attribute_support
+
+    if mode not in ATTRIBUTE_MODES:
+        raise ParameterError(f"attributes must be keep or drop, got {mode!r}")
+    present = [*attributes, *(["normals"] if normals is not None else [])]
+    if mode == "drop":
+        return None, None, describe([], present, "attributes=drop")
+    carried = AttributeMap(cloud_points, attributes, normals).at(points)
+    on_mesh = None
+    if mesh_vertices is not None:
+        on_mesh = subset(carried, cKDTree(points).query(mesh_vertices, k=1, workers=-1)[1])
+    names = carried.names()
+    kept = [n for n in names if all(n in attribute_support(f, names, mesh=m) for f, m in formats)]
+    dropped = [n for n in names if n not in kept]
+    shown = [f"normals ({carried.normal_source})" if n == "normals" else n for n in kept]
+    exts = ", ".join(sorted({f.lstrip(".") for f, m in formats}))
+    return carried, on_mesh, describe(shown, dropped, f"not held by {exts}")
+
+
+def describe(kept: list[str], dropped: list[str], why: str = "") -> str:
+    """One line naming the attributes kept and dropped, e.g. for stderr or a header."""
+    text = f"attributes kept: {', '.join(kept) or 'none'}; dropped: {', '.join(dropped) or 'none'}"
+    return f"{text} ({why})" if why and dropped else text
