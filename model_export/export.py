@@ -20,6 +20,7 @@ import onnx
 import torch
 from torch import nn
 
+from model_export.parity import ParityReport, tie_aware_parity
 from pcsnet.patches import canonical_rotations, to_canonical
 from training.model import ModelConfig, PCSNet
 
@@ -75,18 +76,17 @@ def flops_per_patch(net: PCSNet) -> int:
 
 def parity(
     net: PCSNet, onnx_path: Path, temperature: float, hard: bool, patches: np.ndarray
-) -> float:
-    """Max abs difference of Q' (and of Q' before the refinement steps, when the model has
-    them) between onnxruntime and torch on ``patches : (B, n, 3)``."""
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+) -> ParityReport:
+    """Tie-aware parity (:func:`model_export.parity.tie_aware_parity`) of Q' (and of Q' before
+    the refinement steps, when the model has them) between onnxruntime and torch on
+    ``patches : (B, n, 3)``."""
     names = ["simplified"] + (["resampled"] if net.cfg.refine else [])
-    got = sess.run(names, {"points": patches.astype(np.float32)})
-    with torch.no_grad():
-        q, q0, _, _ = net.outputs(torch.from_numpy(patches.astype(np.float32)), temperature, hard)
-    want = [q.numpy(), q0.numpy()][: len(names)]
-    return float(max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)))
+
+    def forward(x: torch.Tensor) -> list[torch.Tensor]:
+        q, q0, _, _ = net.outputs(x, temperature, hard)
+        return [q, q0][: len(names)]
+
+    return tie_aware_parity(forward, onnx.load(str(onnx_path)), names, patches)
 
 
 def export(
@@ -140,12 +140,12 @@ def export(
         "training_steps": state.get("step"),
     }
     meta.update(extra_meta or {})
-    errors = {"random": parity(net, tmp, temperature, hard, random_patches(cfg.n))}
+    reports = {"random": parity(net, tmp, temperature, hard, random_patches(cfg.n))}
     if real_patches is not None:
         if cfg.canonical:
             real_patches = to_canonical(real_patches, canonical_rotations(real_patches))
-        errors["real"] = parity(net, tmp, temperature, hard, real_patches)
-    return finish_export(tmp, out, meta, errors, PARITY_TOL)
+        reports["real"] = parity(net, tmp, temperature, hard, real_patches)
+    return finish_export(tmp, out, meta, reports, PARITY_TOL)
 
 
 PARITY_TOL = 1e-4
@@ -158,14 +158,24 @@ def random_patches(n: int, count: int = 8) -> np.ndarray:
     return rand / np.linalg.norm(rand, axis=2).max(axis=1)[:, None, None]
 
 
-def finish_export(tmp: Path, out: Path, meta: dict, errors: dict, tol: float) -> dict:
-    """Refuse ``tmp`` (deleted) when a parity error exceeds ``tol``; else write ``meta`` into
-    its ``metadata_props`` (JSON for non-strings), move it to ``out`` atomically and return
-    ``meta`` with ``parity_max_abs``, ``sha256`` and ``bytes``."""
+def finish_export(
+    tmp: Path, out: Path, meta: dict, reports: dict[str, ParityReport], tol: float
+) -> dict:
+    """Refuse ``tmp`` (deleted) when a parity error (:attr:`ParityReport.max_abs`) exceeds
+    ``tol``; else write ``meta`` into its ``metadata_props`` (JSON for non-strings), move it to
+    ``out`` atomically and return ``meta`` with ``parity_max_abs``, ``parity_ties`` (the
+    neighbour choices that differed between the runtimes, all ties), ``sha256`` and
+    ``bytes``."""
+    errors = {name: r.max_abs for name, r in reports.items()}
     meta["parity_max_abs"] = errors
+    meta["parity_ties"] = {
+        name: {"flips": r.flips, "patches": len(r.flipped_patches), "of": r.patches}
+        for name, r in reports.items()
+    }
     if max(errors.values()) > tol:
         tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"ONNX parity check failed: max abs difference {errors}")
+        problems = "; ".join(f"{name}: {', '.join(r.problems())}" for name, r in reports.items())
+        raise RuntimeError(f"ONNX parity check failed: {problems}")
     model = onnx.load(str(tmp))
     model.metadata_props.clear()
     for k, v in meta.items():

@@ -16,9 +16,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
 
 from model_export.export import finish_export, random_patches
+from model_export.parity import ParityReport, tie_aware_parity
 from training.model import ModelConfig
 from training.saliency_train import SaliencyNet
 
@@ -52,16 +54,10 @@ def torus_patches(n: int, count: int = 6, seed: int = 0) -> np.ndarray:
     return extract_patches(pts, pts[seeds], labels, n, seed)[0]
 
 
-def parity(net: SaliencyNet, onnx_path: Path, patches: np.ndarray) -> float:
-    """Max abs difference of y between onnxruntime and torch on ``patches : (B, n, 3)``."""
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    x = patches.astype(np.float32)
-    got = sess.run(None, {"points": x})[0]
-    with torch.no_grad():
-        want = net(torch.from_numpy(x)).numpy()
-    return float(np.abs(got - want).max())
+def parity(net: SaliencyNet, onnx_path: Path, patches: np.ndarray) -> ParityReport:
+    """Tie-aware parity (:func:`model_export.parity.tie_aware_parity`) of y between
+    onnxruntime and torch on ``patches : (B, n, 3)``."""
+    return tie_aware_parity(lambda x: [net(x)], onnx.load(str(onnx_path)), ["saliency"], patches)
 
 
 def export_saliency(
@@ -109,8 +105,8 @@ def export_saliency(
         "val_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
     }
     real = real_patches if real_patches is not None else torus_patches(cfg.n)
-    errors = {"random": parity(net, tmp, random_patches(cfg.n)), "real": parity(net, tmp, real)}
-    return finish_export(tmp, out, meta, errors, PARITY_TOL)
+    reports = {"random": parity(net, tmp, random_patches(cfg.n)), "real": parity(net, tmp, real)}
+    return finish_export(tmp, out, meta, reports, PARITY_TOL)
 
 
 def _definition(target: dict) -> str:

@@ -147,9 +147,10 @@ def test_saliency_training_logs_and_reports_metrics(saliency_model):
 
 
 def test_saliency_export_parity_dynamic_batch_and_metadata(saliency_model):
+    import onnx
     import onnxruntime as ort
-    import torch
 
+    from model_export.parity import tie_aware_parity
     from model_export.saliency_export import load_saliency_checkpoint, torus_patches
 
     out, ckpt, meta, summary = saliency_model
@@ -159,10 +160,8 @@ def test_saliency_export_parity_dynamic_batch_and_metadata(saliency_model):
     x = torus_patches(net.cfg.n, 5, seed=1)
     for b in (1, 5):
         got = sess.run(None, {"points": x[:b]})[0]
-        with torch.no_grad():
-            want = net(torch.from_numpy(x[:b])).numpy()
         assert got.shape == (b, net.cfg.n)
-        np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+        tie_aware_parity(lambda t: [net(t)], onnx.load(str(out)), ["saliency"], x[:b]).check()
     props = {p.key: p.value for p in __import__("onnx").load(str(out)).metadata_props}
     assert props["kind"] == "saliency" and json.loads(props["n"]) == net.cfg.n
     assert json.loads(props["s_ref"]) == pytest.approx(summary["target"]["s_ref"])

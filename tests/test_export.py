@@ -6,9 +6,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
 
 from model_export.export import export, load_checkpoint  # noqa: E402
+from model_export.parity import tie_aware_parity  # noqa: E402
 from pcsnet.errors import ParameterError  # noqa: E402
+from training import model as training_model  # noqa: E402
 from training.model import ModelConfig, PCSNet  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,11 +56,14 @@ def test_export_parity_and_dynamic_batch(checkpoint, tmp_path, hard):
         x = real_patches(TINY.n, 6)[:b].astype(np.float32)
         q, sel, r = sess.run(None, {"points": x})
         assert q.shape == r.shape == (b, TINY.m, 3) and sel.shape == (b, TINY.m)
+        tie_aware_parity(
+            lambda t: net(t, 0.1, hard=hard)[:2], onnx.load(str(out)), ["simplified", "sampled"], x
+        ).check()
         with torch.no_grad():
-            want, want_r, s = net(torch.from_numpy(x), 0.1, hard=hard)
-        np.testing.assert_allclose(q, want.numpy(), atol=1e-4)
-        np.testing.assert_allclose(r, want_r.numpy(), atol=1e-4)
-        assert np.array_equal(sel, s.argmax(-1).numpy())
+            s = net(torch.from_numpy(x), 0.1, hard=hard)[2].numpy()
+        # the selection is an argmax of S: where it differs from torch's, S ties there
+        picked = np.take_along_axis(s, sel[..., None], -1)[..., 0]
+        assert np.all(picked >= s.max(-1) - 1e-5)
     props = {p.key: p.value for p in __import__("onnx").load(str(out)).metadata_props}
     assert json.loads(props["n"]) == TINY.n and json.loads(props["m"]) == TINY.m
     assert props["mode"] == "uniform" and json.loads(props["hard_selection"]) is hard
@@ -102,22 +108,146 @@ SHIPPED = ROOT / "models" / "pcsnet-uniform.onnx"
 UNIFORM = sorted((ROOT / "models").glob("pcsnet-uniform*.onnx"))
 
 
+def shipped_parity(model, net, props, patches):
+    """Tie-aware parity of the graph ``model`` with the torch network ``net`` on ``patches``
+    turned into the model's frame, as the export checks it."""
+    from model_export.parity import tie_aware_parity
+    from pcsnet.patches import canonical_rotations, to_canonical
+
+    if net.cfg.canonical:
+        patches = to_canonical(patches, canonical_rotations(patches))
+    names = ["simplified"] + (["resampled"] if net.cfg.refine else [])
+    t, hard = props["temperature"], props["hard_selection"]
+
+    def forward(x):
+        return list(net.outputs(x, t, hard)[: len(names)])
+
+    return tie_aware_parity(forward, model, names, patches.astype(np.float32))
+
+
+def metadata(model):
+    return {
+        p.key: json.loads(p.value) if p.value[:1] in "[{0123456789tf" else p.value
+        for p in model.metadata_props
+    }
+
+
 @pytest.mark.parametrize("shipped", UNIFORM, ids=[p.stem for p in UNIFORM])
 def test_shipped_model_matches_shipped_weights(shipped):
+    """The shipped graph computes its weights' network: outputs within 1e-4 of torch with
+    the graph's neighbour choices replayed, every choice that differs from torch's own a
+    tie, and torch's own outputs within 1e-4 on every patch where no choice differed
+    (:mod:`model_export.parity`). Exact output agreement is not asked for: which of two
+    tied neighbours wins depends on the CPU's float32 kernels."""
+    import onnx
+
+    from model_export.export import random_patches
+
     weights = shipped.with_suffix(".pt")
-    sess = ort.InferenceSession(str(shipped), providers=["CPUExecutionProvider"])
-    props = {
-        k: json.loads(v) if v[:1] in "[{0123456789tf" else v
-        for k, v in sess.get_modelmeta().custom_metadata_map.items()
-    }
+    model = onnx.load(str(shipped))
+    props = metadata(model)
     assert props["mode"] == "uniform"
     if weights.is_file():
         net, _ = load_checkpoint(weights)
         assert props["model_config"] == net.cfg.to_dict()
-        x = real_patches(net.cfg.n, 4).astype(np.float32)
-        with torch.no_grad():
-            want = net(torch.from_numpy(x), props["temperature"], hard=props["hard_selection"])[0]
-        np.testing.assert_allclose(sess.run(None, {"points": x})[0], want.numpy(), atol=1e-4)
+        for patches in (real_patches(net.cfg.n, 8), random_patches(net.cfg.n, 4)):
+            report = shipped_parity(model, net, props, patches)
+            report.check()
+            assert len(report.flipped_patches) < report.patches  # step 4 compared something
+
+
+def perturbed_weight(model, name, delta):
+    """A copy of ``model`` with the first entry of initializer ``name`` moved by ``delta``."""
+    import onnx
+    from onnx import numpy_helper
+
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    init = next(i for i in out.graph.initializer if i.name == name)
+    value = numpy_helper.to_array(init).copy()
+    value.flat[0] += delta
+    init.CopyFrom(numpy_helper.from_array(value, name))
+    return out
+
+
+def swapped_input_axes(model):
+    """A copy of ``model`` that swaps the x and y coordinates of its input before using it."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    for node in out.graph.node:
+        node.input[:] = ["points_yxz" if i == "points" else i for i in node.input]
+    order = numpy_helper.from_array(np.array([1, 0, 2], dtype=np.int64), "yxz_order")
+    out.graph.initializer.append(order)
+    out.graph.node.insert(
+        0, helper.make_node("Gather", ["points", "yxz_order"], ["points_yxz"], axis=2)
+    )
+    return out
+
+
+SHIPPED_WEIGHTS = SHIPPED.with_suffix(".pt")
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.parametrize(
+    "mutation",
+    ["stem bias +1e-3", "offset bias +1e-3", "swapped x/y input"],
+)
+def test_parity_check_fails_on_a_wrong_graph(mutation):
+    """The tie-aware parity check is not lenient: one weight of the shipped graph moved by
+    1e-3 (before the neighbour searches, and after them), or its input's x and y swapped,
+    fails it on the same patches the shipped graph passes on."""
+    import onnx
+
+    model = onnx.load(str(SHIPPED))
+    props = metadata(model)
+    net, _ = load_checkpoint(SHIPPED_WEIGHTS)
+    patches = real_patches(net.cfg.n, 4)
+    shipped_parity(model, net, props, patches).check()
+    wrong = {
+        "stem bias +1e-3": lambda: perturbed_weight(model, "net.f.stem.bias", 1e-3),
+        "offset bias +1e-3": lambda: perturbed_weight(model, "net.offset.6.bias", 1e-3),
+        "swapped x/y input": lambda: swapped_input_axes(model),
+    }[mutation]()
+    report = shipped_parity(wrong, net, props, patches)
+    with pytest.raises(AssertionError, match="outputs differ|neighbour choices differ"):
+        report.check()
+
+
+def test_parity_check_accepts_a_tie_and_nothing_wider():
+    """At a search, a replayed choice that differs from torch's own counts as a tie when the
+    two candidates are equally near (here: a point and its exact twin), and as a failure when
+    it is any other member of the stratum; the probed graph exposes both searches of the
+    shipped model."""
+    import onnx
+
+    from model_export.parity import TIE_RTOL, SearchReplay, with_search_outputs
+
+    probed, searches = with_search_outputs(onnx.load(str(SHIPPED)))
+    assert [op for op, _ in searches] == ["ArgMin", "ArgMin"]
+    assert [o.name for o in probed.graph.output][-2:] == [name for _, name in searches]
+    n, k = 32, 4
+    half = torch.randn(1, n // 2, 5)
+    x = torch.cat([half, half], 1)  # point j + n/2 is j's twin, in the same stratum
+    own = training_model.strata_distances(x, k).argmin(-1)  # (1, n, k), always the first twin
+    twin = own + n // (2 * k)
+    replay = SearchReplay([("ArgMin", twin.numpy())])
+    got = replay.strata(x, k)
+    assert torch.equal(got, training_model.strata_member_indices(twin, k))
+    rep = replay.reports[0]
+    assert rep.flips == n * k and rep.max_gap <= TIE_RTOL and rep.patches == {0}
+    other = (own + 1) % (n // k)  # the next member of each stratum: no tie
+    replay = SearchReplay([("ArgMin", other.numpy())])
+    replay.strata(x, k)
+    assert replay.reports[0].max_gap > 1e3 * TIE_RTOL
+    # the same for the exact search: a twin swapped into the top-k is a tie
+    own_k = training_model.knn_indices(x, 3, sort=False)
+    swapped = torch.where(own_k < n // 2, own_k + n // 2, own_k - n // 2)
+    replay = SearchReplay([("TopK", swapped.numpy())])
+    replay.knn(x, 3, sort=False)
+    assert replay.reports[0].flips > 0 and replay.reports[0].max_gap <= TIE_RTOL
 
 
 def _has_refinement(onnx_path: Path) -> bool:
@@ -198,15 +328,21 @@ def test_principal_frame_model_is_run_in_each_patch_principal_frame(tmp_path):
     model = load_model(out, threads=1)
     x = real_patches(cfg.n, 4)
     rot = canonical_rotations(x)
-    with torch.no_grad():
-        want = net(torch.from_numpy(to_canonical(x, rot)), 0.1)[0].numpy()
-    np.testing.assert_allclose(model.run(x), from_canonical(want, rot), atol=1e-4)
+    canon = to_canonical(x, rot).astype(np.float32)
+    # the runtime feeds the graph the patches in their principal frames and turns the
+    # outputs back; the graph itself computes the network (tie-aware parity)
+    raw = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    graph_q = raw.run(["simplified"], {"points": canon})[0]
+    np.testing.assert_allclose(model.run(x), from_canonical(graph_q, rot), atol=1e-6)
+    tie_aware_parity(lambda t: net(t, 0.1)[:1], onnx.load(str(out)), ["simplified"], canon).check()
     # a seed-frame model of the same weights sees the patches as they are
     seed = tmp_path / "seed.onnx"
     export(checkpoint_of(net, TINY, tmp_path), seed)
-    with torch.no_grad():
-        plain = net(torch.from_numpy(x.astype(np.float32)), 0.1)[0].numpy()
-    np.testing.assert_allclose(load_model(seed, threads=1).run(x), plain, atol=1e-4)
+    raw = ort.InferenceSession(str(seed), providers=["CPUExecutionProvider"])
+    plain = x.astype(np.float32)
+    graph_q = raw.run(["simplified"], {"points": plain})[0]
+    np.testing.assert_allclose(load_model(seed, threads=1).run(x), graph_q, atol=1e-6)
+    tie_aware_parity(lambda t: net(t, 0.1)[:1], onnx.load(str(seed)), ["simplified"], plain).check()
 
 
 def checkpoint_of(net, cfg, tmp_path):
@@ -265,9 +401,9 @@ def test_refined_model_exports_with_parity(tmp_path, options):
     assert got[0].shape == (3, cfg.m, 3)
     assert np.abs(got[0] - got[1]).max() > 1e-3  # the steps moved the points
     assert np.abs(got[0] - got[2]).max() > 1e-3  # resampled: Q' before the steps
-    with torch.no_grad():
-        unrefined = net.outputs(torch.from_numpy(x), 0.1)[1].numpy()
-    assert np.abs(got[2] - unrefined).max() <= 1e-4
+    tie_aware_parity(
+        lambda t: net.outputs(t, 0.1)[:2], onnx.load(str(out)), ["simplified", "resampled"], x
+    ).check()
     assert meta["model_config"].get("refine_gate", False) == bool(options)
     ops = [node.op_type for node in onnx.load(str(out)).graph.node]
     if options.get("knn") == "strata":  # one argmin search per extractor, no top-k

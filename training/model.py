@@ -111,35 +111,36 @@ class ModelConfig:
         return out
 
 
-def knn_indices(x: torch.Tensor, k: int, sort: bool = True) -> torch.Tensor:
-    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)``; with ``sort``
-    they are nearest first (itself first), without it in no particular order (a cheaper
-    top-k: the network pools over neighbours, so their order does not matter).
+def knn_distances(x: torch.Tensor) -> torch.Tensor:
+    """Ranking distances ``(B, n, n) float64`` of the rows of ``x : (B, n, C)``: entry
+    (b, i, j) is |x_j|² − 2·x_i·x_j, which is |x_i − x_j|² less the |x_i|² term that is the
+    same along row i (one n×n add fewer).
 
-    Distances are computed in float64: the |a|² − 2a·b + |b|² form loses digits to
-    cancellation in float32, and near-ties then break differently in torch and onnxruntime.
-    Each row ranks |x_j|² − 2·x_i·x_j: the |x_i|² term of |x_i − x_j|² is the same along
-    the row, so it is left out (one n×n add fewer).
-    """
+    Computed in float64: the |a|² − 2a·b + |b|² form loses digits to cancellation in
+    float32. The features themselves are float32, and their last bits depend on the CPU's
+    kernels, so two runtimes can still order a near-tie differently
+    (:mod:`model_export.parity` checks that such flips are ties)."""
     x = x.double()
     sq = (x * x).sum(-1, keepdim=True)
     # [x_i, 1]·[−2x_j, |x_j|²] in one matmul: adding |x_j|² over the rows as a separate
     # broadcast costs onnxruntime more than the matmul itself
     ones = torch.ones_like(sq)
-    d = torch.bmm(torch.cat([x, ones], -1), torch.cat([x * -2.0, sq], -1).transpose(1, 2))
-    return torch.topk(d, k, dim=-1, largest=False, sorted=sort).indices
+    return torch.bmm(torch.cat([x, ones], -1), torch.cat([x * -2.0, sq], -1).transpose(1, 2))
 
 
-def strata_indices(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices ``(B, n, k) int64``: entry (b, i, g) is the point nearest to row i of
-    ``x : (B, n, C)`` among the points j ≡ g (mod k), the g-th of k strided strata (n must be a
-    multiple of k). Row i's own stratum gives i itself. Strided strata sample the whole patch
-    whatever the order of its points; the pipeline's patches are in random order anyway.
+def knn_indices(x: torch.Tensor, k: int, sort: bool = True) -> torch.Tensor:
+    """Indices ``(B, n, k) int64`` of the k nearest rows of ``x : (B, n, C)`` by
+    :func:`knn_distances`; with ``sort`` they are nearest first (itself first), without it in
+    no particular order (a cheaper top-k: the network pools over neighbours, so their order
+    does not matter)."""
+    return torch.topk(knn_distances(x), k, dim=-1, largest=False, sorted=sort).indices
 
-    The distances are those of :func:`knn_indices` (float64, |x_j|² − 2·x_i·x_j), with the
-    columns in stratum-major order (the right-hand operand reordered before the matmul, so
-    the n×n matrix is never permuted); an argmin over each stratum's n/k columns then picks
-    its nearest point (ties only between equal points, whose features are equal too)."""
+
+def strata_distances(x: torch.Tensor, k: int) -> torch.Tensor:
+    """The :func:`knn_distances` of ``x : (B, n, C)`` as ``(B, n, k, n/k) float64``: entry
+    (b, i, g, a) is the distance from row i to point j = a·k + g, the a-th member of the g-th
+    of k strided strata (n must be a multiple of k). The right-hand operand is reordered
+    before the matmul, so the n×n matrix is never permuted."""
     b, n, c = x.shape
     s = n // k
     x = x.double()
@@ -147,9 +148,24 @@ def strata_indices(x: torch.Tensor, k: int) -> torch.Tensor:
     ones = torch.ones_like(sq)
     rhs = torch.cat([x * -2.0, sq], -1)  # (B, n, C + 1), point j = a·k + g
     rhs = rhs.reshape(b, s, k, c + 1).transpose(1, 2).reshape(b, n, c + 1)  # row g·s + a
-    d = torch.bmm(torch.cat([x, ones], -1), rhs.transpose(1, 2)).reshape(b, n, k, s)
-    member = d.argmin(-1)  # (B, n, k): a of the nearest point of stratum g
-    return member * k + torch.arange(k, device=x.device)
+    return torch.bmm(torch.cat([x, ones], -1), rhs.transpose(1, 2)).reshape(b, n, k, s)
+
+
+def strata_indices(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``(B, n, k) int64``: entry (b, i, g) is the point nearest to row i of
+    ``x : (B, n, C)`` among the points j ≡ g (mod k), the g-th of k strided strata, by an
+    argmin over :func:`strata_distances`. Row i's own stratum gives i itself. Strided strata
+    sample the whole patch whatever the order of its points; the pipeline's patches are in
+    random order anyway. Exact ties happen only between equal points, whose features are
+    equal too."""
+    member = strata_distances(x, k).argmin(-1)  # (B, n, k): a of the nearest point of stratum g
+    return strata_member_indices(member, k)
+
+
+def strata_member_indices(member: torch.Tensor, k: int) -> torch.Tensor:
+    """Point indices ``(B, n, k)`` of the stratum members ``member : (B, n, k)`` (entry g is
+    the a of point a·k + g)."""
+    return member * k + torch.arange(k, device=member.device)
 
 
 def neighbor_rows(x: torch.Tensor, k: int, knn: str = "exact") -> torch.Tensor:
