@@ -14,10 +14,11 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH
 RUN python -m venv /opt/venv
 WORKDIR /src
 
-# Runtime dependencies first (from pyproject.toml's [project] list, not the train/dev
-# extras), so that a source change does not reinstall them.
+# Runtime dependencies first (from pyproject.toml's [project] list plus the las extra:
+# laspy and its LAZ backend lazrs, for LAS/LAZ uploads; not the train/dev extras), so that a
+# source change does not reinstall them.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(p['dependencies'] + p['optional-dependencies']['las']))" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
 
 # The package itself; setup.py builds pcsnet._co3ne against the static geogram library of
@@ -25,7 +26,7 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
 COPY . .
 RUN find pcsnet -name '_co3ne*.so' -delete \
     && pip install --no-deps . \
-    && cd / && python -c "import pcsnet._co3ne, service.main" \
+    && cd / && python -c "import pcsnet._co3ne, service.main, laspy, lazrs" \
     && ! pip show torch >/dev/null 2>&1
 
 # ---------------------------------------------------------------- runtime

@@ -13,11 +13,24 @@ import numpy as np
 from fastapi import Form
 
 from pcsnet.errors import ParameterError, PcsnetError
-from pcsnet.io import mesh_to_bytes, points_to_bytes, read_points, write_mesh, write_points
+from pcsnet.io import (
+    PointCloud,
+    mesh_to_bytes,
+    points_to_bytes,
+    read_points,
+    write_mesh,
+    write_points,
+)
 from pcsnet.pipeline import METHODS, Progress, Result, SimplifyParams, simplify
 from service.settings import Settings
 
 MEDIA_TYPES = {"ply": "application/x-ply", "obj": "model/obj", "xyz": "text/plain"}
+MEDIA_TYPES |= {"pcd": "application/octet-stream", "las": "application/vnd.las"}
+MEDIA_TYPES |= {"laz": "application/vnd.laszip"}
+# the upload's attributes, normals and LAS header, kept beside a job's parsed points
+EXTRAS = "attributes.npz"
+_LAS_KEY = "__las_header__"
+_NORMALS_KEY = "__normals__"
 
 
 @dataclass(frozen=True)
@@ -31,6 +44,7 @@ class SimplifyRequest:
     format: str = "ply"
     method: str = "pcsnet"
     seed: int = 0
+    attributes: str = "keep"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -71,11 +85,15 @@ def simplify_form(
     mode: Annotated[Literal["uniform", "adaptive"], Form()] = "uniform",
     output: Annotated[Literal["points", "mesh"], Form()] = "points",
     format: Annotated[
-        Literal["ply", "obj", "xyz"] | None,
-        Form(description="ply (default), xyz for points, obj for meshes"),
+        Literal["ply", "obj", "xyz", "pcd", "las", "laz"] | None,
+        Form(description="ply (default), xyz pcd las laz for points, obj for meshes"),
     ] = None,
     method: Annotated[Literal[METHODS], Form(description="pcsnet or a baseline")] = "pcsnet",
     seed: Annotated[int, Form(ge=0, le=2**32 - 1)] = 0,
+    attributes: Annotated[
+        Literal["keep", "drop"],
+        Form(description="keep: colour, intensity, classification... of the nearest input point"),
+    ] = "keep",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -85,7 +103,9 @@ def simplify_form(
         raise ParameterError("format obj is for meshes: use output=mesh, or format ply or xyz")
     if fmt == "xyz" and output != "points":
         raise ParameterError("format xyz is for points: use output=points, or format ply or obj")
-    return SimplifyRequest(points, ratio, mode, output, fmt, method, seed)
+    if fmt in ("pcd", "las", "laz") and output != "points":
+        raise ParameterError(f"format {fmt} is for points: use output=points, or format ply or obj")
+    return SimplifyRequest(points, ratio, mode, output, fmt, method, seed, attributes)
 
 
 @dataclass
@@ -94,6 +114,9 @@ class Outcome:
 
     result: Result
     timings: dict[str, float] = field(default_factory=dict)
+    source: np.ndarray | None = None  # the input points, where attributes are looked up
+    cloud: PointCloud | None = None  # the parsed upload (synchronous path)
+    attributes: str | None = None  # the line naming the attributes kept and dropped
 
     @property
     def n_faces(self) -> int | None:
@@ -108,19 +131,51 @@ class Outcome:
             "faces": self.n_faces,
             "vertices": None if res.mesh_vertices is None else int(len(res.mesh_vertices)),
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            **({"attributes": self.attributes} if self.attributes else {}),
         }
 
 
 def read_upload(path: Path, settings: Settings) -> tuple[np.ndarray, float]:
     """Parse a stored upload: ``(points (N, 3) float64, seconds)``; 400/413/415 errors name
     it "uploaded file" (the stored name means nothing to the user)."""
+    cloud, seconds = read_cloud(path, settings)
+    _save_extras(path.parent / EXTRAS, cloud)  # a job's folder: read back by write()
+    return cloud.points, seconds
+
+
+def read_cloud(path: Path, settings: Settings) -> tuple[PointCloud, float]:
+    """Parse a stored upload: ``(PointCloud, seconds)``, errors as read_upload's."""
     t = time.perf_counter()
     try:
         cloud = read_points(path, max_points=settings.max_points)
     except PcsnetError as exc:
         message = str(exc).removeprefix(f"{path.name}: ")
         raise type(exc)(f"uploaded file: {message}", code=exc.code) from exc
-    return cloud.points, time.perf_counter() - t
+    return cloud, time.perf_counter() - t
+
+
+def _save_extras(path: Path, cloud: PointCloud) -> None:
+    """The cloud's attributes, normals and LAS header to .npz (no pickle), if it has any."""
+    arrays = dict(cloud.attributes)
+    if cloud.normals is not None:
+        arrays[_NORMALS_KEY] = cloud.normals
+    if cloud.las_header is not None:
+        arrays[_LAS_KEY] = np.frombuffer(cloud.las_header, np.uint8)
+    if arrays:
+        with path.open("wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def _load_extras(path: Path, points: np.ndarray) -> PointCloud:
+    """The stored upload as a PointCloud again: ``points`` plus what _save_extras kept."""
+    arrays: dict[str, np.ndarray] = {}
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    las = arrays.pop(_LAS_KEY, None)
+    normals = arrays.pop(_NORMALS_KEY, None)
+    las_header = None if las is None else las.tobytes()
+    return PointCloud(points, normals, 0, "", arrays, las_header)
 
 
 def run_points(
@@ -138,8 +193,41 @@ def run_points(
 def run(path: Path, req: SimplifyRequest, settings: Settings) -> Outcome:
     """Read the stored upload at ``path`` and simplify it (blocking; run in a worker)."""
     req.params(settings)  # parameter errors before the parse
-    points, read_s = read_upload(path, settings)
-    return run_points(points, req, settings, timings={"read": read_s})
+    cloud, read_s = read_cloud(path, settings)
+    outcome = run_points(cloud.points, req, settings, timings={"read": read_s})
+    outcome.cloud = cloud
+    return outcome
+
+
+def _carried(outcome: Outcome, req: SimplifyRequest, cloud: PointCloud | None) -> dict[str, Any]:
+    """The writer's keyword arguments with the input's attributes carried onto the answer
+    (pcsnet.attributes: nearest input point, oriented normals), and the line that names
+    what was kept and dropped set on the outcome (the X-Attributes header)."""
+    from pcsnet.attributes import for_outputs, select
+
+    res = outcome.result
+    source = cloud.points if cloud is not None else outcome.source
+    if source is None:
+        return {}
+    t = time.perf_counter()
+    mesh = req.output == "mesh"
+    on_points, on_mesh, line = for_outputs(
+        source,
+        cloud.attributes if cloud is not None else {},
+        cloud.normals if cloud is not None else None,
+        res.points,
+        res.mesh_vertices if mesh else None,
+        req.attributes,
+        [(req.format, mesh)],
+    )
+    outcome.attributes = line
+    outcome.timings["attributes"] = time.perf_counter() - t
+    carried = on_mesh if mesh else on_points
+    if carried is None:
+        return {}
+    normals, attrs = select(carried, carried.names())
+    extra = {} if mesh else {"las_header": cloud.las_header if cloud is not None else None}
+    return {"normals": normals, "attributes": attrs, **extra}
 
 
 def encode(outcome: Outcome, req: SimplifyRequest) -> bytes:
@@ -177,6 +265,8 @@ def result_headers(summary: dict[str, Any], filename: str) -> dict[str, str]:
     ):
         if summary.get(key) is not None:
             headers[name] = str(summary[key])
+    if summary.get("attributes"):
+        headers["X-Attributes"] = summary["attributes"].encode("ascii", "replace").decode()
     timings = summary.get("timings", {})
     headers["X-Timings"] = json.dumps(timings, separators=(",", ":"))
     headers["Server-Timing"] = ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items())
