@@ -203,9 +203,14 @@ def _encode_points(
 def _encode_pcd(
     fh: BinaryIO, points: np.ndarray, normals: np.ndarray | None, attributes: dict
 ) -> None:
-    """PCD 0.7, DATA binary: x y z as F 8, normal_x.. as F 4, colour packed into one 'rgb'
-    field as PCL does (8 bits a channel in a 4-byte float), other fields in their types."""
-    fields = [(a, "<f8") for a in "xyz"]
+    """PCD 0.7, DATA binary: x y z as F 4 (what PCL and Open3D read) when float32 keeps
+    them within 1e-6 of the extent, else F 8 (georeferenced coordinates); normal_x.. as F 4,
+    colour packed into one 'rgb' field as PCL does (8 bits a channel in a 4-byte float),
+    other fields in their types."""
+    extent = float(np.ptp(points, axis=0).max()) if points.size else 0.0
+    coarse = float(np.abs(points).max()) * 2.0**-24 if points.size else 0.0
+    xyz = "<f4" if coarse <= 1e-6 * extent else "<f8"
+    fields = [(a, xyz) for a in "xyz"]
     columns: dict[str, np.ndarray] = {}
     if normals is not None:
         for i, a in enumerate(("normal_x", "normal_y", "normal_z")):
