@@ -69,7 +69,8 @@ function jobRow(label) {
   row.querySelector("span").textContent = label;
   $("jobs").append(row);
   return (job) => {
-    row.querySelector(".stage").textContent = `${job.status} · ${job.stage || ""} ${Math.round(job.progress * 100)}%`;
+    const stage = job.status === "running" && job.stage ? ` · ${job.stage}` : "";
+    row.querySelector(".stage").textContent = `${job.status}${stage} ${Math.round(job.progress * 100)}%`;
     row.querySelector("progress").value = job.progress;
   };
 }
@@ -140,6 +141,20 @@ scene.add(camera, sun);
 sun.position.set(1, 1, 2);
 camera.add(sun); // the light follows the view
 const layers = {};
+const DISC = discTexture(); // round points instead of squares
+
+function discTexture(size = 32) {
+  const data = new Uint8Array(size * size * 4);
+  for (let y = 0; y < size; y++) {
+    for (let x = 0; x < size; x++) {
+      const r = Math.hypot(x + 0.5 - size / 2, y + 0.5 - size / 2) / (size / 2);
+      data.set([255, 255, 255, r <= 1 ? 255 : 0], (y * size + x) * 4);
+    }
+  }
+  const texture = new THREE.DataTexture(data, size, size);
+  texture.needsUpdate = true;
+  return texture;
+}
 let radius = 1;
 
 function render() {
@@ -155,7 +170,7 @@ controls.addEventListener("change", render);
 new ResizeObserver(render).observe(canvas);
 
 function resetView() {
-  camera.position.set(radius * 1.6, -radius * 2.2, radius * 1.5);
+  camera.position.set(radius * 1.1, -radius * 1.6, radius * 1.1);
   camera.near = radius / 100;
   camera.far = radius * 100;
   camera.updateProjectionMatrix();
@@ -245,7 +260,7 @@ function drawOutput() {
   const geom = new THREE.BufferGeometry();
   geom.setAttribute("position", new THREE.BufferAttribute(state.output.drawn, 3));
   geom.setAttribute("color", new THREE.BufferAttribute(outputColours(), 3));
-  const mat = new THREE.PointsMaterial({ size: pointSize(state.output), vertexColors: true });
+  const mat = new THREE.PointsMaterial({ size: pointSize(state.output), vertexColors: true, map: DISC, alphaTest: 0.5 });
   replaceLayer("output", new THREE.Points(geom, mat));
   layers.output.visible = $("show-output").checked;
 }
@@ -254,7 +269,7 @@ function drawInput() {
   if (!state.input) return replaceLayer("input", null);
   const geom = new THREE.BufferGeometry();
   geom.setAttribute("position", new THREE.BufferAttribute(state.input.drawn, 3));
-  const mat = new THREE.PointsMaterial({ size: pointSize(state.input) * 0.8, color: 0x8a909c, transparent: true, opacity: 0.55 });
+  const mat = new THREE.PointsMaterial({ size: pointSize(state.input) * 0.8, color: 0x8a909c, map: DISC, alphaTest: 0.5 });
   replaceLayer("input", new THREE.Points(geom, mat));
   layers.input.visible = $("show-input").checked;
 }
