@@ -49,6 +49,7 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
         f"{summary['train_seconds'] / 60:.1f} min + {summary['prep_seconds']:.0f} s data prep, "
         f"{summary['device']}, {summary['threads']} thread(s)",
         "",
+        *cpu_section(card.with_suffix(".onnx").name),
         "## Data",
         "",
         *(
@@ -221,3 +222,61 @@ def _fine_tune(summary: dict, cfg: dict) -> list[str]:
             + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
         )
     ]
+
+
+VARIANCE_FILE = Path(__file__).resolve().parents[1] / "docs" / "bench-cpu-variance.json"
+
+
+def cpu_section(model_name: str, variance_file: Path = VARIANCE_FILE) -> list[str]:
+    """The card's "Across CPUs" section: what may differ between machines, and the figures of
+    ``bench/cpu_variance.py`` (``docs/bench-cpu-variance.json``) when they were measured for
+    the model file ``model_name``."""
+    lines = [
+        "## Across CPUs",
+        "",
+        "- Same machine, same model, same settings (seed, threads) → the same output bytes. "
+        "Across CPUs the float32 kernels of onnxruntime (and torch) round differently; "
+        "continuous parts of the network then agree to about 1e-5 of the patch radius, but "
+        "the neighbour search in feature space (argmin per stratum, or top-k) can break a "
+        "near-tie the other way, which moves a few outputs of that patch by up to about "
+        "3e-3 of the patch radius. The parity check of the export and the tests accepts "
+        "such a differing choice only where the two candidates are within 1e-6 of the "
+        "row's distance scale (`model_export/parity.py`).",
+    ]
+    v = json.loads(variance_file.read_text()) if variance_file.is_file() else {}
+    if v.get("model") != model_name:
+        return [*lines, ""]
+    t = v["torch"]
+    for cap in ("default", "avx2"):
+        r = t[cap]
+        lines.append(
+            f"- torch with `ATEN_CPU_CAPABILITY={cap}` against onnxruntime, {r['patches']} "
+            f"patches in the model's frame: {r['tie_flips']} differing neighbour choices on "
+            f"{r['patches_with_ties']} patches (largest gap {r['max_tie_gap']:.1e} of the "
+            f"scale{': exact ties' if r['max_tie_gap'] < 1e-12 else ''}), outputs within "
+            f"{max(r['own_max_abs'], r['flipped_max_abs']):.1e}"
+        )
+        seed = r.get("seed_frame_input")
+        if seed:
+            lines.append(
+                f"  - the same patches fed unturned: {seed['tie_flips']} near-tie flips "
+                f"(gap {seed['max_tie_gap']:.1e}) on {seed['patches_with_ties']} patches move "
+                f"outputs by {seed['flipped_max_abs']:.1e}; elsewhere within "
+                f"{seed['own_max_abs']:.1e}"
+            )
+    lines.append(
+        f"- torch default against avx2 kernels: outputs within "
+        f"{t['default_vs_avx2']['max_abs']:.1e}"
+    )
+    o = v["onnxruntime"]
+    lines.append(
+        "- onnxruntime end to end (the example scan, 37,600 → 3,760): two runs with the same "
+        f"settings give {'the same' if o['same_settings_same_bytes'] else 'different'} bytes; "
+        + "; ".join(
+            f"{name.split(' vs ')[0]}: "
+            + ("the same bytes" if r["same_bytes"] else f"{r['moved']} points moved")
+            for name, r in o.items()
+            if isinstance(r, dict)
+        )
+    )
+    return [*lines, ""]

@@ -61,6 +61,7 @@ class ParityReport:
     own_max_abs: float  # step 4: graph against torch's own run, on patches without flips
     searches: list[SearchReport]
     patches: int
+    flipped_max_abs: float = 0.0  # graph against torch's own run, on patches with flips
     atol: float = PARITY_ATOL
     tie_rtol: float = TIE_RTOL
 
@@ -117,6 +118,7 @@ class ParityReport:
             "patches_with_ties": len(self.flipped_patches),
             "patches": self.patches,
             "max_tie_gap": self.max_gap,
+            "flipped_max_abs": self.flipped_max_abs,
         }
 
 
@@ -238,9 +240,12 @@ def tie_aware_parity(
         own = [t.numpy() for t in forward(xt)]
     replay_err = max(float(np.abs(g - w).max()) for g, w in zip(outputs, replayed, strict=True))
     report = ParityReport(replay_err, 0.0, rep.reports, len(x), atol, tie_rtol)
+    flipped = sorted(report.flipped_patches)
     clean = [b for b in range(len(x)) if b not in report.flipped_patches]
-    if clean:
-        report.own_max_abs = max(
-            float(np.abs(g[clean] - w[clean]).max()) for g, w in zip(outputs, own, strict=True)
-        )
+    for rows, attr in ((clean, "own_max_abs"), (flipped, "flipped_max_abs")):
+        if rows:
+            err = max(
+                float(np.abs(g[rows] - w[rows]).max()) for g, w in zip(outputs, own, strict=True)
+            )
+            setattr(report, attr, err)
     return report
