@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -186,6 +187,37 @@ def for_outputs(
     shown = [f"normals ({carried.normal_source})" if n == "normals" else n for n in kept]
     exts = ", ".join(sorted({f.lstrip(".") for f, m in formats}))
     return carried, on_mesh, describe(shown, dropped, f"not held by {exts}")
+
+
+def write_outputs(cloud, result, mode: str, out: Path, mesh_out: Path | None = None) -> str:
+    """Write ``result``'s points to ``out`` (and its mesh to ``mesh_out``) with the
+    attributes of ``cloud`` (a pcsnet.io.PointCloud) carried, or none when ``mode`` is
+    "drop"; LAS/LAZ outputs start from the input's LAS header. Returns the line naming
+    what was kept and dropped (also set as ``result.meta["attributes"]``)."""
+    import time
+
+    from pcsnet.io import write_mesh, write_points
+
+    t = time.perf_counter()
+    formats = [(Path(out).suffix.lower(), False)]
+    formats += [(Path(mesh_out).suffix.lower(), True)] if mesh_out is not None else []
+    on_points, on_mesh, line = for_outputs(
+        cloud.points,
+        cloud.attributes,
+        cloud.normals,
+        result.points,
+        result.mesh_vertices if mesh_out is not None else None,
+        mode,
+        formats,
+    )
+    result.timings["attributes"] = time.perf_counter() - t
+    result.meta["attributes"] = line
+    normals, attrs = select(on_points, on_points.names()) if on_points else (None, None)
+    write_points(out, result.points, normals=normals, attributes=attrs, las_header=cloud.las_header)
+    if mesh_out is not None:
+        normals, attrs = select(on_mesh, on_mesh.names()) if on_mesh else (None, None)
+        write_mesh(mesh_out, result.mesh_vertices, result.faces, normals=normals, attributes=attrs)
+    return line
 
 
 def describe(kept: list[str], dropped: list[str], why: str = "") -> str:

@@ -210,31 +210,12 @@ def cmd_simplify(args: argparse.Namespace) -> int:
 
 
 def _write_outputs(mode: str, cloud, result, out: Path, mesh_out: Path | None) -> None:
-    """Write the points (and mesh) with the input's attributes carried (pcsnet.attributes);
-    one stderr line names what was kept and what was dropped."""
-    from pcsnet.attributes import for_outputs, select
-    from pcsnet.io import write_mesh, write_points
+    """Write the points (and mesh) with the input's attributes carried; one stderr line
+    names what was kept and what was dropped."""
+    from pcsnet.attributes import write_outputs
 
-    t = time.perf_counter()
-    formats = [(out.suffix.lower(), False)]
-    formats += [(mesh_out.suffix.lower(), True)] if mesh_out is not None else []
-    on_points, on_mesh, line = for_outputs(
-        cloud.points,
-        cloud.attributes,
-        cloud.normals,
-        result.points,
-        result.mesh_vertices,
-        mode,
-        formats,
-    )
-    result.timings["attributes"] = time.perf_counter() - t
-    result.meta["attributes"] = line
+    line = write_outputs(cloud, result, mode, out, mesh_out)
     print(f"pcsnet: {line}", file=sys.stderr)
-    normals, attrs = select(on_points, on_points.names()) if on_points else (None, None)
-    write_points(out, result.points, normals=normals, attributes=attrs, las_header=cloud.las_header)
-    if mesh_out is not None:
-        normals, attrs = select(on_mesh, on_mesh.names()) if on_mesh else (None, None)
-        write_mesh(mesh_out, result.mesh_vertices, result.faces, normals=normals, attributes=attrs)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

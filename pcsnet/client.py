@@ -1,12 +1,19 @@
 """``pcsnet-client``: simplify many clouds against a running pcsnet service.
 
     pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
-                  [--mesh ply|obj] [--concurrency C]
+                  [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
+                  [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
-submitted as a job (POST /v1/jobs), polled and downloaded; outputs that already exist are
-skipped, so a second run resumes an interrupted one. 429/503 answers and connection errors
-are retried with exponential backoff (honouring Retry-After). The exit code is 0 when every
+submitted as a job (POST /v1/jobs), polled and downloaded. Outputs are named
+``<stem>-<first 8 hex of the input's SHA-256>.simplified.<fmt>`` (and ``.mesh.<fmt>`` with
+``--mesh``, which writes the points too), so inputs of the same name from different
+folders never share an output. Beside each points output, ``<output>.json`` records the
+input's SHA-256, the request's parameters and the outputs' sizes: a rerun skips a file only
+when that record matches (same content, same parameters, outputs intact), so a second run
+resumes an interrupted one and a run with other parameters recomputes; ``--force``
+recomputes everything. 429/503 answers and connection errors are retried with exponential
+backoff (honouring Retry-After), one stderr line per retry. The exit code is 0 when every
 file is done or skipped, 1 when any failed (each named with a one-line reason), 2 for usage
 errors. ``--local`` runs the same pipeline in this process instead of on a server.
 
@@ -18,6 +25,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import glob
+import hashlib
+import json
 import os
 import random
 import secrets
@@ -39,6 +48,12 @@ POINT_FORMATS = (
     ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".off", ".pcd", ".npy", ".las", ".laz",
 )  # fmt: skip
 RETRY_STATUSES = (429, 502, 503, 504)
+CHECK_RETRIES = 2  # retries of the start-up health check (about 1 s of waiting)
+RECORD_VERSION = 1
+
+
+def _stderr_line(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 class ClientError(Exception):
@@ -57,27 +72,34 @@ class Options:
     ratio: float | None = None
     mode: str = "uniform"
     method: str = "pcsnet"
-    mesh: str | None = None  # "ply" | "obj": write a mesh instead of points
+    mesh: str | None = None  # "ply" | "obj": write a mesh as well as the points
     points_format: str = "ply"
     seed: int = 0
+    attributes: str = "keep"
 
     @property
     def format(self) -> str:
-        return self.mesh or self.points_format
+        return self.points_format
 
-    def form(self) -> dict[str, str]:
+    def form(self, output: str = "points") -> dict[str, str]:
+        """The form fields of the job for ``output`` ("points", or "mesh" in self.mesh)."""
         data = {
             "mode": self.mode,
             "method": self.method,
-            "output": "mesh" if self.mesh else "points",
-            "format": self.format,
+            "output": output,
+            "format": self.mesh if output == "mesh" else self.points_format,
             "seed": str(self.seed),
+            "attributes": self.attributes,
         }
         if self.points is not None:
             data["points"] = str(self.points)
         else:
             data["ratio"] = repr(self.ratio)
         return data
+
+    def key(self) -> dict[str, Any]:
+        """Everything that decides the outputs' content, as recorded beside them."""
+        return {**self.form(), "mesh": self.mesh}
 
 
 @dataclass
@@ -91,6 +113,16 @@ class Task:
     points: int | None = None
     faces: int | None = None
     seconds: float | None = None
+    mesh_output: Path | None = None  # with --mesh
+    digest: str | None = None  # SHA-256 of the input's content
+
+    @property
+    def record(self) -> Path:
+        """Where the input's hash and the request's parameters are recorded."""
+        return self.output.with_name(self.output.name + ".json")
+
+    def outputs(self) -> list[Path]:
+        return [self.output, *([self.mesh_output] if self.mesh_output else [])]
 
 
 @dataclass
@@ -102,12 +134,16 @@ class Backoff:
     cap: float = 30.0
     sleep: Callable[[float], None] = time.sleep
 
-    def wait(self, attempt: int, retry_after: str | None = None) -> None:
+    def delay(self, attempt: int, retry_after: str | None = None) -> float:
+        """Seconds to wait before attempt ``attempt + 1``."""
         delay = self.base * 2**attempt * random.uniform(0.5, 1.0)
         if retry_after is not None:
             with contextlib.suppress(ValueError):
                 delay = float(retry_after)
-        self.sleep(min(self.cap, max(0.0, delay)))
+        return min(self.cap, max(0.0, delay))
+
+    def wait(self, attempt: int, retry_after: str | None = None) -> None:
+        self.sleep(self.delay(attempt, retry_after))
 
 
 def _reason(response: httpx.Response) -> tuple[str, str | None]:
@@ -132,11 +168,13 @@ class ServiceClient:
         timeout: float = 60.0,
         poll: float = 0.25,
         transport: httpx.BaseTransport | None = None,
+        notify: Callable[[str], None] | None = None,
     ) -> None:
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.server = server.rstrip("/")
         self.backoff = backoff or Backoff()
         self.poll = poll
+        self.notify = notify or _stderr_line
         self.http = httpx.Client(
             base_url=self.server,
             headers=headers,
@@ -147,27 +185,36 @@ class ServiceClient:
     def close(self) -> None:
         self.http.close()
 
-    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        """Send with retries on 429/502/503/504 and transport errors; any other error status
-        raises ClientError. ``files`` may be a callable, re-invoked for every attempt."""
+    def _retry(self, attempt: int, retries: int, reason: str, retry_after: str | None = None):
+        """Wait before attempt ``attempt + 1``, saying so in one line."""
+        delay = self.backoff.delay(attempt, retry_after)
+        self.notify(f"pcsnet-client: retry {attempt + 1}/{retries} in {delay:.1f} s: {reason}")
+        self.backoff.sleep(delay)
+
+    def request(
+        self, method: str, path: str, *, retries: int | None = None, **kwargs: Any
+    ) -> httpx.Response:
+        """Send with retries on 429/502/503/504 and transport errors (``retries``, default
+        the backoff's; one line each); any other error status raises ClientError. ``files``
+        may be a callable, re-invoked for every attempt."""
         files = kwargs.pop("files", None)
-        for attempt in range(self.backoff.retries + 1):
-            last = attempt == self.backoff.retries
+        retries = self.backoff.retries if retries is None else retries
+        for attempt in range(retries + 1):
+            last = attempt == retries
             try:
                 with contextlib.ExitStack() as stack:
                     sent = files(stack) if callable(files) else files
                     response = self.http.request(method, path, files=sent, **kwargs)
             except httpx.TransportError as exc:
+                reason = f"cannot reach {self.server}: {_transport_reason(exc)}"
                 if last:
-                    raise ClientError(
-                        f"cannot reach {self.server}: {_transport_reason(exc)}"
-                    ) from exc
-                self.backoff.wait(attempt)
+                    raise ClientError(reason) from exc
+                self._retry(attempt, retries, reason)
                 continue
             if response.status_code in RETRY_STATUSES and not last:
                 reason, code = _reason(response)
                 if code != "model_unavailable":  # a missing model does not come back by waiting
-                    self.backoff.wait(attempt, response.headers.get("retry-after"))
+                    self._retry(attempt, retries, reason, response.headers.get("retry-after"))
                     continue
             if response.is_error:
                 reason, code = _reason(response)
@@ -175,12 +222,13 @@ class ServiceClient:
             return response
         raise AssertionError("unreachable")
 
-    def submit(self, source: Path, options: Options) -> str:
+    def submit(self, source: Path, options: Options, output: str = "points") -> str:
         def files(stack: contextlib.ExitStack) -> dict[str, Any]:
             fh = stack.enter_context(source.open("rb"))
             return {"file": (source.name, fh, "application/octet-stream")}
 
-        return self.request("POST", "/v1/jobs", files=files, data=options.form()).json()["id"]
+        form = options.form(output)
+        return self.request("POST", "/v1/jobs", files=files, data=form).json()["id"]
 
     def wait(self, job_id: str, on_progress: Callable[[dict], None]) -> dict:
         """Poll until the job is done (returns its record) or failed (raises ClientError)."""
@@ -203,7 +251,9 @@ class ServiceClient:
             try:
                 with self.http.stream("GET", f"/v1/jobs/{job_id}/result") as response:
                     if response.status_code in RETRY_STATUSES and attempt < self.backoff.retries:
-                        self.backoff.wait(attempt, response.headers.get("retry-after"))
+                        reason = f"download: HTTP {response.status_code}"
+                        retry_after = response.headers.get("retry-after")
+                        self._retry(attempt, self.backoff.retries, reason, retry_after)
                         continue
                     if response.is_error:
                         response.read()
@@ -216,7 +266,7 @@ class ServiceClient:
             except httpx.TransportError as exc:
                 if attempt == self.backoff.retries:
                     raise ClientError(f"download failed: {_transport_reason(exc)}") from exc
-                self.backoff.wait(attempt)
+                self._retry(attempt, self.backoff.retries, f"download: {_transport_reason(exc)}")
             finally:
                 with contextlib.suppress(OSError):
                     tmp.unlink()
@@ -224,8 +274,8 @@ class ServiceClient:
 
     def check(self, method: str) -> None:
         """Fail early, in one line, when the server cannot be reached or cannot serve."""
-        try:
-            self.request("GET", "/healthz")
+        try:  # a server that is down says so in a few seconds, not after every retry
+            self.request("GET", "/healthz", retries=min(self.backoff.retries, CHECK_RETRIES))
         except ClientError as exc:
             if exc.code == "model_unavailable" and method != "pcsnet":
                 return  # baselines do not need the network
@@ -274,21 +324,73 @@ def _is_cloud(path: Path) -> bool:
     return path.suffix.lower() in POINT_FORMATS and not path.name.startswith(".")
 
 
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's content (hex), read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def plan(files: list[Path], out_dir: Path, options: Options) -> list[Task]:
-    """Output path per input: ``<stem>.simplified.<fmt>`` or ``<stem>.mesh.<fmt>``; inputs
-    with the same stem get ``-2``, ``-3``... in input order (stable across runs)."""
-    kind = "mesh" if options.mesh else "simplified"
+    """Output paths per input: ``<stem>-<hash8>.simplified.<fmt>`` (plus
+    ``<stem>-<hash8>.mesh.<fmt>`` with a mesh), where hash8 is the start of the input's
+    SHA-256: inputs of one name in different folders never meet, and a rerun finds its
+    outputs again. Inputs of identical content get ``-2``, ``-3``... in input order. An
+    input that cannot be read is a failed task."""
     taken: set[str] = set()
     tasks = []
     for src in files:
-        stem, n = src.stem, 1
-        name = f"{stem}.{kind}.{options.format}"
-        while name in taken:
+        try:
+            digest = file_digest(src)
+        except OSError as exc:
+            task = Task(src, out_dir / f"{src.stem}.simplified.{options.format}", "failed")
+            task.error = f"cannot read: {exc.strerror or exc}"
+            tasks.append(task)
+            continue
+        base, n = f"{src.stem}-{digest[:8]}", 1
+        while base in taken:
             n += 1
-            name = f"{stem}-{n}.{kind}.{options.format}"
-        taken.add(name)
-        tasks.append(Task(src, out_dir / name))
+            base = f"{src.stem}-{digest[:8]}-{n}"
+        taken.add(base)
+        task = Task(src, out_dir / f"{base}.simplified.{options.format}", digest=digest)
+        if options.mesh:
+            task.mesh_output = out_dir / f"{base}.mesh.{options.mesh}"
+        tasks.append(task)
     return tasks
+
+
+def is_current(task: Task, options: Options) -> bool:
+    """Whether the record beside the task's output says it was made from this content with
+    these parameters, and every output it lists is still there at its recorded size."""
+    try:
+        record = json.loads(task.record.read_text())
+        if record.get("input_sha256") != task.digest or record.get("params") != options.key():
+            return False
+        for name, size in record["outputs"].items():
+            path = task.output.with_name(name)
+            if not path.is_file() or path.stat().st_size != size:
+                return False
+        return set(record["outputs"]) == {p.name for p in task.outputs()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
+def write_record(task: Task, options: Options) -> None:
+    """The record beside the output: input hash, parameters, outputs' sizes (atomic)."""
+    record = {
+        "version": RECORD_VERSION,
+        "input": task.source.name,
+        "input_sha256": task.digest,
+        "params": options.key(),
+        "outputs": {p.name: p.stat().st_size for p in task.outputs()},
+        "points": task.points,
+        "faces": task.faces,
+    }
+    tmp = task.record.with_name(f".{task.record.name}.{secrets.token_hex(6)}.part")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(tmp, task.record)
 
 
 # ---------------------------------------------------------------------------- running
@@ -338,12 +440,25 @@ class _Bars:
 
 
 def run_remote(task: Task, client: ServiceClient, options: Options, update) -> None:
-    """Submit, poll, download, delete the job; a job interrupted by a server restart is
-    submitted again (up to the retry count)."""
+    """The points job (and, with a mesh, the mesh job: the same seed gives the same
+    points), each submitted, polled, downloaded and deleted."""
     start = time.perf_counter()
+    headers = _remote_job(task, client, options, "points", task.output, update)
+    task.points = _int(headers.get("x-points")) or task.points
+    if task.mesh_output is not None:
+        headers = _remote_job(task, client, options, "mesh", task.mesh_output, update)
+        task.faces = _int(headers.get("x-faces")) or task.faces
+    task.seconds = time.perf_counter() - start
+
+
+def _remote_job(
+    task: Task, client: ServiceClient, options: Options, output: str, dest: Path, update
+) -> httpx.Headers:
+    """One job to ``dest``; a job interrupted by a server restart is submitted again (up
+    to the retry count)."""
     for attempt in range(client.backoff.retries + 1):
         update("upload", 0.0)
-        job_id = client.submit(task.source, options)
+        job_id = client.submit(task.source, options, output)
         try:
             job = client.wait(job_id, lambda j: update(j["stage"], j["progress"]))
         except ClientError as exc:
@@ -351,13 +466,13 @@ def run_remote(task: Task, client: ServiceClient, options: Options, update) -> N
                 continue
             raise
         update("download", 1.0)
-        headers = client.download(job_id, task.output)
+        headers = client.download(job_id, dest)
         client.delete(job_id)
         result = job.get("result") or {}
-        task.points = result.get("points") or _int(headers.get("x-points"))
-        task.faces = result.get("faces") or _int(headers.get("x-faces"))
-        task.seconds = time.perf_counter() - start
-        return
+        task.points = result.get("points") or task.points
+        task.faces = result.get("faces") or task.faces
+        return headers
+    raise ClientError("the job was interrupted on every try")
 
 
 def _int(value: str | None) -> int | None:
@@ -366,8 +481,9 @@ def _int(value: str | None) -> int | None:
 
 def run_local(task: Task, options: Options, model: str | None, update) -> None:
     """The same work in this process: read, pipeline.simplify, write (atomic)."""
+    from pcsnet.attributes import write_outputs
     from pcsnet.errors import PcsnetError
-    from pcsnet.io import read_points, write_mesh, write_points
+    from pcsnet.io import read_points
     from pcsnet.pipeline import SimplifyParams, simplify
 
     start = time.perf_counter()
@@ -383,10 +499,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
     try:
         cloud = read_points(task.source)
         result = simplify(cloud.points, params, update)
-        if options.mesh:
-            write_mesh(task.output, result.mesh_vertices, result.faces)
-        else:
-            write_points(task.output, result.points)
+        write_outputs(cloud, result, options.attributes, task.output, task.mesh_output)
     except PcsnetError as exc:
         raise ClientError(str(exc), code=exc.code) from exc
     task.points = len(result.points)
@@ -395,12 +508,22 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
 
 
 def process(
-    tasks: list[Task], work: Callable[[Task, Callable], None], concurrency: int, progress: bool
+    tasks: list[Task],
+    work: Callable[[Task, Callable], None],
+    concurrency: int,
+    progress: bool,
+    options: Options | None = None,
+    force: bool = False,
 ) -> None:
-    """Run ``work`` over the pending tasks, ``concurrency`` at a time; marks each task."""
+    """Run ``work`` over the pending tasks, ``concurrency`` at a time; marks each task. A
+    task whose record matches (is_current) is skipped unless ``force``; a finished task
+    gets its record written."""
+    options = options or Options()
     pending = []
     for task in tasks:
-        if task.output.is_file() and task.output.stat().st_size > 0:
+        if task.status == "failed":
+            continue
+        if not force and is_current(task, options):
             task.status = "skipped"
         else:
             pending.append(task)
@@ -410,6 +533,7 @@ def process(
         with bars.file(task.source.name) as update:
             try:
                 work(task, update)
+                write_record(task, options)
                 task.status = "done"
             except ClientError as exc:
                 task.status, task.error = "failed", str(exc)
@@ -472,8 +596,21 @@ def _parser() -> argparse.ArgumentParser:
     size = s.add_mutually_exclusive_group(required=True)
     size.add_argument("--points", type=int, help="output points M per file")
     size.add_argument("--ratio", type=float, help="M / N per file, in (0, 1)")
-    s.add_argument("--mesh", choices=["ply", "obj"], help="write a mesh in this format")
-    s.add_argument("--format", choices=["ply", "xyz"], default="ply", help="points format")
+    s.add_argument(
+        "--mesh", choices=["ply", "obj"], help="also write a mesh in this format (and the points)"
+    )
+    s.add_argument(
+        "--format", choices=["ply", "xyz", "pcd", "las", "laz"], default="ply", help="points format"
+    )
+    s.add_argument(
+        "--attributes",
+        choices=["keep", "drop"],
+        default="keep",
+        help="carry colour, intensity, classification... and normals onto the outputs",
+    )
+    s.add_argument(
+        "--force", action="store_true", help="recompute even where a matching result exists"
+    )
     s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
     s.add_argument("--method", default="pcsnet", help="pcsnet (default) or a baseline name")
     s.add_argument("--seed", type=int, default=0)
@@ -505,6 +642,7 @@ def main(argv: list[str] | None = None) -> int:
         mesh=args.mesh,
         points_format=args.format,
         seed=args.seed,
+        attributes=args.attributes,
     )
     files, problems = expand_inputs(args.inputs)
     try:
@@ -526,9 +664,12 @@ def main(argv: list[str] | None = None) -> int:
         )
         work = lambda task, update: run_remote(task, client, options, update)  # noqa: E731
     try:
-        if client is not None and any(not t.output.is_file() for t in tasks):
+        todo = [
+            t for t in tasks if t.status != "failed" and (args.force or not is_current(t, options))
+        ]
+        if client is not None and todo:
             client.check(options.method)
-        process(tasks, work, args.concurrency, progress)
+        process(tasks, work, args.concurrency, progress, options, args.force)
     except ClientError as exc:
         print(f"pcsnet-client: error: {exc}", file=sys.stderr)
         return 1

@@ -43,10 +43,12 @@ def test_batch_end_to_end_and_resume(live_server, clouds, tmp_path, capsys):
     args += ["--points", "300", "--concurrency", "3"]
     code, out, err = run_client(capsys, *args)
     assert code == 0, err
-    names = sorted(p.name for p in out_dir.iterdir())
-    assert names == ["a.simplified.ply", "b.simplified.ply", "c.simplified.ply"]
+    names = sorted(p.name for p in out_dir.glob("*.ply"))
+    assert [n.split("-")[0] for n in names] == ["a", "b", "c"]
+    assert all(n.endswith(".simplified.ply") for n in names)
     for name in names:
         assert read_points(out_dir / name).points.shape == (300, 3)
+        assert (out_dir / f"{name}.json").is_file()  # the record the resume checks
     assert out.count(" done ") == 3 and "3 done, 0 skipped, 0 failed" in err
     mtimes = {p: p.stat().st_mtime_ns for p in out_dir.iterdir()}
 
@@ -72,8 +74,10 @@ def test_glob_mesh_and_ratio(live_server, clouds, tmp_path, capsys):
     args += ["-o", str(out_dir), "--ratio", "0.1", "--mesh", "obj"]
     code, out, err = run_client(capsys, *args)
     assert code == 0, err
-    assert sorted(p.name for p in out_dir.iterdir()) == ["a.mesh.obj", "b.mesh.obj"]
-    vertices, faces = read_mesh(out_dir / "b.mesh.obj")
+    meshes = sorted(p.name for p in out_dir.glob("*.mesh.obj"))
+    assert [n.split("-")[0] for n in meshes] == ["a", "b"]
+    assert len(list(out_dir.glob("*.simplified.ply"))) == 2  # --mesh writes the points too
+    vertices, faces = read_mesh(out_dir / meshes[1])
     assert len(faces) > 0 and len(vertices) >= 300
 
 
@@ -117,13 +121,21 @@ def test_local_mode(service_model, clouds, tmp_path, capsys):
     args = ["simplify", str(clouds / "c.npy"), "-o", str(tmp_path), "--points", "200"]
     code, _, err = run_client(capsys, *args, "--local", "--model", str(service_model))
     assert code == 0, err
-    assert read_points(tmp_path / "c.simplified.ply").points.shape == (200, 3)
+    (out,) = tmp_path.glob("c-*.simplified.ply")
+    assert read_points(out).points.shape == (200, 3)
 
 
 def test_plan_names_are_unique_and_stable(tmp_path):
     files = [tmp_path / "x" / "cloud.ply", tmp_path / "y" / "cloud.xyz", tmp_path / "z.ply"]
+    for i, f in enumerate(files):
+        f.parent.mkdir(exist_ok=True)
+        f.write_bytes(b"content %d" % i)
     tasks = pc.plan(files, tmp_path / "out", pc.Options(points=5, mesh="obj"))
-    assert [t.output.name for t in tasks] == ["cloud.mesh.obj", "cloud-2.mesh.obj", "z.mesh.obj"]
+    names = [t.mesh_output.name for t in tasks]
+    assert len(set(names)) == 3 and all(n.endswith(".mesh.obj") for n in names)
+    again = pc.plan(files, tmp_path / "out", pc.Options(ratio=0.5, mesh="obj"))
+    assert names == [t.mesh_output.name for t in again]  # stable across runs and parameters
+    assert [t.output.name.split(".")[1] for t in tasks] == ["simplified"] * 3
 
 
 def test_console_script_is_installed():
@@ -233,3 +245,86 @@ def test_summary_table_lists_every_file():
     assert table[2].split() == ["a.ply", "done", "300", "0.50", "o/a.simplified.ply"]
     assert table[3].split() == ["b.xyz", "failed", "-"]
     assert "\x1b" not in "\n".join(table)  # plain text, no colour codes
+
+
+# ------------------------------------------------------------------ resume, names, retries
+
+
+def test_resume_is_keyed_by_parameters_and_force(live_server, clouds, tmp_path, capsys):
+    """A rerun with other parameters once reported "skipped" and kept the old results."""
+    out_dir = tmp_path / "out"
+    base = ["--server", live_server.url, "simplify", str(clouds / "a.ply"), "-o", str(out_dir)]
+    code, _, err = run_client(capsys, *base, "--ratio", "0.1")
+    assert code == 0 and "1 done, 0 skipped" in err, err
+    (out,) = out_dir.glob("*.simplified.ply")
+    assert len(read_points(out)) == 300
+    code, _, err = run_client(capsys, *base, "--ratio", "0.02")
+    assert code == 0 and "1 done, 0 skipped" in err, err
+    assert len(read_points(out)) == 60
+    code, _, err = run_client(capsys, *base, "--ratio", "0.02")
+    assert "0 done, 1 skipped" in err
+    code, _, err = run_client(capsys, *base, "--ratio", "0.02", "--force")
+    assert "1 done, 0 skipped" in err
+    (clouds / "a.ply").write_bytes(
+        points_to_bytes(np.random.default_rng(9).normal(size=(900, 3)), "ply")
+    )
+    code, _, err = run_client(capsys, *base, "--ratio", "0.02")
+    assert "1 done, 0 skipped" in err  # new content: not the old result
+
+
+def test_same_base_name_in_two_folders(live_server, tmp_path, capsys, torus):
+    """a/scan.ply then b/scan.ply into one folder: the second was once "skipped"."""
+    for i, folder in enumerate(("a", "b")):
+        (tmp_path / folder).mkdir()
+        data = points_to_bytes(torus(2000, seed=10 + i), "ply")
+        (tmp_path / folder / "scan.ply").write_bytes(data)
+    out_dir = tmp_path / "out"
+    for folder in ("a", "b"):
+        args = ["--server", live_server.url, "simplify", str(tmp_path / folder / "scan.ply")]
+        code, _, err = run_client(capsys, *args, "-o", str(out_dir), "--points", "100")
+        assert code == 0 and "1 done, 0 skipped" in err, err
+    outputs = sorted(out_dir.glob("scan*.simplified.ply"))
+    assert len(outputs) == 2
+    firsts = {tuple(read_points(p).points[0]) for p in outputs}
+    assert len(firsts) == 2
+
+
+def test_each_retry_is_a_visible_line(tmp_path, clouds, capsys):
+    """With the server down the client once retried silently for about 21 s."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = ["--server", f"http://127.0.0.1:{port}", "simplify", str(clouds), "-o", str(tmp_path)]
+    t = time.monotonic()
+    code, _, err = run_client(capsys, *args, "--points", "10")
+    assert code == 1 and time.monotonic() - t < 8
+    retries = [line for line in err.splitlines() if "retry" in line]
+    assert retries and all("cannot reach" in line for line in retries)
+    assert "Traceback" not in err
+
+
+def test_scripted_retries_are_reported(tmp_path):
+    lines: list[str] = []
+    script = Script({("POST", "/v1/jobs"): [_busy(), _busy(), _job("queued")]})
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=3, sleep=lambda s: None),
+        transport=httpx.MockTransport(script), notify=lines.append,
+    )  # fmt: skip
+    src = tmp_path / "a.ply"
+    src.write_bytes(b"x")
+    client.submit(src, pc.Options(points=5))
+    assert len(lines) == 2 and "retry 1/3" in lines[0] and "HTTP 429 queue_full" in lines[0]
+
+
+def test_local_mesh_writes_points_and_mesh(service_model, clouds, tmp_path, capsys):
+    args = ["simplify", str(clouds / "a.ply"), "-o", str(tmp_path), "--points", "300"]
+    code, _, err = run_client(
+        capsys, *args, "--mesh", "ply", "--local", "--model", str(service_model)
+    )
+    assert code == 0, err
+    (points,) = tmp_path.glob("a-*.simplified.ply")
+    (mesh,) = tmp_path.glob("a-*.mesh.ply")
+    assert len(read_points(points)) == 300 and len(read_mesh(mesh)[1]) > 0
