@@ -43,6 +43,13 @@ CHROMIUM_ARGS = [
 ]
 BACKGROUND = (244, 245, 247)  # the canvas clear colour of viewer/app.js
 API_KEY = "viewer-test-key"
+# .ci/run installs the browser and the viewer build: there a missing one fails, not skips
+REQUIRED = os.environ.get("PCSNET_VIEWER_REQUIRED") == "1"
+
+
+def _need(ok: bool, reason: str) -> None:
+    if not ok:
+        (pytest.fail if REQUIRED else pytest.skip)(reason)
 
 
 def _client(root: Path) -> TestClient:
@@ -52,8 +59,8 @@ def _client(root: Path) -> TestClient:
     return TestClient(app)
 
 
-@pytest.mark.skipif(not BUILT, reason=NOT_BUILT)
 def test_page_and_three_served_same_origin() -> None:
+    _need(BUILT, NOT_BUILT)
     client = _client(VIEWER_DIR)
     page = client.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
@@ -77,7 +84,6 @@ def test_page_and_three_served_same_origin() -> None:
         assert not re.search(r"https?://", (VIEWER_DIR / name).read_text()), name
 
 
-@pytest.mark.skipif(not BUILT, reason=NOT_BUILT)
 @pytest.mark.parametrize(
     "path",
     [
@@ -91,6 +97,7 @@ def test_page_and_three_served_same_origin() -> None:
     ],
 )
 def test_only_the_page_and_three_modules_are_served(path: str) -> None:
+    _need(BUILT, NOT_BUILT)
     r = _client(VIEWER_DIR).get(path)
     assert r.status_code == 404, path
     assert r.json()["error"]["code"] == "not_found"
@@ -107,9 +114,9 @@ def test_unbuilt_viewer_says_how_to_build_it(tmp_path: Path) -> None:
         assert "npm ci --prefix viewer" in error["message"] and "\n" not in error["message"]
 
 
-@pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
 def test_page_geometry_and_ply_match_slow_twins() -> None:
     """viewer/test/: grid kNN vs brute force, spacing CV, plane distance, PLY ascii vs binary."""
+    _need(shutil.which("node") is not None, "node is not installed")
     run = subprocess.run(
         ["node", "--test", "test/"], cwd=VIEWER_DIR, capture_output=True, text=True, timeout=120
     )
@@ -147,10 +154,13 @@ def _drop_file(page, path: Path) -> None:
     page.dispatch_event("#drop", "drop", {"dataTransfer": transfer})
 
 
-@pytest.mark.skipif(not BUILT, reason=NOT_BUILT)
-@pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason=f"no Chromium at {CHROMIUM}")
 def test_viewer_in_headless_chromium(start_server, torus, tmp_path: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright")
+    _need(BUILT, NOT_BUILT)
+    _need(Path(CHROMIUM).is_file(), f"no Chromium at {CHROMIUM}: apt-get install chromium")
+    try:
+        from playwright import sync_api
+    except ImportError:
+        _need(False, "playwright missing: pip install -e .[dev]")
     server = start_server(api_key=API_KEY, max_points=30_000, workers=2, max_queue=8)
     n_input, n_output = 8000, 1500
     cloud = tmp_path / "torus.ply"
