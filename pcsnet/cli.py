@@ -61,6 +61,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--json", action="store_true", help="print the result's metadata as JSON")
+    s.add_argument("--preview", help="also draw input, output and mesh into a .png (.[viz] extra)")
     s.add_argument(
         "--attributes",
         choices=["keep", "drop"],
@@ -156,6 +157,11 @@ def cmd_simplify(args: argparse.Namespace) -> int:
 
     out = _check_output(args.output, POINT_OUTPUTS, "output")
     mesh_out = _check_output(args.mesh, MESH_OUTPUTS, "--mesh") if args.mesh else None
+    preview = _check_output(args.preview, (".png",), "--preview") if args.preview else None
+    if preview is not None:
+        from pcsnet.preview import require_matplotlib
+
+        require_matplotlib()  # say what is missing before the work, not after it
     ratio = args.ratio if args.points is None and args.ratio is not None else None
     if args.points is None and args.ratio is None:
         ratio = 0.1
@@ -192,10 +198,15 @@ def cmd_simplify(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     _write_outputs(args.attributes, cloud, result, out, mesh_out)
     result.timings["write"] = time.perf_counter() - t
+    if preview is not None:
+        from pcsnet.preview import render_preview
+
+        render_preview(preview, cloud.points, result.points, result.faces, result.mesh_vertices)
     if args.json:
         print(json.dumps({"meta": result.meta, "timings": result.timings}, indent=1, default=str))
     else:
         extra = f", {len(result.faces)} faces → {mesh_out}" if mesh_out is not None else ""
+        extra += f", preview → {preview}" if preview is not None else ""
         notes = []
         if cloud.dropped_nonfinite:
             notes.append(f"{cloud.dropped_nonfinite} NaN/Inf points dropped")
