@@ -20,6 +20,11 @@
 - bad_model        a missing, empty, garbage or truncated model at start-up: the process
                    exits with code 2 and one readable line on stderr (``pcsnet serve`` and
                    ``python -c 'from service.main import serve; serve(...)'``)
+- nearly_full_disk the upload fits on the disk but its parsed copy does not: 507
+- disk_fills_during_job  the disk fills while a job runs, its row included: the job is
+                   failed at once and its row says so once space is free, without a restart
+- slow_headers     300 connections that never finish their headers: beyond the connection
+                   bound 503 at once, the others closed (408) after the header timeout
 
     .venv/bin/python bench/faults.py [--model PATH] [--only NAME ...] [--json OUT]
 
@@ -379,6 +384,174 @@ def disk_full(model: Path, tmp: Path, simulate: bool = False) -> dict:
             server.stop()
 
 
+def _fill(disk: Path, leave: int) -> Path:
+    """Write a filler file on the tmpfs at ``disk`` until only ``leave`` bytes stay free
+    (0: until the disk refuses more)."""
+    filler = disk / "filler.bin"
+    room = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
+    with contextlib.suppress(OSError), filler.open("wb") as fh:
+        fh.write(b"\0" * max(0, room - leave))
+        if leave == 0:
+            while True:  # the last partial pages
+                fh.write(b"\0" * 4096)
+                fh.flush()
+    return filler
+
+
+def nearly_full_disk(model: Path, tmp: Path) -> dict:
+    """The data dir on a 2 MB tmpfs with ~400 KB free: a 12K-point PLY upload fits, its parsed
+    copy (points.npy) does not. numpy reports that short write without an errno; the answer
+    must still be 507 with Retry-After, no row, nothing left behind."""
+    with small_disk(tmp / "disk", "2m") as real:
+        if not real:
+            return {"skipped": "mounting a tmpfs is not permitted here"}
+        data = tmp / "disk" / "data"
+        server = Service(data, model, max_upload_bytes=8_000_000, workers=1).start()
+        try:
+            cloud = points_to_bytes(torus(12_000, 13), "ply")
+            with httpx.Client(base_url=server.url, timeout=120) as c:
+                rows = job_rows(data)
+                filler = _fill(tmp / "disk", 400_000)
+                free = os.statvfs(data).f_bavail * os.statvfs(data).f_frsize
+                r = c.post("/v1/jobs", files={"file": ("c.ply", cloud)}, data={"points": "1000"})
+                err = error_of(r, 507)
+                assert err["code"] == "insufficient_storage" and r.headers["retry-after"], err
+                assert job_rows(data) == rows and leftovers(data) == [], leftovers(data)
+                filler.unlink()
+                r = c.post("/v1/jobs", files={"file": ("c.ply", cloud)}, data={"points": "1000"})
+                assert r.status_code == 202, r.text
+                assert wait_job(c, r.json()["id"])["status"] == "done"
+            return {
+                "upload_bytes": len(cloud),
+                "free_bytes": free,
+                "status": 507,
+                **err,
+                "after_space_freed": "done",
+            }
+        finally:
+            server.stop()
+
+
+def disk_fills_during_job(model: Path, tmp: Path) -> dict:
+    """The disk fills while a job runs (so that even the job's row cannot be updated): the job
+    must end ``failed`` "insufficient_storage" at once, and its row must say so once space is
+    free again, without a restart."""
+    m = patch_outputs(model)
+    with small_disk(tmp / "disk", "2m") as real:
+        if not real:
+            return {"skipped": "mounting a tmpfs is not permitted here"}
+        data = tmp / "disk" / "data"
+        fault = f"job_sleep:{SLOW}:2"
+        server = Service(data, model, fault=fault, workers=1).start()
+        try:
+            with httpx.Client(base_url=server.url, timeout=120) as c:
+                job_id = submit(c, torus(3000, 14), points_for(SLOW, m))
+                wait_job(c, job_id, until=("running",))
+                time.sleep(0.3)  # inside the network run, which sleeps 2 s
+                filler = _fill(tmp / "disk", 0)
+                t = time.perf_counter()
+                job = wait_job(c, job_id, timeout=30)
+                seconds_to_failed = time.perf_counter() - t
+                assert job["status"] == "failed", job
+                assert job["error"]["code"] == "insufficient_storage", job
+                row_while_full = job_rows(data)[job_id]
+                filler.unlink()
+                t = time.perf_counter()
+                deadline = time.monotonic() + 30
+                while job_rows(data)[job_id] != "failed" and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                assert job_rows(data)[job_id] == "failed", job_rows(data)
+                seconds_to_row = time.perf_counter() - t
+                after = submit(c, torus(3000, 15), points_for(ORDINARY, m))
+                assert wait_job(c, after)["status"] == "done"
+            return {
+                "job": job["error"],
+                "seconds_to_failed": round(seconds_to_failed, 2),
+                "row_while_full": row_while_full,
+                "seconds_to_row_after_space_freed": round(seconds_to_row, 2),
+                "next_job": "done",
+            }
+        finally:
+            server.stop()
+
+
+def _slow_socket(port: int) -> socket.socket:
+    """A connection that sends the start of a request and never finishes its headers."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+    sock.setblocking(False)
+    return sock
+
+
+def _closed_or_answer(sock: socket.socket) -> bytes | None:
+    """What the server sent before closing (b"" when it closed silently), or None while the
+    connection is still open with nothing sent."""
+    got = b""
+    while True:
+        try:
+            chunk = sock.recv(65536)
+        except BlockingIOError:
+            return got or None
+        except OSError:
+            return got
+        if not chunk:
+            return got
+        got += chunk
+
+
+def slow_headers(
+    model: Path,
+    tmp: Path,
+    connections: int = 300,
+    header_timeout: float = 10.0,
+    max_connections: int = 256,
+) -> dict:
+    """``connections`` clients open a request and never finish its headers: beyond
+    ``max_connections`` they are answered 503 at once, the others are closed (408) once
+    ``header_timeout`` has passed, and the server answers throughout (503 while it is at its
+    bound, 200 after)."""
+    server = Service(
+        tmp / "slow", model, header_timeout=header_timeout, max_connections=max_connections
+    ).start()
+    socks: list[socket.socket] = []
+    try:
+        t0 = time.monotonic()
+        for _ in range(connections):
+            socks.append(_slow_socket(server.port))
+        time.sleep(0.5)
+        during = httpx.get(f"{server.url}/healthz", timeout=10).status_code
+        states = [_closed_or_answer(s) for s in socks]
+        refused = sum(1 for s in states if s is not None and s.startswith(b"HTTP/1.1 503"))
+        assert refused == max(0, connections - max_connections), (refused, connections)
+        deadline = t0 + header_timeout + 10
+        while time.monotonic() < deadline:
+            states = [_closed_or_answer(s) for s in socks]
+            if all(s is not None for s in states):
+                break
+            time.sleep(0.2)
+        closed_after = time.monotonic() - t0
+        still_open = sum(1 for s in states if s is None)
+        timed_out = sum(1 for s in states if s is not None and s.startswith(b"HTTP/1.1 408"))
+        assert still_open == 0, f"{still_open} of {connections} still open after {closed_after} s"
+        assert timed_out + refused == connections, (timed_out, refused)
+        after = httpx.get(f"{server.url}/healthz", timeout=10).status_code
+        assert after == 200 and during in (200, 503), (during, after)
+        return {
+            "connections": connections,
+            "max_connections": max_connections,
+            "header_timeout_s": header_timeout,
+            "refused_503_at_once": refused,
+            "closed_408_after_timeout": timed_out,
+            "all_closed_after_s": round(closed_after, 1),
+            "healthz_while_held": during,
+            "healthz_after": after,
+        }
+    finally:
+        for sock in socks:
+            sock.close()
+        server.stop()
+
+
 MODEL_CASES: dict[str, Callable[[Path, Path], Path]] = {
     "missing": lambda good, d: d / "missing.onnx",
     "empty": lambda good, d: (d / "empty.onnx", (d / "empty.onnx").write_bytes(b""))[0],
@@ -463,6 +636,9 @@ SCENARIOS = {
     "disk_full": disk_full,
     "disk_full_simulated": lambda model, tmp: disk_full(model, tmp, simulate=True),
     "bad_model": bad_model,
+    "nearly_full_disk": nearly_full_disk,
+    "disk_fills_during_job": disk_fills_during_job,
+    "slow_headers": slow_headers,
 }
 
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import stat
 import sys
 import time
 from pathlib import Path
@@ -151,10 +153,43 @@ def _check_output(path: str, allowed: tuple[str, ...], what: str) -> Path:
     return p
 
 
+def _check_simplify_args(args: argparse.Namespace) -> None:
+    """Numbers in range, and an input that is a regular file other than the outputs: a FIFO
+    would block the read, a device (``/dev/zero``) never ends, an output equal to the input
+    would overwrite it."""
+    if not 0 <= args.seed < 2**32:
+        raise PcsnetError(f"--seed must be in [0, 2^32 - 1], got {args.seed}")
+    if args.threads < 0:
+        raise PcsnetError(f"--threads must be 0 (one per core) or more, got {args.threads}")
+    if args.points is not None and args.points < 1:
+        raise PcsnetError(f"--points must be at least 1, got {args.points}")
+    if args.ratio is not None and not 0 < args.ratio < 1:
+        raise PcsnetError(f"--ratio must be in (0, 1), got {args.ratio}")
+    if not 0 <= args.relax <= 100:
+        raise PcsnetError(f"--relax must be in [0, 100] iterations, got {args.relax}")
+    if args.max_points < 1:
+        raise PcsnetError(f"--max-points must be at least 1, got {args.max_points}")
+    source = Path(args.input)
+    if not source.exists():
+        return  # the reader says "not found" in its own words
+    mode = source.stat().st_mode
+    if not stat.S_ISREG(mode):
+        kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else None
+        kind = kind or ("a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "special")
+        raise PcsnetError(f"input {source.name} is not a regular file ({kind})")
+    outputs = [("-o", args.output), ("--mesh", args.mesh)]
+    for flag, out in outputs:
+        if out and Path(out).exists() and os.path.samefile(source, out):
+            raise PcsnetError(f"{flag} {Path(out).name} is the input file; choose another output")
+    if args.mesh and Path(args.mesh).resolve() == Path(args.output).resolve():
+        raise PcsnetError(f"--mesh and -o are the same file: {Path(args.output).name}")
+
+
 def cmd_simplify(args: argparse.Namespace) -> int:
     from pcsnet.io import read_points
     from pcsnet.pipeline import simplify
 
+    _check_simplify_args(args)
     out = _check_output(args.output, POINT_OUTPUTS, "output")
     mesh_out = _check_output(args.mesh, MESH_OUTPUTS, "--mesh") if args.mesh else None
     preview = _check_output(args.preview, (".png",), "--preview") if args.preview else None

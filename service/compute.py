@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import Form
 
-from pcsnet.errors import ParameterError, PcsnetError
+from pcsnet.errors import DependencyError, InputError, ParameterError, PcsnetError
 from pcsnet.io import (
     PointCloud,
     mesh_to_bytes,
@@ -21,7 +21,8 @@ from pcsnet.io import (
     write_mesh,
     write_points,
 )
-from pcsnet.pipeline import METHODS, Progress, Result, SimplifyParams, simplify
+from pcsnet.pipeline import METHODS, MIN_POINTS, Progress, Result, SimplifyParams, simplify
+from pcsnet.sampling import dedupe
 from service.settings import Settings
 
 MEDIA_TYPES = {"ply": "application/x-ply", "obj": "model/obj", "xyz": "text/plain"}
@@ -178,6 +179,30 @@ def _load_extras(path: Path, points: np.ndarray) -> PointCloud:
     return PointCloud(points, normals, 0, "", arrays, las_header)
 
 
+def check_points(points: np.ndarray, req: SimplifyRequest, settings: Settings) -> None:
+    """What ``pipeline.simplify`` would refuse about ``points : (N, 3)`` and ``req``, found
+    before any work (both routes call this, so a job is refused at submit time exactly as
+    /v1/simplify refuses): the parameters, a baseline whose optional dependency is missing,
+    non-finite or too few distinct points, a target out of range for the distinct count."""
+    params = req.params(settings)
+    params.check()
+    if params.method != "pcsnet":
+        from pcsnet.baselines import available_baselines
+
+        if params.method not in available_baselines():
+            needs = {"wlop": "the cgal bindings", "ms": "open3d"}.get(params.method, "a package")
+            raise DependencyError(
+                f"method {params.method} is not available on this server: it needs {needs}, "
+                "which is not installed"
+            )
+    if not np.isfinite(points).all():
+        raise InputError("points contain NaN or Inf coordinates")
+    distinct = len(dedupe(points))
+    if distinct < MIN_POINTS:
+        raise InputError(f"need at least {MIN_POINTS} distinct points, got {distinct}")
+    params.target(distinct)
+
+
 def run_points(
     points: np.ndarray,
     req: SimplifyRequest,
@@ -187,14 +212,16 @@ def run_points(
 ) -> Outcome:
     """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker)."""
     result = simplify(points, req.params(settings), progress)
-    return Outcome(result, {**(timings or {}), **result.timings})
+    return Outcome(result, {**(timings or {}), **result.timings}, source=points)
 
 
 def run(path: Path, req: SimplifyRequest, settings: Settings) -> Outcome:
     """Read the stored upload at ``path`` and simplify it (blocking; run in a worker)."""
     req.params(settings)  # parameter errors before the parse
     cloud, read_s = read_cloud(path, settings)
-    outcome = run_points(cloud.points, req, settings, timings={"read": read_s})
+    points = cloud.points
+    check_points(points, req, settings)
+    outcome = run_points(points, req, settings, timings={"read": read_s})
     outcome.cloud = cloud
     return outcome
 
@@ -232,24 +259,28 @@ def _carried(outcome: Outcome, req: SimplifyRequest, cloud: PointCloud | None) -
 
 def encode(outcome: Outcome, req: SimplifyRequest) -> bytes:
     """The answer's file bytes in ``req.format``."""
+    kwargs = _carried(outcome, req, outcome.cloud)
     t = time.perf_counter()
     res = outcome.result
     if req.output == "mesh":
-        data = mesh_to_bytes(res.mesh_vertices, res.faces, req.format)
+        data = mesh_to_bytes(res.mesh_vertices, res.faces, req.format, **kwargs)
     else:
-        data = points_to_bytes(res.points, req.format)
+        data = points_to_bytes(res.points, req.format, **kwargs)
     outcome.timings["encode"] = time.perf_counter() - t
     return data
 
 
 def write(outcome: Outcome, req: SimplifyRequest, path: Path) -> None:
     """Write the answer to ``path`` (atomic: io writes a sibling and renames it)."""
+    if outcome.source is not None and outcome.cloud is None:  # a job: extras in its folder
+        outcome.cloud = _load_extras(path.parent / EXTRAS, outcome.source)
+    kwargs = _carried(outcome, req, outcome.cloud)
     t = time.perf_counter()
     res = outcome.result
     if req.output == "mesh":
-        write_mesh(path, res.mesh_vertices, res.faces)
+        write_mesh(path, res.mesh_vertices, res.faces, **kwargs)
     else:
-        write_points(path, res.points)
+        write_points(path, res.points, **kwargs)
     outcome.timings["encode"] = time.perf_counter() - t
 
 

@@ -42,6 +42,7 @@ _CODE_OF_STATUS = {
     403: "forbidden",
     404: "not_found",
     405: "method_not_allowed",
+    408: "request_timeout",
     409: "conflict",
     413: "too_large",
     415: "unsupported_format",
@@ -51,6 +52,13 @@ _CODE_OF_STATUS = {
     507: "insufficient_storage",
 }
 DISK_FULL_MESSAGE = "the server is out of disk space and could not store the request; retry later"
+
+
+class StartError(PcsnetError):
+    """The server cannot start: its data dir is taken, its database unreadable, a setting
+    unusable (``serve()`` prints it as one line and exits with code 2)."""
+
+    code = "start_error"
 
 
 class ErrorDetail(BaseModel):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import os
 import shutil
@@ -21,6 +22,7 @@ from service import compute
 from service.compute import SimplifyRequest
 from service.errors import is_disk_full
 from service.pool import WorkerPool
+from service.redact import public_reason
 from service.settings import Settings
 from service.store import JOB_ID, Job, JobStore, new_job_id
 from service.uploads import point_extension, save_upload
@@ -42,17 +44,33 @@ STAGE_SPAN = {
 }
 INPUT = "points.npy"  # the parsed upload, kept until the job ends
 INTERRUPTED = "the server stopped while this job was running; submit it again"
-DISK_FULL_JOB = "the server ran out of disk space while writing the result; submit it again later"
+DISK_FULL_JOB = "the server ran out of disk space while running this job; submit it again later"
+RETRY_SECONDS = 1.0  # how often a job failure the full disk kept out of the store is retried
+
+
+class _Writer:
+    """A file seen by numpy as a plain stream: ``np.save`` then writes through ``write``, whose
+    short write raises ENOSPC, instead of ``ndarray.tofile``, whose short write raises an
+    OSError without an errno."""
+
+    def __init__(self, fh) -> None:
+        self.write = fh.write
 
 
 def _save_points(path: Path, points: np.ndarray) -> None:
     """``points : (N, 3) float64`` to .npy (no pickle), atomically and durably."""
     tmp = path.with_name(f".{path.name}.part")
-    with tmp.open("wb") as fh:
-        np.save(fh, np.ascontiguousarray(points, dtype=np.float64), allow_pickle=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with tmp.open("wb") as fh:
+            array = np.ascontiguousarray(points, dtype=np.float64)
+            np.save(_Writer(fh), array, allow_pickle=False)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 class _Cancelled(Exception):
@@ -73,6 +91,9 @@ class JobManager:
         self._futures: dict[str, Future] = {}
         self._cancelled: set[str] = set()
         self._stopping = threading.Event()
+        # job id → (code, message) of a failure the store could not record (disk full);
+        # shown by get() at once, written by record_unrecorded() once there is room
+        self._unrecorded: dict[str, tuple[str, str]] = {}
 
     def job_dir(self, job_id: str) -> Path:
         if not JOB_ID.match(job_id):  # ids reach here validated; this guards the path anyway
@@ -82,13 +103,24 @@ class JobManager:
     def result_path(self, job: Job) -> Path:
         return self.job_dir(job.id) / f"result.{SimplifyRequest.from_json(job.request).format}"
 
+    def get(self, job_id: str) -> Job | None:
+        """The job as a client sees it: its row, or ``failed`` when it failed and the full
+        disk has kept that out of the row so far."""
+        job = self.store.get(job_id)
+        failure = self._unrecorded.get(job_id)
+        if job is None or failure is None or job.status in ("done", "failed"):
+            return job
+        return dataclasses.replace(
+            job, status="failed", error_code=failure[0], error_message=failure[1]
+        )
+
     # ------------------------------------------------------------------ requests
 
     async def create(self, upload: UploadFile, req: SimplifyRequest) -> Job:
         """Store and parse the upload, then queue the job. Everything a client can get wrong
         is answered now (415, 413, 400, 422, or 429 when full), not as a failed job later."""
         ext = point_extension(upload.filename)
-        params = req.params(self.settings)
+        req.params(self.settings)  # parameter errors before the upload is stored
         self.pool.reserve()
         job_id = new_job_id()
         folder = self.job_dir(job_id)
@@ -98,7 +130,9 @@ class JobManager:
             await save_upload(upload, raw, self.settings.max_upload_bytes)
             parse = self.pool.prepare(compute.read_upload, raw, self.settings)
             points, read_s = await asyncio.wrap_future(parse)
-            params.target(len(points))
+            await asyncio.wrap_future(
+                self.pool.prepare(compute.check_points, points, req, self.settings)
+            )
             await asyncio.wrap_future(self.pool.prepare(_save_points, folder / INPUT, points))
             raw.unlink()
             self.store.create(job_id, req.to_json(), ext.lstrip("."), read_s)
@@ -108,12 +142,13 @@ class JobManager:
             raise
         self._submit(job_id)
         log.info("job queued", extra={"event": "job_queued", "job_id": job_id})
-        return self.store.get(job_id)
+        return self.get(job_id)
 
     def delete(self, job_id: str) -> bool:
         """Forget a job in any state; a running one stops at its next progress report."""
         if self.store.get(job_id) is None or not self.store.delete(job_id):
             return False
+        self._unrecorded.pop(job_id, None)
         self._cancelled.add(job_id)
         future = self._futures.get(job_id)
         if future is not None and future.cancel():
@@ -129,9 +164,55 @@ class JobManager:
         self._futures[job_id] = future
         future.add_done_callback(lambda _: self._futures.pop(job_id, None))
 
+    def _fail(self, job_id: str, code: str, message: str) -> None:
+        """Record a failure; on a full disk keep it for record_unrecorded() to write later
+        (a job whose failure cannot be written must not read ``running`` forever)."""
+        try:
+            self.store.fail(job_id, code, message, self.settings.job_ttl)
+        except Exception as exc:
+            if not is_disk_full(exc):
+                raise
+            self._unrecorded[job_id] = (code, message)
+            extra = {"event": "job_failed", "job_id": job_id, "error": "disk full"}
+            log.error(
+                "job failure not recorded yet: disk full; retried until there is room", extra=extra
+            )
+
+    def record_unrecorded(self) -> int:
+        """Write the failures that a full disk kept out of the store; returns how many are
+        still waiting."""
+        for job_id, (code, message) in list(self._unrecorded.items()):
+            try:
+                self.store.fail(job_id, code, message, self.settings.job_ttl)
+            except Exception as exc:
+                if not is_disk_full(exc):
+                    raise
+                break  # still full: the next round tries again
+            self._unrecorded.pop(job_id, None)
+            log.info("job failure recorded", extra={"event": "job_failed", "job_id": job_id})
+        return len(self._unrecorded)
+
+    async def record_forever(self) -> None:
+        while True:
+            await asyncio.sleep(RETRY_SECONDS)
+            if not self._unrecorded:
+                continue
+            try:
+                await asyncio.to_thread(self.record_unrecorded)
+            except Exception:  # a failed round must not end the loop; the next one retries
+                log.exception("recording job failures failed", extra={"event": "error"})
+
     def _run(self, job_id: str) -> None:
         """Worker thread: one job from queued to done or failed."""
-        if not self.store.start(job_id):
+        try:
+            started = self.store.start(job_id)
+        except Exception as exc:
+            if not is_disk_full(exc):
+                raise
+            log.error("disk full", extra={"event": "job_failed", "job_id": job_id})
+            self._fail(job_id, "insufficient_storage", DISK_FULL_JOB)
+            return
+        if not started:
             self._cancelled.discard(job_id)
             return
         job = self.store.get(job_id)
@@ -154,10 +235,11 @@ class JobManager:
         except _Cancelled:
             return
         except _Stopping:
-            self.store.requeue(job_id)
+            with contextlib.suppress(Exception):  # a row left running is interrupted at start
+                self.store.requeue(job_id)
             return
         except PcsnetError as exc:
-            self.store.fail(job_id, exc.code, str(exc), self.settings.job_ttl)
+            self._fail(job_id, exc.code, str(exc))
             extra = {"event": "job_failed", "job_id": job_id, "error": str(exc)}
             log.info("job failed", extra=extra)
         except Exception as exc:  # a bug: keep the trace in the log, a short reason in the job
@@ -168,9 +250,8 @@ class JobManager:
                 code, message = "insufficient_storage", DISK_FULL_JOB
             else:
                 log.exception("job crashed", extra={"event": "job_failed", "job_id": job_id})
-                reason = " ".join(str(exc).split())[:200] or type(exc).__name__
-                code, message = "internal", f"internal error: {reason}"
-            self.store.fail(job_id, code, message, self.settings.job_ttl)
+                code, message = "internal", f"internal error: {public_reason(exc)}"
+            self._fail(job_id, code, message)
         finally:
             self._cancelled.discard(job_id)
         with contextlib.suppress(OSError):  # the input is no longer needed once finished
@@ -215,10 +296,40 @@ class JobManager:
             self.pool.reserve(force=True)
             self._submit(job_id)
             log.info("job requeued", extra={"event": "job_requeued", "job_id": job_id})
-        known = self.store.all_ids()
-        for entry in self.root.iterdir():
-            if entry.name not in known:
+        self._unknown_folders(self.store.all_ids())
+
+    def _unknown_folders(self, known: set[str]) -> None:
+        """Job folders without a row: one with a result is kept (the database may be new or
+        emptied; the result is not served, an operator decides), one without (an upload cut
+        off by a stop, an input whose row is gone) is removed; both are logged."""
+        kept, removed = [], []
+        for entry in sorted(self.root.iterdir()):
+            if entry.name in known:
+                continue
+            if entry.is_dir() and any(p.name.startswith("result.") for p in entry.iterdir()):
+                kept.append(entry.name)
+                continue
+            removed.append(entry.name)
+            if entry.is_dir():
                 shutil.rmtree(entry, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    entry.unlink()
+        database = self.settings.database.name
+        if kept:
+            log.warning(
+                f"kept {len(kept)} job folders with results that the job database "
+                f"{database} does not know (a new or emptied database?); they are not served "
+                "or expired: move them back with their database, or delete them",
+                extra={"event": "job_folder_unknown", "count": len(kept), "job_ids": kept},
+            )
+        if removed:
+            log.warning(
+                f"removed {len(removed)} job folders without a result that the job database "
+                f"{database} does not know (uploads cut off by a stop, or inputs of jobs the "
+                "database lost)",
+                extra={"event": "job_folder_removed", "count": len(removed), "job_ids": removed},
+            )
 
     def sweep(self, now: float | None = None) -> int:
         """Delete expired jobs (rows, then files); returns how many."""

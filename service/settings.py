@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator
@@ -39,6 +40,12 @@ class Settings(BaseSettings):
     threads: int = Field(
         0, ge=0, description="onnxruntime intra-op threads per run (0: CPU cores / workers)"
     )
+    header_timeout: float = Field(
+        10.0, gt=0, description="seconds a client has to send a request's headers (408 after)"
+    )
+    max_connections: int = Field(
+        512, ge=1, description="open connections at most; a new one beyond is answered 503"
+    )
     api_key: SecretStr | None = None
     log_level: str = "info"
 
@@ -46,6 +53,19 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_key_is_none(cls, value: object) -> object:
         return None if value in ("", None) else value
+
+    @field_validator("api_key")
+    @classmethod
+    def _key_a_client_can_send(cls, value: SecretStr | None) -> SecretStr | None:
+        # a client sends it as "Authorization: Bearer <key>": a header carries ASCII, and the
+        # server strips what follows "Bearer ", so a key with spaces or other characters
+        # could never match (the key itself is never echoed)
+        if value is not None and not re.fullmatch(r"[\x21-\x7e]+", value.get_secret_value()):
+            raise ValueError(
+                "must be printable ASCII without spaces (clients send it in an Authorization "
+                "header; this key could never match)"
+            )
+        return value
 
     @property
     def database(self) -> Path:

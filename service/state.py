@@ -17,6 +17,7 @@ from pcsnet.errors import ModelError, PcsnetError
 from pcsnet.runtime import PatchModel, load_model
 from service.errors import ApiError
 from service.jobs import JobManager
+from service.lock import lock_data_dir
 from service.pool import WorkerPool
 from service.settings import Settings
 from service.store import JobStore
@@ -62,11 +63,15 @@ def load_service_model(settings: Settings) -> PatchModel:
 
 @contextlib.asynccontextmanager
 async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    try:  # before anything in the data dir is touched: it may be another server's
+        lock_data_dir(settings.data_dir)
+        store = JobStore(settings.database)
+    except PcsnetError as exc:  # one clear line (uvicorn adds its own trace)
+        log.error("cannot start", extra={"event": "start_error", "error": str(exc)})
+        raise
     uploads = settings.data_dir / "uploads"
     shutil.rmtree(uploads, ignore_errors=True)  # synchronous uploads never outlive a process
     uploads.mkdir()
-    store = JobStore(settings.database)
     pool = WorkerPool(settings.workers, settings.max_queue, settings.retry_after)
     state = ServiceState(settings, store, pool, JobManager(settings, store, pool))
     try:
@@ -80,9 +85,11 @@ async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
     state.jobs.sweep()
     app.state.service = state
     sweeper = asyncio.create_task(state.jobs.sweep_forever())
+    recorder = asyncio.create_task(state.jobs.record_forever())
     try:
         yield
     finally:
         sweeper.cancel()
+        recorder.cancel()
         await asyncio.to_thread(state.jobs.stop)
         store.close()

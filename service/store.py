@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from service.errors import StartError
+
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 STATUSES = ("queued", "running", "done", "failed")
 
@@ -93,14 +95,24 @@ class JobStore:
     """Thread-safe access to the jobs table (one connection, one lock; WAL journal)."""
 
     def __init__(self, path: Path) -> None:
+        """Open (or create) the database; StartError when it cannot be used."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
-        self._db.row_factory = sqlite3.Row
         self._lock = threading.Lock()
-        with self._lock:
+        try:
+            self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+            self._db.row_factory = sqlite3.Row
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.executescript(_SCHEMA)
+            self._db.execute("SELECT id, status, request, summary FROM jobs LIMIT 1").fetchall()
+        except sqlite3.DatabaseError as exc:  # not a database, malformed, unreadable, full
+            if hasattr(self, "_db"):
+                self._db.close()
+            reason = " ".join(str(exc).split())[:120]
+            raise StartError(
+                f"job database {path.name} cannot be used ({reason}): move it away to start "
+                "with an empty one (its jobs are then lost), or set PCSNET_DB_PATH"
+            ) from None
 
     def close(self) -> None:
         with self._lock:

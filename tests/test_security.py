@@ -22,6 +22,7 @@ KEY = "k3y-for-tests"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 LIMIT = 1_000_000  # max_upload_bytes of the server below
+SERVICE_DB_FILES = ("jobs.sqlite3", "jobs.sqlite3-wal", "jobs.sqlite3-shm")
 
 
 def assert_error(response: httpx.Response, status: int | tuple[int, ...], code: str | None = None):
@@ -264,7 +265,7 @@ def test_upload_names_never_reach_the_file_system(server, data_dir, cloud, route
     assert after - before <= {root / f"{data_dir.name}-server.log"}, after - before
     for p in data_dir.rglob("*"):  # only the service's own names inside the data dir
         rel = p.relative_to(data_dir).parts
-        assert rel[0] in ("jobs", "uploads", "jobs.sqlite3", "jobs.sqlite3-wal", "jobs.sqlite3-shm")
+        assert rel[0] in ("jobs", "uploads", "server.lock", *SERVICE_DB_FILES)
         if rel[0] == "jobs" and len(rel) > 1:
             assert JOB_ID.match(rel[1]) and (len(rel) == 2 or rel[2].startswith("result."))
     assert not list((data_dir / "uploads").iterdir())

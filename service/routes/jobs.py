@@ -19,7 +19,7 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
 def _job(state: ServiceState, job_id: str) -> Job:
-    job = state.store.get(job_id) if JOB_ID.match(job_id) else None
+    job = state.jobs.get(job_id) if JOB_ID.match(job_id) else None
     if job is None:
         raise ApiError(404, "not_found", f"no job {job_id[:64]!r} (unknown, deleted or expired)")
     return job

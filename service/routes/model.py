@@ -1,6 +1,7 @@
 """GET /v1/model: the model card — the ONNX file's metadata plus the markdown card beside it
 (``<model>.md``) when there is one — and ``modes``: for each of uniform and adaptive, whether
-it is available and the card of each file it runs on."""
+it is available and the card of each file it runs on. Machine paths (a training machine's
+data dir in the metadata, say) are made relative or cut to their last component."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends
 
 from service.errors import ApiError
+from service.redact import redact, redact_paths
 from service.state import ServiceState, get_state
 
 router = APIRouter(tags=["model"])
@@ -61,7 +63,7 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
             out["saliency_model"] = _file_card(settings.saliency_model, sal_meta)
         return out
     except Exception as err:  # an unreadable file is reported, not a 500
-        return {"available": False, "reason": f"unreadable: {str(err)[:200]}"}
+        return {"available": False, "reason": f"unreadable: {redact_paths(str(err))[:200]}"}
 
 
 @router.get("/model")
@@ -71,7 +73,7 @@ def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, 
         raise ApiError(503, "model_unavailable", f"model not loaded: {state.model_error}")
     stat = model.path.stat()
     card_path = model.path.with_suffix(".md")
-    return {
+    card = {
         "name": model.path.stem,
         "file": model.path.name,
         "size_bytes": stat.st_size,
@@ -92,3 +94,4 @@ def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, 
             "job_ttl_s": state.settings.job_ttl,
         },
     }
+    return redact(card)
