@@ -691,3 +691,77 @@ def test_real_mesh_counts_match_manifest():
     assert vertices.shape == (int(row["n_vertices"]), 3)
     assert faces.shape == (int(row["n_faces"]), 3)
     assert np.isfinite(vertices).all() and faces.min() >= 0 and faces.max() < len(vertices)
+
+
+# ---------------------------------------------------------------------- attributes
+
+
+def _attrs(n: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(7)
+    out = {c: rng.integers(0, 256, n).astype(np.uint8) for c in ("red", "green", "blue")}
+    out["intensity"] = rng.integers(0, 65535, n).astype(np.uint16)
+    out["classification"] = rng.integers(0, 20, n).astype(np.uint8)
+    out["gps_time"] = rng.uniform(0, 1e6, n)
+    out["scan_angle"] = rng.integers(-90, 90, n).astype(np.int16)
+    return out
+
+
+@pytest.mark.parametrize("ascii", [False, True])
+@pytest.mark.parametrize("fmt", ["ply", "pcd"])
+def test_points_attributes_round_trip(fmt, ascii):
+    if fmt == "pcd" and ascii:
+        pytest.skip("PCD is written binary")
+    points, normals = _cloud(50)
+    attrs = _attrs(50)
+    data = pio.points_to_bytes(points, fmt, normals=normals, attributes=attrs, ascii=ascii)
+    cloud = pio.read_points_bytes(data, f"a.{fmt}")
+    np.testing.assert_allclose(cloud.points, points, rtol=1e-6)
+    np.testing.assert_allclose(cloud.normals, normals, atol=1e-6)
+    assert set(cloud.attributes) == set(attrs)
+    for name, values in attrs.items():
+        np.testing.assert_array_equal(cloud.attributes[name], values, err_msg=name)
+        assert cloud.attributes[name].dtype == values.dtype, name
+
+
+def test_mesh_vertex_colours_and_normals():
+    vertices, faces = _cube()
+    normals = (vertices - 0.5) / np.linalg.norm(vertices - 0.5, axis=1)[:, None]
+    rgb = {c: np.arange(8, dtype=np.uint16) * 8000 for c in ("red", "green", "blue")}  # 16-bit
+    data = pio.mesh_to_bytes(vertices, faces, "ply", normals=normals, attributes=rgb)
+    cloud = pio.read_points_bytes(data, "m.ply")
+    assert cloud.attributes["red"].dtype == np.uint8  # PLY colour is 8-bit
+    np.testing.assert_array_equal(cloud.attributes["red"], np.round(rgb["red"] / 257))
+    np.testing.assert_array_equal(pio.read_mesh_bytes(data, "m.ply")[1], faces)
+    obj = pio.mesh_to_bytes(vertices, faces, "obj", normals=normals, attributes=rgb).decode()
+    assert obj.count("\nvn ") == 8 and "f 1//1" in obj
+    np.testing.assert_array_equal(pio.read_mesh_bytes(obj.encode(), "m.obj")[1], faces)
+    assert pio.attribute_support("obj", ["red", "green", "blue", "intensity", "normals"],
+                                 mesh=True) == ["red", "green", "blue", "normals"]  # fmt: skip
+    assert pio.attribute_support("xyz", ["red", "normals"]) == ["normals"]
+
+
+def test_attributes_are_validated():
+    points, _ = _cloud(5)
+    _raises(ParameterError, pio.points_to_bytes, points, "ply", attributes={"a": np.zeros(4)})
+    _raises(ParameterError, pio.points_to_bytes, points, "ply", attributes={"a": ["x"] * 5})
+
+
+def test_nonfinite_rows_drop_their_attributes(tmp_path):
+    points, _ = _cloud(6)
+    points[2, 1] = np.nan
+    table = np.empty(6, [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("intensity", "<u2")])
+    table["x"], table["y"], table["z"] = points.T
+    table["intensity"] = np.arange(6)
+    head = "ply\nformat binary_little_endian 1.0\nelement vertex 6\n"
+    head += "property double x\nproperty double y\nproperty double z\nproperty ushort intensity\n"
+    (tmp_path / "n.ply").write_bytes((head + "end_header\n").encode() + table.tobytes())
+    cloud = pio.read_points(tmp_path / "n.ply")
+    np.testing.assert_array_equal(cloud.attributes["intensity"], [0, 1, 3, 4, 5])
+
+
+def test_las_write_errors_are_one_line():
+    pytest.importorskip("laspy")
+    points, _ = _cloud(5)
+    far = points.copy()
+    far[0] = 1e300
+    _raises(ParameterError, pio.points_to_bytes, far, "las")

@@ -144,7 +144,8 @@ def _encode_las(
         header = laspy.LasHeader(version="1.4", point_format=7 if colour else 6)
         header.scales, header.offsets = _scale_offset(points)
     dims = set(header.point_format.dimension_names)
-    extra = dict(attributes)
+    # LAS names extra-bytes fields in at most 32 bytes
+    extra = {(k if k in dims else k[:32]): v for k, v in attributes.items()}
     if normals is not None:
         extra |= {k: normals[:, i].astype(np.float32) for i, k in enumerate(_NORMALS)}
     new = [
@@ -152,6 +153,17 @@ def _encode_las(
         for name, values in extra.items()
         if name not in dims
     ]
+    try:
+        _fill_las(laspy, header, new, extra, points, fh, compress, evlrs)
+    except PcsnetError:
+        raise
+    except (laspy.errors.LaspyException, ValueError, TypeError, OverflowError) as exc:
+        raise ParameterError(f"cannot write LAS ({_one_line(exc)})") from exc
+
+
+def _fill_las(laspy, header, new, extra, points, fh, compress, evlrs) -> None:
+    """Add the extra-bytes fields, set coordinates and fields (cast and clipped to each
+    field's type), write."""
     if new:
         header.add_extra_dims(new)
     las = laspy.LasData(header)
