@@ -464,6 +464,7 @@ def run_bench(args) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     sections = []
+    rows, srows = None, None  # plotted next to the tables at the end
     if getattr(args, "rows", None):
         rows = load_rows([Path(r) for r in args.rows])
         methods = args.methods or list(dict.fromkeys(r["method"] for r in rows))
@@ -509,4 +510,7 @@ def run_bench(args) -> None:
     text = "\n".join(sections) + "\n"
     target = out / f"bench-{args.split}.md"
     target.write_text(text)
+    from pcsnet.plots import write_bench_plots
+
+    write_bench_plots(out, args.split, rows, srows, methods, log=log)
     print(text)
