@@ -194,6 +194,7 @@ def test_cli_round_trip(service_model, tmp_path, capsys, version, point_format, 
     assert len(las.points) == 400 and str(las.header.version) == version
     np.testing.assert_array_equal(las.header.offsets, [500000.0, 4000000.0, 100.0])
     assert any(v.record_id == 2112 for v in las.header.vlrs)
+    assert [e.record_id for e in las.evlrs or []] == ([2112] if version == "1.4" else [])
     assert set(np.unique(las.classification)) <= {2, 6}
     assert "attributes kept: intensity, classification" in err
     vertices = pio.read_points(mesh)
@@ -210,10 +211,10 @@ def test_cli_bad_las_is_one_line(tmp_path, capsys):
     assert str(tmp_path) not in err and not (tmp_path / "o.las").exists()
 
 
-@pytest.mark.parametrize(("version", "ext"), [("1.2", "las"), ("1.4", "laz")])
+@pytest.mark.parametrize(("version", "ext"), [("1.2", "las"), ("1.3", "las"), ("1.4", "laz")])
 def test_service_round_trip(live_server, version, ext):
     data = las_bytes(
-        version, 3 if version == "1.2" else 7, evlr=version == "1.4", compress=ext == "laz"
+        version, {"1.2": 3, "1.3": 5}.get(version, 7), evlr=version == "1.4", compress=ext == "laz"
     )
     with httpx.Client(base_url=live_server.url, timeout=120) as client:
         r = client.post(
