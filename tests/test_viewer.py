@@ -19,7 +19,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from pcsnet.io import write_points
+from pcsnet.io import read_mesh, read_points, write_points
 from pcsnet.sampling import spacing_cv
 from service.errors import install_error_handlers
 from service.routes.viewer import VIEWER_DIR, make_router
@@ -171,7 +171,7 @@ def test_viewer_in_headless_chromium(start_server, torus, tmp_path: Path) -> Non
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page = browser.new_page(viewport={"width": 1400, "height": 1060})
             page.on("request", lambda req: requests.append(req.url))
             page.on("pageerror", lambda err: problems.append(f"page error: {err}"))
             page.on(
@@ -224,9 +224,56 @@ def test_viewer_in_headless_chromium(start_server, torus, tmp_path: Path) -> Non
             assert hidden < 0.001, f"hidden layers still drawn: {hidden:.4f}"
             for layer in ("input", "output", "mesh"):
                 page.check(f"#show-{layer}")
+
+            # orbit (drag) and zoom (wheel) move the camera
+            def camera() -> np.ndarray:
+                js = "window.pcsnetViewer.camera.position.toArray()"
+                return np.array(page.evaluate(js))
+
+            start = camera()
+            box = page.locator("#view").bounding_box()
+            centre = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.move(*centre)
+            page.mouse.down()
+            page.mouse.move(centre[0] + 160, centre[1] + 40, steps=8)
+            page.mouse.up()
+            orbited = camera()
+            assert np.linalg.norm(orbited - start) > 0.05
+            assert np.linalg.norm(orbited) == pytest.approx(np.linalg.norm(start), rel=1e-3)
+            page.mouse.wheel(0, -600)
+            page.wait_for_timeout(200)
+            assert np.linalg.norm(camera()) < 0.95 * np.linalg.norm(orbited)
+            page.click("#reset-view")
+
+            # saliency colouring redraws the output points
+            page.select_option("#colour", "saliency")
+            assert "saliency" in page.text_content("#legend")
+            assert _changed_fraction(_canvas_png(page)) > 0.03
+
+            # the download buttons give the result files
+            links = page.locator("#downloads a")
+            saved = []
+            for i in range(2):
+                with page.expect_download() as got:
+                    links.nth(i).click()
+                saved.append(tmp_path / got.value.suggested_filename)
+                got.value.save_as(saved[-1])
+            assert [p.name for p in saved] == ["torus-points.ply", "torus-mesh.ply"]
+            assert len(read_points(saved[0]).points) == n_output
+            _, faces = read_mesh(saved[1])
+            assert f"{len(faces):,}" == page.text_content("#n-faces")
+            page.select_option("#colour", "spacing")
             page.uncheck("#show-input")  # the picture in docs/: output points on the mesh edges
             page.check("#show-edges")
+            page.evaluate("document.querySelector('aside').scrollTop = 0")
             page.screenshot(path=str(ROOT / "docs" / "viewer.png"))
+
+            # a refused request is one readable line on the page
+            page.fill("#points", "40000")
+            page.click("#run")
+            page.wait_for_selector('body[data-status="failed"]', timeout=60_000)
+            assert "at most 30000" in page.text_content("#message")
+            problems[:] = [p for p in problems if "status of 422" not in p]
         finally:
             browser.close()
 

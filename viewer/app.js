@@ -127,10 +127,20 @@ async function simplify(event) {
 // ---------------------------------------------------------------------------- 3D view
 
 const canvas = $("view");
-// preserveDrawingBuffer keeps the last frame readable (screenshots, pixel checks)
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(window.devicePixelRatio);
-renderer.setClearColor(0xf4f5f7);
+const renderer = makeRenderer();
+
+function makeRenderer() {
+  try {
+    // preserveDrawingBuffer keeps the last frame readable (screenshots, pixel checks)
+    const r = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+    r.setPixelRatio(window.devicePixelRatio);
+    r.setClearColor(0xf4f5f7);
+    return r;
+  } catch (err) {
+    $("empty").textContent = "This browser has no WebGL: no 3D view, but the jobs, numbers and downloads work.";
+    return null;
+  }
+}
 const scene = new THREE.Scene();
 const camera = new THREE.PerspectiveCamera(40, 1, 0.001, 1000);
 camera.up.set(0, 0, 1); // scans are mostly z-up
@@ -158,6 +168,7 @@ function discTexture(size = 32) {
 let radius = 1;
 
 function render() {
+  if (!renderer) return;
   const { clientWidth: w, clientHeight: h } = canvas;
   if (canvas.width !== Math.floor(w * renderer.getPixelRatio()) || canvas.height !== Math.floor(h * renderer.getPixelRatio())) {
     renderer.setSize(w, h, false);
@@ -315,9 +326,11 @@ function showNumbers(pointsJob, meshJob) {
   $("n-faces").textContent = fmt(meshJob?.result.faces);
   $("cv-output").textContent = state.output.cv.toFixed(3);
   $("cv-input").textContent = state.input?.cv != null ? state.input.cv.toFixed(3) : "–";
-  const timings = (meshJob ?? pointsJob).result.timings ?? {};
+  const { total, ...stages } = (meshJob ?? pointsJob).result.timings ?? {};
+  const rows = Object.entries(stages);
+  if (total != null) rows.push(["pipeline total", total]); // the core's stages, not read/encode
   $("timings").replaceChildren(
-    ...Object.entries(timings).map(([stage, s]) => {
+    ...rows.map(([stage, s]) => {
       const tr = document.createElement("tr");
       tr.innerHTML = "<th></th><td></td>";
       tr.firstChild.textContent = stage;
@@ -364,7 +377,7 @@ function showResult(points, mesh) {
   if (mesh) links.push(downloadLink("mesh (PLY)", mesh.bytes, `${stem}-mesh.ply`));
   $("downloads").replaceChildren(...links);
   showNumbers(points.job, mesh?.job);
-  $("empty").hidden = true;
+  $("empty").hidden = renderer !== null;
   redraw();
   resetView();
 }
@@ -393,7 +406,7 @@ async function chooseFile(file) {
     const measured = n <= MAX_INPUT_MEASURED ? measure(recentre(parsed.positions)) : null;
     state.input = { n, drawn, cv: measured?.cv ?? null, meanSpacing: measured?.meanSpacing };
     $("file-name").textContent += ` · ${fmt(n)} points`;
-    $("empty").hidden = true;
+    $("empty").hidden = renderer !== null;
   }
   redraw();
   resetView();
@@ -452,4 +465,4 @@ $("reset-view").addEventListener("click", resetView);
 
 resetView();
 loadModelCard();
-window.pcsnetViewer = { state, render }; // for tests and the console
+window.pcsnetViewer = { state, render, camera, controls }; // for tests and the console
