@@ -82,6 +82,7 @@ export function knn(grid, i, k) {
 /** Nearest-neighbour distance of every point (Float32Array). */
 export function nearestSpacing(grid) {
   const out = new Float32Array(grid.n);
+  if (grid.n < 2) return out;
   for (let i = 0; i < grid.n; i++) out[i] = Math.sqrt(knn(grid, i, 1).dist2[0]);
   return out;
 }

@@ -1,8 +1,9 @@
 """The viewer page: GET / (``viewer/index.html``), its own script and style under
 ``/viewer/``, and three.js from ``viewer/node_modules/three`` under ``/viewer/three/`` (the
 page's import map points there, so it loads nothing from another origin). The page uses only
-the /v1 API. Without ``npm ci --prefix viewer`` these routes answer 503 with one line that
-says so."""
+the /v1 API. Like /healthz these routes need no API key (the page holds no data; the user
+types the key into it for the /v1 calls). Without ``npm ci --prefix viewer`` they answer 503
+with one line that says so."""
 
 from __future__ import annotations
 
@@ -22,7 +23,9 @@ PAGE_FILES = {
 }
 # the parts of the three package the page imports (three.module.js imports three.core.js)
 THREE_PARTS = ("build", "examples/jsm")
-NOT_BUILT = "the viewer's JavaScript is not installed: run `npm ci --prefix viewer` and restart"
+# the page and its scripts change with the checkout: browsers revalidate them
+_NO_CACHE = {"Cache-Control": "no-cache"}
+NOT_BUILT = "the viewer's JavaScript is not installed: run `npm ci --prefix viewer`"
 
 
 def make_router(root: Path = VIEWER_DIR) -> APIRouter:
@@ -57,8 +60,5 @@ def make_router(root: Path = VIEWER_DIR) -> APIRouter:
 
     return router
 
-
-# the page and its script change with the checkout: always revalidate
-_NO_CACHE = {"Cache-Control": "no-cache"}
 
 router = make_router()
