@@ -239,7 +239,7 @@ def tie_aware_parity(
     with torch.no_grad():
         own = [t.numpy() for t in forward(xt)]
     replay_err = max(float(np.abs(g - w).max()) for g, w in zip(outputs, replayed, strict=True))
-    report = ParityReport(replay_err, 0.0, rep.reports, len(x), atol, tie_rtol)
+    report = ParityReport(replay_err, 0.0, rep.reports, len(x), atol=atol, tie_rtol=tie_rtol)
     flipped = sorted(report.flipped_patches)
     clean = [b for b in range(len(x)) if b not in report.flipped_patches]
     for rows, attr in ((clean, "own_max_abs"), (flipped, "flipped_max_abs")):
