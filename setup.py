@@ -17,6 +17,7 @@ from pathlib import Path
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
+from setuptools.command.build_py import build_py
 
 EXT_NAME = "pcsnet._co3ne"
 SOURCE = "pcsnet/_co3ne/co3ne_module.cpp"
@@ -129,4 +130,45 @@ def co3ne_extension() -> list[Extension]:
     ]
 
 
-setup(ext_modules=co3ne_extension(), cmdclass={"build_ext": OptionalBuildExt})
+class BuildPyWithModels(build_py):
+    """build_py that also copies the shipped models (pcsnet.models.SHIPPED) from models/ into
+    the built package as pcsnet/_models, so that a wheel or a non-editable install finds
+    them; an editable install reads models/ itself."""
+
+    def run(self) -> None:
+        super().run()
+        import shutil
+
+        here = Path(__file__).resolve().parent
+        names = _shipped_names(here / "pcsnet" / "models.py")
+        target = Path(self.build_lib) / "pcsnet" / "_models"
+        target.mkdir(parents=True, exist_ok=True)
+        for name in names:
+            source = here / "models" / name
+            if source.is_file():
+                shutil.copy2(source, target / name)
+            else:
+                _warn_models(f"models/{name} is missing; the install will not carry it")
+
+
+def _shipped_names(models_py: Path) -> list[str]:
+    """SHIPPED of pcsnet/models.py, read without importing the package."""
+    import ast
+
+    tree = ast.parse(models_py.read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+            isinstance(t, ast.Name) and t.id == "SHIPPED" for t in node.targets
+        ):
+            return list(ast.literal_eval(node.value))
+    raise RuntimeError("pcsnet/models.py defines no SHIPPED")
+
+
+def _warn_models(message: str) -> None:
+    print(f"WARNING: {message}", file=sys.stderr)
+
+
+setup(
+    ext_modules=co3ne_extension(),
+    cmdclass={"build_ext": OptionalBuildExt, "build_py": BuildPyWithModels},
+)

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import ModelError
+from pcsnet.models import shipped_model
 from pcsnet.patches import (
     extract_patches,
     fps_seeds,
@@ -54,8 +55,7 @@ RADIUS_LAW = {
     "version": 1,
 }
 
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-DEFAULT_SALIENCY_MODEL = MODELS_DIR / "pcsnet-saliency.onnx"
+DEFAULT_SALIENCY_MODEL = shipped_model("pcsnet-saliency.onnx")
 SALIENCY_BATCH = 32  # patches per onnxruntime call: the (B, n, n) kNN matrix stays ~70 MB
 DEFAULT_SALIENCY_PATCHES = 235  # the training patch scale when a model does not record it
 

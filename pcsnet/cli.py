@@ -21,8 +21,15 @@ POINT_OUTPUTS = (".ply", ".xyz", ".pcd", ".las", ".laz")
 MESH_OUTPUTS = (".ply", ".obj")
 
 
+def _version() -> str:
+    from pcsnet import __version__
+
+    return __version__
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pcsnet", description="PCS-Net point-cloud simplification")
+    p.add_argument("--version", action="version", version=f"pcsnet {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simplify", help="simplify a point cloud (and mesh it)")

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from pcsnet.errors import DependencyError, ModelError
+from pcsnet.models import models_dir
 from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+MODELS_DIR = models_dir()
 # PCSNET_MODEL_PATH points an installed copy (e.g. a container) at its model
 DEFAULT_MODEL = Path(os.environ.get("PCSNET_MODEL_PATH") or MODELS_DIR / "pcsnet-uniform.onnx")
 
