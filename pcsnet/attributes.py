@@ -67,21 +67,39 @@ class AttributeMap:
                 raise ParameterError(f"attribute {name!r} must be ({n},), got {values.shape}")
         if normals is not None and np.asarray(normals).shape != (n, 3):
             raise ParameterError(f"normals must be ({n}, 3), got {np.asarray(normals).shape}")
-        self.source, self.attributes = source, attrs
+        self.attributes = attrs
         self.normals = None if normals is None else np.asarray(normals, dtype=np.float32)
-        self.tree = cKDTree(source)
-        self.centre = source.mean(axis=0)
-        spread, axes = np.linalg.eigh(np.cov((source - self.centre).T) if n > 3 else np.eye(3))
+        # lookups run in a frame set by the bulk of the cloud (median centre, 95th-percentile
+        # extent), clipped so that squared distances stay finite at any input scale
+        self.origin = np.median(source, axis=0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            radius = np.abs(source - self.origin).max(axis=1)  # no squares: no overflow
+        finite = radius[np.isfinite(radius)]
+        extent = float(np.percentile(finite, 95)) if len(finite) else 1.0
+        self.extent = extent if np.isfinite(extent) and extent > 0 else 1.0
+        self.source = self._frame(source)
+        self.tree = cKDTree(self.source)
+        bulk = self.source[np.abs(self.source).max(axis=1) <= 1.0]
+        bulk = bulk if len(bulk) > 3 else self.source
+        self.centre = bulk.mean(axis=0)
+        spread, axes = np.linalg.eigh(
+            np.cov((bulk - self.centre).T) if len(bulk) > 3 else np.eye(3)
+        )
         self.up = None
         if spread[-1] > 0 and np.sqrt(max(spread[0], 0) / spread[-1]) < FLAT_RATIO:
             up = axes[:, 0]
             self.up = up if up[np.argmax(np.abs(up))] > 0 else -up  # e.g. +z for a terrain tile
+
+    def _frame(self, points: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.clip((points - self.origin) / self.extent, -1e100, 1e100)
 
     def at(self, points: np.ndarray, workers: int = -1) -> Carried:
         """Attributes at ``points : (M, 3)``: nearest input point's fields, oriented normals."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ParameterError(f"points must be (M, 3), got {pts.shape}")
+        pts = self._frame(pts)
         k = min(NORMAL_NEIGHBOURS, len(self.source))
         if self.normals is not None:
             nearest = self.tree.query(pts, k=1, workers=workers)[1]

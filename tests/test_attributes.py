@@ -213,3 +213,14 @@ def test_service_carries_and_drops(live_server, coloured_ply):
         r = client.post("/v1/simplify", files=files, data={"points": "300", "format": "pcd"})
         assert r.status_code == 200, r.text
         assert len(pio.read_points_bytes(r.content, "o.pcd")) == 300
+
+
+@pytest.mark.parametrize("scale", [1e-200, 1.0, 1e200])
+def test_lookup_survives_any_scale_and_a_far_outlier(scale):
+    """Squared distances of 1e200-scaled or ±1e300 coordinates overflow: the lookup runs in
+    a frame set by the bulk of the cloud, clipped, so every output gets a unit normal."""
+    pts = np.r_[_sphere(3000) * scale, [[1e300, -1e300, 0.0]]]
+    carried = AttributeMap(pts, {"i": np.arange(3001)}).at(pts[:500])
+    np.testing.assert_array_equal(carried.attributes["i"], np.arange(500))
+    np.testing.assert_allclose(np.linalg.norm(carried.normals, axis=1), 1, atol=1e-4)
+    assert np.all(np.einsum("ij,ij->i", carried.normals, pts[:500] / scale) > 0.9)
