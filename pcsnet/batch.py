@@ -246,6 +246,8 @@ def run_batch(
     params.check()
     record = params_record(params)
     t = time.perf_counter()
+    ray = require_ray()
+    owned = not ray.is_initialized()  # a caller's Ray stays up; one started here stops here
     ray = connect(address, num_cpus)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(process_file)
@@ -272,7 +274,8 @@ def run_batch(
                     progress(entry)
         cpus = cluster_cpus(ray)
     finally:
-        ray.shutdown()  # stops a local Ray; on a cluster only this driver disconnects
+        if owned:
+            ray.shutdown()  # stops a local Ray; on a cluster only this driver disconnects
     report = summarize([e for e in entries if e is not None], time.perf_counter() - t)
     report.update(cluster_cpus=cpus, address="local" if not address else "cluster", params=record)
     if report_path is not None:
@@ -305,3 +308,105 @@ def summary_line(report: dict[str, Any], report_path: str | os.PathLike[str]) ->
         f"{report['failed']} failed in {report['seconds']:.1f} s "
         f"({report['files_per_minute']:.1f} files/min) → {report_path}"
     )
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(b) -> None:
+    """The ``pcsnet batch`` arguments on the argparse (sub)parser ``b``."""
+    b.add_argument("inputs", nargs="+", help="input clouds (any format pcsnet simplify reads)")
+    b.add_argument("-o", "--out-dir", required=True, help="folder for outputs and the report")
+    size = b.add_mutually_exclusive_group()
+    size.add_argument("--points", type=int, help="output points M of every file")
+    size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
+    b.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    b.add_argument("--format", choices=["ply", "xyz", "pcd", "las", "laz"], default="ply")
+    b.add_argument("--mesh", choices=["ply", "obj"], help="also write <stem>-mesh.<ext>")
+    b.add_argument("--model", help="ONNX model (default: the shipped uniform model)")
+    b.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address (default $RAY_ADDRESS; none: a local Ray on this machine)",
+    )
+    b.add_argument("--num-cpus", type=int, default=0, help="local Ray's cores (0: all)")
+    b.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
+    b.add_argument("--attributes", choices=["keep", "drop"], default="keep")
+    b.add_argument(
+        "--tile-threshold",
+        type=int,
+        default=TILE_THRESHOLD,
+        help="inputs with more points are simplified as spatial tiles",
+    )
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def cmd_batch(args) -> int:
+    """Run ``pcsnet batch``; exit code 0 when no file failed, 1 otherwise."""
+    import sys
+
+    if not 0 <= args.seed < 2**32:
+        raise ParameterError(f"--seed must be in [0, 2^32 - 1], got {args.seed}")
+    if args.points is not None and args.points < 1:
+        raise ParameterError(f"--points must be at least 1, got {args.points}")
+    if args.ratio is not None and not 0 < args.ratio < 1:
+        raise ParameterError(f"--ratio must be in (0, 1), got {args.ratio}")
+    if args.num_cpus < 0:
+        raise ParameterError(f"--num-cpus must be 0 (all) or more, got {args.num_cpus}")
+    if args.tile_threshold < 1:
+        raise ParameterError(f"--tile-threshold must be at least 1, got {args.tile_threshold}")
+    ratio = args.ratio if args.points is None else None
+    if args.points is None and ratio is None:
+        ratio = 0.1
+    params = SimplifyParams(
+        points=args.points,
+        ratio=ratio,
+        mode=args.mode,
+        mesh=args.mesh is not None,
+        model=str(Path(args.model).resolve()) if args.model else None,
+        relax=args.relax,
+        seed=args.seed,
+        threads=1,  # one core per task: Ray runs one task per core
+    )
+    params.check()
+    items = plan(args.inputs, args.out_dir, args.format, args.mesh)
+    items = [
+        BatchItem(i.source.resolve(), i.output.resolve(), i.mesh and i.mesh.resolve())
+        for i in items
+    ]
+    report_path = Path(args.out_dir) / REPORT_NAME
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(items), file=sys.stderr, unit="file", desc="batch")
+
+    def progress(entry: dict[str, Any]) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{entry['input']}: {entry['status']}")
+        if entry["status"] == "failed":
+            print(f"pcsnet: {entry['input']}: failed: {entry['error']}", file=sys.stderr)
+
+    try:
+        report = run_batch(
+            items,
+            params,
+            address=args.address,
+            num_cpus=args.num_cpus or None,
+            attributes=args.attributes,
+            max_points=args.max_points,
+            tile_threshold=args.tile_threshold,
+            report_path=report_path,
+            progress=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.json:
+        print(json.dumps(report, indent=1))
+    print(summary_line(report, report_path))
+    return 1 if report["failed"] else 0

@@ -114,6 +114,10 @@ def _parser() -> argparse.ArgumentParser:
         help="build the quality table from saved bench-quality-*.json rows (several runs of the "
         "same split merged) instead of running it",
     )
+
+    from pcsnet.batch import add_arguments as add_batch_arguments
+
+    add_batch_arguments(sub.add_parser("batch", help="simplify many files as Ray tasks"))
     return p
 
 
@@ -285,9 +289,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from pcsnet.batch import cmd_batch as run
+
+    return run(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"simplify": cmd_simplify, "serve": cmd_serve, "bench": cmd_bench}
+    handlers = {
+        "simplify": cmd_simplify,
+        "serve": cmd_serve,
+        "bench": cmd_bench,
+        "batch": cmd_batch,
+    }
     try:
         return handlers[args.command](args)
     except PcsnetError as err:
