@@ -524,11 +524,11 @@ def slow_headers(
         refused = sum(1 for s in states if s is not None and s.startswith(b"HTTP/1.1 503"))
         assert refused == max(0, connections - max_connections), (refused, connections)
         deadline = t0 + header_timeout + 10
-        while time.monotonic() < deadline:
-            states = [_closed_or_answer(s) for s in socks]
-            if all(s is not None for s in states):
-                break
-            time.sleep(0.2)
+        while time.monotonic() < deadline and any(s is None for s in states):
+            time.sleep(0.2)  # a socket read to its end once reads b"" after: keep what it sent
+            states = [
+                _closed_or_answer(k) if s is None else s for k, s in zip(socks, states, strict=True)
+            ]
         closed_after = time.monotonic() - t0
         still_open = sum(1 for s in states if s is None)
         timed_out = sum(1 for s in states if s is not None and s.startswith(b"HTTP/1.1 408"))
