@@ -1,0 +1,143 @@
+"""``pcsnet batch``: the per-file task without Ray, then a real local Ray (one ``ray.init``
+for the module) running a few files through the CLI, with a bad file, resume and a
+parameter change."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pcsnet.batch import (
+    REPORT_NAME,
+    BatchItem,
+    file_sha256,
+    one_line,
+    params_record,
+    plan,
+    process_file,
+    summarize,
+)
+from pcsnet.cli import main
+from pcsnet.errors import ParameterError
+from pcsnet.io import read_points, write_points
+from pcsnet.pipeline import SimplifyParams
+
+PARAMS = SimplifyParams(points=150, relax=5, threads=1)
+
+
+def _clouds(folder: Path, torus, count: int = 3, n: int = 1500) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(count):
+        path = folder / f"torus{i}.ply"
+        write_points(path, torus(n, seed=i))
+        paths.append(path)
+    return paths
+
+
+def _bad(folder: Path) -> Path:
+    path = folder / "broken.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    return path
+
+
+def test_plan_names_outputs_and_refuses_collisions(tmp_path: Path) -> None:
+    items = plan(["a/x.las", "b/y.ply"], tmp_path, "ply", "obj")
+    assert [i.output.name for i in items] == ["x.ply", "y.ply"]
+    assert items[0].mesh == tmp_path / "x-mesh.obj"
+    assert items[0].sidecar.name == "x.ply.json"
+    with pytest.raises(ParameterError, match="both write x.ply"):
+        plan(["a/x.las", "b/x.ply"], tmp_path)
+
+
+def test_process_file_done_then_skipped_then_redone(tmp_path: Path, torus) -> None:
+    (source,) = _clouds(tmp_path / "in", torus, count=1)
+    item = BatchItem(source, tmp_path / "out" / "torus0.ply")
+    record = params_record(PARAMS)
+    first = process_file(item, record)
+    assert first["status"] == "done", first
+    assert first["points_out"] == 150 and len(read_points(item.output).points) == 150
+    side = json.loads(item.sidecar.read_text())
+    assert side["input_sha256"] == file_sha256(source) and side["params"] == record
+    assert process_file(item, record)["status"] == "skipped"
+    # other parameters, or other input bytes, run again
+    assert process_file(item, params_record(SimplifyParams(points=120, relax=5)))["status"] == (
+        "done"
+    )
+    write_points(source, torus(1500, seed=9))
+    assert process_file(item, params_record(SimplifyParams(points=120, relax=5)))["status"] == (
+        "done"
+    )
+
+
+def test_bad_file_is_an_entry_not_an_exception(tmp_path: Path) -> None:
+    item = BatchItem(_bad(tmp_path), tmp_path / "out" / "broken.ply")
+    entry = process_file(item, params_record(PARAMS))
+    assert entry["status"] == "failed"
+    assert "vertex" in entry["error"] and "\n" not in entry["error"]
+    assert str(tmp_path) not in entry["error"]
+    missing = process_file(BatchItem(tmp_path / "gone.ply", tmp_path / "o.ply"), {})
+    assert missing["status"] == "failed" and str(tmp_path) not in missing["error"]
+
+
+def test_one_line_drops_machine_paths() -> None:
+    err = FileNotFoundError(2, "No such file or directory", "/some/secret/dir/scan.las")
+    assert one_line(err) == "No such file or directory: scan.las"
+    assert one_line(RuntimeError("first\nsecond")) == "RuntimeError: first"
+
+
+def test_summarize_counts_and_rate() -> None:
+    files = [{"status": "done"}, {"status": "skipped"}, {"status": "failed"}, {"status": "done"}]
+    report = summarize(files, 30.0)
+    assert (report["done"], report["skipped"], report["failed"]) == (2, 1, 1)
+    assert report["files_per_minute"] == 4.0
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the module: 2 CPUs, a small object store, no dashboard."""
+    ray = pytest.importorskip("ray")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(
+        num_cpus=2,
+        object_store_memory=100 * 2**20,
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=False,
+    )
+    yield ray
+    ray.shutdown()
+
+
+def test_batch_on_local_ray(tmp_path: Path, torus, local_ray, capsys) -> None:
+    sources = _clouds(tmp_path / "in", torus)
+    bad = _bad(tmp_path / "in")
+    out = tmp_path / "out"
+    args = ["batch", *map(str, [*sources, bad]), "-o", str(out), "--points", "150"]
+    args += ["--relax", "5", "--quiet"]
+    assert main(args) == 1  # one file failed; the others were still done
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("batch: 4 files: 3 done, 0 skipped, 1 failed")
+    report = json.loads((out / REPORT_NAME).read_text())
+    assert [e["input"] for e in report["files"]] == [p.name for p in [*sources, bad]]
+    assert [e["status"] for e in report["files"]] == ["done"] * 3 + ["failed"]
+    assert "vertex" in report["files"][3]["error"]
+    assert report["cluster_cpus"] == 2 and report["address"] == "local"
+    for source in sources:
+        assert len(read_points(out / source.with_suffix(".ply").name).points) == 150
+    # the same simplify as in this process: identical points for the same seed
+    here = tmp_path / "here"
+    entry = process_file(BatchItem(sources[0], here / "torus0.ply"), report["params"])
+    assert entry["status"] == "done"
+    np.testing.assert_array_equal(
+        read_points(here / "torus0.ply").points, read_points(out / "torus0.ply").points
+    )
+    # resume: the finished files are skipped
+    assert main(args) == 1
+    report = json.loads((out / REPORT_NAME).read_text())
+    assert [e["status"] for e in report["files"]] == ["skipped"] * 3 + ["failed"]
+    assert main(["batch", *map(str, sources), "-o", str(out), "--points", "150", "--quiet"]) == 0
