@@ -1,6 +1,7 @@
 """The viewer page: its routes in process, its JavaScript against slow twins (node), and the
 whole page in headless Chromium (the system's package, driven by Playwright) against a live
-server: upload a torus, wait for "done", check the counts, the canvas and the network."""
+server: upload a torus, wait for "done", check the counts, the canvas and the network (every
+request of the page goes to 127.0.0.1; the browser's proxy refuses and records the rest)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import json
 import os
 import re
 import shutil
+import socketserver
 import subprocess
+import threading
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -27,7 +30,9 @@ from service.routes.viewer import VIEWER_DIR, make_router
 ROOT = Path(__file__).resolve().parents[1]
 BUILT = (VIEWER_DIR / "node_modules" / "three" / "build" / "three.module.js").is_file()
 NOT_BUILT = "viewer/node_modules missing: run `npm ci --prefix viewer`"
-CHROMIUM = os.environ.get("PCSNET_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+# Debian's package: the browser itself, not /usr/bin/chromium, whose launcher adds Google API
+# keys and remote extension updates (requests to Google that are the launcher's, not the page's)
+CHROMIUM = os.environ.get("PCSNET_CHROMIUM") or "/usr/lib/chromium/chromium"
 # headless Chromium without a GPU: WebGL through SwiftShader; no background traffic of its own
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -40,7 +45,17 @@ CHROMIUM_ARGS = [
     "--disable-default-apps",
     "--no-first-run",
     "--no-default-browser-check",
+    # Playwright's own list (a second --disable-features replaces the first) plus autofill's
+    # form-type queries, which Chromium sends for any page with a form
+    "--disable-features=AvoidUnnecessaryBeforeUnloadCheckSync,DestroyProfileOnBrowserClose,"
+    "HttpsUpgrades,HttpsFirstBalancedModeAutoEnable,LensOverlay,MediaRouter,PaintHolding,"
+    "ThirdPartyStoragePartitioning,AvoidCorsURLLoaderRestartOnRedirect,OptimizationHints,"
+    "NetworkTimeServiceQuerying,AimEnabled,PreconnectToSearch,AutofillServerCommunication",
 ]
+# what Chromium 156 asks for on its own at start-up, with no page open and whatever the
+# flags (an on-demand component update, the Google-account cookie check): the proxy refuses
+# these too, so they go nowhere; anything else the browser asks for fails the test
+BROWSER_OWN_HOSTS = {"update.googleapis.com", "accounts.google.com"}
 BACKGROUND = (244, 245, 247)  # the canvas clear colour of viewer/app.js
 API_KEY = "viewer-test-key"
 # .ci/run installs the browser and the viewer build: there a missing one fails, not skips
@@ -50,6 +65,36 @@ REQUIRED = os.environ.get("PCSNET_VIEWER_REQUIRED") == "1"
 def _need(ok: bool, reason: str) -> None:
     if not ok:
         (pytest.fail if REQUIRED else pytest.skip)(reason)
+
+
+class _RefusingProxy(socketserver.ThreadingTCPServer):
+    """The browser's proxy for every host but loopback (which Chromium never proxies): it
+    records the first line of each request (``CONNECT host:443 ...``) and refuses it, so a
+    request for another machine, the page's or the browser's own, is seen and goes nowhere."""
+
+    daemon_threads = True
+
+    def __init__(self) -> None:
+        self.seen: list[str] = []
+        proxy = self
+
+        class Handler(socketserver.StreamRequestHandler):
+            def handle(self) -> None:
+                proxy.seen.append(self.rfile.readline(2048).decode("latin-1").strip())
+                self.wfile.write(b"HTTP/1.1 403 Forbidden\r\nContent-Length: 0\r\n\r\n")
+
+        super().__init__(("127.0.0.1", 0), Handler)
+        threading.Thread(target=self.serve_forever, daemon=True).start()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.server_address[1]}"
+
+
+def _proxied_host(request_line: str) -> str:
+    """``CONNECT host:443 HTTP/1.1`` or ``GET http://host/path HTTP/1.1`` → host."""
+    target = request_line.split(" ")[1] if " " in request_line else request_line
+    return urlsplit(target if "://" in target else f"//{target}").hostname or request_line
 
 
 def _client(root: Path) -> TestClient:
@@ -169,7 +214,10 @@ def test_viewer_in_headless_chromium(start_server, torus, tmp_path: Path) -> Non
     requests: list[str] = []
     problems: list[str] = []
     with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        proxy = _RefusingProxy()
+        # Chromium's own flag (Playwright's proxy option would proxy loopback too)
+        args = [*CHROMIUM_ARGS, f"--proxy-server={proxy.url}"]
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1060})
             page.on("request", lambda req: requests.append(req.url))
@@ -276,8 +324,12 @@ def test_viewer_in_headless_chromium(start_server, torus, tmp_path: Path) -> Non
             problems[:] = [p for p in problems if "status of 422" not in p]
         finally:
             browser.close()
+            proxy.shutdown()
+            proxy.server_close()
 
     assert not problems, problems
+    asked = {_proxied_host(line) for line in proxy.seen}
+    assert asked <= BROWSER_OWN_HOSTS, f"the browser asked for other machines: {proxy.seen}"
     assert requests, "no request recorded"
     for url in requests:
         parts = urlsplit(url)
