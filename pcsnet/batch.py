@@ -250,7 +250,7 @@ def run_batch(
     owned = not ray.is_initialized()  # a caller's Ray stays up; one started here stops here
     ray = connect(address, num_cpus)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(process_file)
+        task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
         pending = {
             task.remote(item, record, attributes, max_points, tile_threshold): i
             for i, item in enumerate(items)
@@ -287,6 +287,15 @@ def run_batch(
     return report
 
 
+def _ray_task(*args: Any) -> dict[str, Any]:
+    """:func:`process_file` in a Ray worker; the entry also names the node that ran it."""
+    import ray
+
+    entry = process_file(*args)
+    entry["node"] = ray.get_runtime_context().get_node_id()[:12]
+    return entry
+
+
 def summarize(entries: Iterable[dict[str, Any]], seconds: float) -> dict[str, Any]:
     """Counts by status and throughput (files per minute of those done)."""
     files = list(entries)
@@ -295,6 +304,7 @@ def summarize(entries: Iterable[dict[str, Any]], seconds: float) -> dict[str, An
     return {
         "files": files,
         **count,
+        "nodes": len({e["node"] for e in files if e.get("node")}),
         "seconds": round(seconds, 3),
         "files_per_minute": round(rate, 2),
     }

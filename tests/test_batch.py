@@ -4,8 +4,17 @@ parameter change."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -141,3 +150,86 @@ def test_batch_on_local_ray(tmp_path: Path, torus, local_ray, capsys) -> None:
     report = json.loads((out / REPORT_NAME).read_text())
     assert [e["status"] for e in report["files"]] == ["skipped"] * 3 + ["failed"]
     assert main(["batch", *map(str, sources), "-o", str(out), "--points", "150", "--quiet"]) == 0
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def two_node_cluster(tmp_path_factory: pytest.TempPathFactory):
+    """A head and a worker node (``ray start``, one CPU each) on 127.0.0.1 with their own
+    temp folder and token; yields (address, env). Each node runs in its own process group,
+    stopped by that group's id at the end."""
+    pytest.importorskip("ray")
+    ray_bin = Path(sys.executable).with_name("ray")
+    temp = Path(tempfile.mkdtemp(prefix="pcsray", dir="/tmp"))  # short: socket paths
+    port = _free_port()
+    address = f"127.0.0.1:{port}"
+    env = {
+        **os.environ,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_MODE": "token",
+        "RAY_AUTH_TOKEN": secrets.token_hex(32),
+    }
+    env.pop("RAY_ADDRESS", None)
+    common = ["--block", "--num-cpus", "1", "--node-ip-address", "127.0.0.1"]
+    common += ["--object-store-memory", str(100 * 2**20)]
+    head = [str(ray_bin), "start", "--head", "--port", str(port), *common]
+    head += ["--include-dashboard", "false", "--temp-dir", str(temp)]
+    worker = [str(ray_bin), "start", "--address", address, *common]
+    logs = tmp_path_factory.mktemp("ray-logs")
+    procs: list[subprocess.Popen] = []
+
+    def start(cmd: list[str], name: str) -> None:
+        log = open(logs / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=log, start_new_session=True))
+
+    def started(name: str) -> bool:
+        return "Ray runtime started" in (logs / f"{name}.log").read_text(errors="replace")
+
+    try:
+        start(head, "head")
+        deadline = time.monotonic() + 120
+        while not (len(procs) == 2 and started("worker")):
+            if any(p.poll() is not None for p in procs):
+                pytest.fail(f"a ray node exited: {(logs / 'head.log').read_text()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("the two-node Ray cluster did not come up in 120 s")
+            if len(procs) == 1 and started("head"):
+                start(worker, "worker")
+            time.sleep(0.5)
+        yield address, env
+    finally:
+        for proc in reversed(procs):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in reversed(procs):
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+            # the node's daemons share its process group: none may outlive the test
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_batch_on_two_node_cluster(tmp_path: Path, torus, two_node_cluster) -> None:
+    address, env = two_node_cluster
+    sources = _clouds(tmp_path / "in", torus, count=4, n=3000)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pcsnet.cli", "batch", *map(str, sources), "-o", str(out)]
+    cmd += ["--points", "300", "--relax", "5", "--quiet", "--address", address]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "4 files: 4 done" in run.stdout
+    report = json.loads((out / REPORT_NAME).read_text())
+    assert report["address"] == "cluster" and report["cluster_cpus"] == 2
+    assert report["nodes"] == 2  # both nodes ran files
+    for source in sources:
+        assert len(read_points(out / source.name).points) == 300
