@@ -460,7 +460,7 @@ def ms_reconstruct(
         import open3d as o3d
     except (ImportError, OSError) as err:
         raise DependencyError(
-            f"the ms baseline needs open3d ({err}): pip install open3d-cpu"
+            f"the ms baseline needs open3d ({err}): pip install 'pcsnet[open3d]'"
         ) from None
     frame = unit_sphere_frame(pts)
     unit = frame.forward(pts)

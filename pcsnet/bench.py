@@ -254,13 +254,20 @@ def patch_speed(
         per[b] = best * 1e3
     # the floor takes the best rate this engine reaches on a square MatMul (512³ runs faster
     # than 1024³ here: it stays in cache): the highest rate gives the lowest, strictest floor
-    peaks = {size: matmul_peak(size, repeats) for size, repeats in ((512, 40), (1024, 10))}
-    peak = max(peaks.values())
+    try:
+        peaks = {size: matmul_peak(size, repeats) for size, repeats in ((512, 40), (1024, 10))}
+    except ImportError:  # the MatMul probe is built with the onnx package (train extra)
+        peaks = {}
+    peak = max(peaks.values()) if peaks else float("nan")
     flops = float(model.meta.get("flops_per_patch", 0))
-    floor_ms = flops / peak * 1e3
+    floor_ms = flops / peak * 1e3 if peaks else float("nan")
     best_ms = min(per.values())
     return {
         "model": model.path.name,
+        "floor_note": None
+        if peaks
+        else "no compute floor: its MatMul probe needs the onnx package (pip install "
+        "'pcsnet[train]')",
         "flops_per_patch": flops,
         "peak_gflops": peak / 1e9,
         "peak_gflops_by_size": {size: rate / 1e9 for size, rate in peaks.items()},
@@ -279,8 +286,9 @@ def patch_speed_table(r: dict) -> str:
         + "|"
         + "---|" * (5 + len(r["ms_per_patch"]))
         + "\n"
-        + f"| {r['model']} | {r['flops_per_patch'] / 1e6:.1f} | {r['peak_gflops']:.1f} | "
-        f"{r['floor_ms']:.2f} | {vals} | {r['ratio_to_floor']:.2f} |"
+        + f"| {r['model']} | {r['flops_per_patch'] / 1e6:.1f} | {_fmt(r['peak_gflops'])} | "
+        f"{_fmt(r['floor_ms'])} | {vals} | {_fmt(r['ratio_to_floor'])} |"
+        + (f"\n\n{r['floor_note']}" if r.get("floor_note") else "")
     )
 
 

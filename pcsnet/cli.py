@@ -285,6 +285,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from pcsnet.bench import run_bench
 
+    try:
+        import trimesh  # noqa: F401 - the bench loads its meshes with it
+    except ImportError:
+        print("pcsnet bench needs the bench extra: pip install 'pcsnet[bench]'", file=sys.stderr)
+        return 2
     run_bench(args)
     return 0
 

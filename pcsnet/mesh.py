@@ -126,7 +126,7 @@ def _import_open3d(method: str) -> ModuleType:
         import open3d
     except ImportError as err:
         raise DependencyError(
-            f"method '{method}' needs open3d (pip install open3d-cpu): {err}"
+            f"method '{method}' needs open3d (pip install 'pcsnet[open3d]'): {err}"
         ) from err
     return open3d
 
