@@ -7,7 +7,7 @@ import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { parseCloudFile, parsePly } from "/viewer/clouds.js";
 import { buildGrid, coefficientOfVariation, nearestSpacing, planeDistance, quantile } from "/viewer/geometry.js";
 
-const MAX_INPUT_DRAWN = 200_000; // larger inputs are drawn from a random subset
+const MAX_INPUT_DRAWN = 200_000; // larger inputs are drawn from an evenly spaced subset
 const MAX_INPUT_MEASURED = 300_000; // and their spacing CV is not measured in the page
 const POLL_MS = 250;
 
@@ -147,8 +147,8 @@ camera.up.set(0, 0, 1); // scans are mostly z-up
 const controls = new OrbitControls(camera, canvas);
 scene.add(new THREE.HemisphereLight(0xffffff, 0x445066, 1.6));
 const sun = new THREE.DirectionalLight(0xffffff, 1.4);
-scene.add(camera, sun);
 sun.position.set(1, 1, 2);
+scene.add(camera);
 camera.add(sun); // the light follows the view
 const layers = {};
 const DISC = discTexture(); // round points instead of squares
