@@ -48,7 +48,7 @@ POINT_FORMATS = (
     ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".off", ".pcd", ".npy", ".las", ".laz",
 )  # fmt: skip
 RETRY_STATUSES = (429, 502, 503, 504)
-CHECK_RETRIES = 2  # retries of the start-up health check (about 1 s of waiting)
+CHECK_RETRIES = 2  # connection retries of the start-up health check (about 1 s of waiting)
 RECORD_VERSION = 1
 
 
@@ -185,42 +185,48 @@ class ServiceClient:
     def close(self) -> None:
         self.http.close()
 
-    def _retry(self, attempt: int, retries: int, reason: str, retry_after: str | None = None):
-        """Wait before attempt ``attempt + 1``, saying so in one line."""
+    def _retry(self, attempt: int, nth: str, reason: str, retry_after: str | None = None) -> None:
+        """Wait before attempt ``attempt + 1`` (the ``nth`` retry, e.g. "2/6"), saying so."""
         delay = self.backoff.delay(attempt, retry_after)
-        self.notify(f"pcsnet-client: retry {attempt + 1}/{retries} in {delay:.1f} s: {reason}")
+        self.notify(f"pcsnet-client: retry {nth} in {delay:.1f} s: {reason}")
         self.backoff.sleep(delay)
 
     def request(
-        self, method: str, path: str, *, retries: int | None = None, **kwargs: Any
+        self, method: str, path: str, *, connect_retries: int | None = None, **kwargs: Any
     ) -> httpx.Response:
-        """Send with retries on 429/502/503/504 and transport errors (``retries``, default
-        the backoff's; one line each); any other error status raises ClientError. ``files``
-        may be a callable, re-invoked for every attempt."""
+        """Send with retries (one line each) on 429/502/503/504 answers (the backoff's count)
+        and on transport errors (``connect_retries``, default the same count); any other
+        error status raises ClientError. ``files`` may be a callable, re-invoked for every
+        attempt."""
         files = kwargs.pop("files", None)
-        retries = self.backoff.retries if retries is None else retries
-        for attempt in range(retries + 1):
-            last = attempt == retries
+        busy_left = self.backoff.retries
+        connect = self.backoff.retries if connect_retries is None else connect_retries
+        connect_left, attempt = connect, 0
+        while True:
             try:
                 with contextlib.ExitStack() as stack:
                     sent = files(stack) if callable(files) else files
                     response = self.http.request(method, path, files=sent, **kwargs)
             except httpx.TransportError as exc:
                 reason = f"cannot reach {self.server}: {_transport_reason(exc)}"
-                if last:
+                if connect_left == 0:
                     raise ClientError(reason) from exc
-                self._retry(attempt, retries, reason)
+                connect_left -= 1
+                self._retry(attempt, f"{connect - connect_left}/{connect}", reason)
+                attempt += 1
                 continue
-            if response.status_code in RETRY_STATUSES and not last:
+            if response.status_code in RETRY_STATUSES and busy_left > 0:
                 reason, code = _reason(response)
                 if code != "model_unavailable":  # a missing model does not come back by waiting
-                    self._retry(attempt, retries, reason, response.headers.get("retry-after"))
+                    busy_left -= 1
+                    nth = f"{self.backoff.retries - busy_left}/{self.backoff.retries}"
+                    self._retry(attempt, nth, reason, response.headers.get("retry-after"))
+                    attempt += 1
                     continue
             if response.is_error:
                 reason, code = _reason(response)
                 raise ClientError(reason, code=code)
             return response
-        raise AssertionError("unreachable")
 
     def submit(self, source: Path, options: Options, output: str = "points") -> str:
         def files(stack: contextlib.ExitStack) -> dict[str, Any]:
@@ -253,7 +259,8 @@ class ServiceClient:
                     if response.status_code in RETRY_STATUSES and attempt < self.backoff.retries:
                         reason = f"download: HTTP {response.status_code}"
                         retry_after = response.headers.get("retry-after")
-                        self._retry(attempt, self.backoff.retries, reason, retry_after)
+                        nth = f"{attempt + 1}/{self.backoff.retries}"
+                        self._retry(attempt, nth, reason, retry_after)
                         continue
                     if response.is_error:
                         response.read()
@@ -266,7 +273,8 @@ class ServiceClient:
             except httpx.TransportError as exc:
                 if attempt == self.backoff.retries:
                     raise ClientError(f"download failed: {_transport_reason(exc)}") from exc
-                self._retry(attempt, self.backoff.retries, f"download: {_transport_reason(exc)}")
+                nth = f"{attempt + 1}/{self.backoff.retries}"
+                self._retry(attempt, nth, f"download: {_transport_reason(exc)}")
             finally:
                 with contextlib.suppress(OSError):
                     tmp.unlink()
@@ -274,8 +282,9 @@ class ServiceClient:
 
     def check(self, method: str) -> None:
         """Fail early, in one line, when the server cannot be reached or cannot serve."""
-        try:  # a server that is down says so in a few seconds, not after every retry
-            self.request("GET", "/healthz", retries=min(self.backoff.retries, CHECK_RETRIES))
+        try:  # a server that is down says so in a few seconds; a busy or starting one waits
+            connect = min(self.backoff.retries, CHECK_RETRIES)
+            self.request("GET", "/healthz", connect_retries=connect)
         except ClientError as exc:
             if exc.code == "model_unavailable" and method != "pcsnet":
                 return  # baselines do not need the network

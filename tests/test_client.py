@@ -328,3 +328,24 @@ def test_local_mesh_writes_points_and_mesh(service_model, clouds, tmp_path, caps
     (points,) = tmp_path.glob("a-*.simplified.ply")
     (mesh,) = tmp_path.glob("a-*.mesh.ply")
     assert len(read_points(points)) == 300 and len(read_mesh(mesh)[1]) > 0
+
+
+def test_start_up_check_waits_for_a_busy_server_not_for_a_dead_one(tmp_path):
+    """A 503 while the model loads is retried the full count; a refused connection twice."""
+    lines: list[str] = []
+    script = Script({("GET", "/healthz"): [_busy(503)] * 4 + [httpx.Response(200, json={})]})
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=6, sleep=lambda s: None),
+        transport=httpx.MockTransport(script), notify=lines.append,
+    )  # fmt: skip
+    client.check("pcsnet")
+    assert len(lines) == 4 and "retry 4/6" in lines[-1]
+    lines.clear()
+    script = Script({("GET", "/healthz"): [httpx.ConnectError("refused")]})
+    client = pc.ServiceClient(
+        "http://test", backoff=pc.Backoff(retries=6, sleep=lambda s: None),
+        transport=httpx.MockTransport(script), notify=lines.append,
+    )  # fmt: skip
+    with pytest.raises(pc.ClientError, match="cannot reach"):
+        client.check("pcsnet")
+    assert len(lines) == 2 and "retry 2/2" in lines[-1]
