@@ -15,10 +15,11 @@ RUN python -m venv /opt/venv
 WORKDIR /src
 
 # Runtime dependencies first (from pyproject.toml's [project] list plus the las extra:
-# laspy and its LAZ backend lazrs, for LAS/LAZ uploads; not the train/dev extras), so that a
-# source change does not reinstall them.
+# laspy and its LAZ backend lazrs, for LAS/LAZ uploads; and the open3d extra where there is
+# one, for the ball-pivoting fallback; not the train/dev extras), so that a source change
+# does not reinstall them.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(p['dependencies'] + p['optional-dependencies']['las']))" > /tmp/requirements.txt \
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; x = p['optional-dependencies']; print('\n'.join(p['dependencies'] + x['las'] + x.get('open3d', [])))" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
 
 # The package itself; setup.py builds pcsnet._co3ne against the static geogram library of
