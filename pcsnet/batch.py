@@ -24,8 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pcsnet.errors import DependencyError, ParameterError, PcsnetError
+from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
 from pcsnet.pipeline import SimplifyParams
+from pcsnet.tiles import count_points
 
 REPORT_NAME = "batch-report.json"
 SIDECAR_SUFFIX = ".json"
@@ -176,10 +177,36 @@ def _simplify_file(
     from pcsnet.pipeline import simplify
 
     item.output.parent.mkdir(parents=True, exist_ok=True)
+    n = count_points(item.source)
+    if n is not None and n > tile_threshold:
+        return _simplify_tiled_file(item, params, n, max_points)
     cloud = read_points(item.source, max_points=max_points, min_points=1)
     result = simplify(cloud.points, params)
     write_outputs(cloud, result, attributes, item.output, item.mesh)
     return len(cloud.points), len(result.points), result.meta
+
+
+def _simplify_tiled_file(
+    item: BatchItem, params: SimplifyParams, n: int, max_points: int
+) -> tuple[int, int, dict[str, Any]]:
+    """The tiled path, on the Ray this task runs in (or in this process without one); the
+    output holds the points only (x y z)."""
+    from pcsnet.io import write_points
+    from pcsnet.tiles import simplify_tiled
+
+    if params.mesh:
+        raise ParameterError(f"{n} points take the tiled path, which makes no mesh; drop --mesh")
+    if n > max_points:
+        raise TooLargeError(f"{item.source.name}: {n} points, more than --max-points {max_points}")
+    try:
+        import ray
+    except ImportError:
+        ray = None
+    on_ray = ray if ray is not None and ray.is_initialized() else None
+    result = simplify_tiled(item.source, params, ray=on_ray)
+    write_points(item.output, result.points)
+    result.meta["timings"] = result.timings
+    return result.meta["input_points"], len(result.points), result.meta
 
 
 # --------------------------------------------------------------------------- Ray

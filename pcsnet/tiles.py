@@ -1,0 +1,469 @@
+"""Tiled simplification of one cloud too large for one process: spatial tiles with an
+overlap margin, each tile a task, read from the file by range, stitched to exactly M points.
+
+1. Sample: every chunk of the file (a range of point indices) gives its bounds and a random
+   sample of its points (``SAMPLE_POINTS`` in all).
+2. Plan: the sample is cut by median splits of the most populous tile along its widest axis
+   until there are ``ceil(N / tile_points)`` tiles; the tiles' cores tile space (half-open
+   boxes, the outer faces at infinity), each has a margin of ``MARGIN_SPACINGS`` output
+   spacings (the spacing M points would have, from the sample's own spacing).
+3. Partition: every chunk hands each tile the points in its core-plus-margin box and counts
+   the points in each core; M is shared among the tiles in proportion to their core counts
+   (largest remainders), so the shares add up to M exactly.
+4. Tiles: each tile runs :func:`pcsnet.pipeline.simplify` on its core plus margin with the
+   target scaled to that larger set, keeps the outputs inside its core, and then reaches its
+   share exactly: the most crowded are removed by weighted sample elimination, or the input
+   core points farthest from every output (margin outputs included) are added.
+5. Stitch: the tiles' points, in tile order. Cores are disjoint, so no point is kept twice.
+
+No task holds the whole cloud: chunks are read by range (NPY and binary PLY by memory map,
+LAS/LAZ by laspy's seek), and each tile task holds only its own core and margin. With Ray
+(``ray`` given) chunks and tiles are Ray tasks and the pieces travel through Ray's object
+store; without it the same functions run one after another in this process (the reference
+twin: the result is the same for the same seed).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.errors import InputError
+from pcsnet.pipeline import MIN_POINTS, SimplifyParams
+from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greedy_fill
+
+CHUNK_POINTS = 1_000_000  # points read by one range read
+SAMPLE_POINTS = 200_000  # sample of the whole cloud that places the tile boundaries
+TILE_POINTS = 2_000_000  # core points of a tile (about)
+MARGIN_SPACINGS = 4.0  # margin around each tile's core, in output spacings
+# seams: outputs of two tiles closer than SEAM_CLOSE output spacings are a pair that two
+# independent samplings put on both sides of a face; one goes, and as many input points
+# within SEAM_POOL spacings of the faces, each the farthest from all outputs, come in
+SEAM_CLOSE = 0.8
+SEAM_POOL = 2.0
+RANGE_FORMATS = (".npy", ".ply", ".las", ".laz")
+
+
+# --------------------------------------------------------------------------- range reads
+
+
+class RangeSource:
+    """Points of a file read by index range: ``n`` points, ``read(start, stop) -> (k, 3)
+    float64`` (the file's frame). Opened anew in each task (only the path travels)."""
+
+    n: int
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        raise NotImplementedError
+
+
+class _NpySource(RangeSource):
+    def __init__(self, path: Path) -> None:
+        try:
+            self.array = np.load(path, mmap_mode="r", allow_pickle=False)
+        except ValueError as err:
+            raise InputError(f"{path.name}: not a valid .npy file ({err})") from err
+        a = self.array
+        if a.ndim != 2 or a.shape[1] < 3 or a.dtype.kind not in "iuf":
+            raise InputError(f"{path.name}: expected a numeric (N, 3) array, got {a.shape}")
+        self.n = int(a.shape[0])
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self.array[start:stop, :3], dtype=np.float64)
+
+
+class _PlySource(RangeSource):
+    def __init__(self, path: Path) -> None:
+        from pcsnet.io._common import _HEADER_LIMIT
+        from pcsnet.io._ply import _ply_header
+
+        with open(path, "rb") as fh:
+            head = fh.read(_HEADER_LIMIT)
+        try:
+            endian, elements, offset = _ply_header(head)
+        except InputError as err:
+            raise InputError(f"{path.name}: {err}") from err
+        if endian == "":
+            raise InputError(f"{path.name}: ascii PLY cannot be read by range; use binary PLY")
+        for element in elements:  # the vertices start after the elements before them
+            if element.name != "vertex" and any(p.count_code for p in element.props):
+                raise InputError(f"{path.name}: PLY list elements before the vertices")
+            if element.name != "vertex":
+                offset += element.count * _ply_dtype(element, endian).itemsize
+                continue
+            if any(p.count_code for p in element.props):
+                raise InputError(f"{path.name}: PLY vertex has a list property")
+            dtype = _ply_dtype(element, endian)
+            if not {"x", "y", "z"} <= set(dtype.names or ()):
+                raise InputError(f"{path.name}: PLY vertex has no x, y, z")
+            if path.stat().st_size < offset + element.count * dtype.itemsize:
+                raise InputError(f"{path.name}: truncated PLY body")
+            self.records = np.memmap(path, dtype, "r", offset=offset, shape=(element.count,))
+            self.n = int(element.count)
+            return
+        raise InputError(f"{path.name}: PLY file has no 'vertex' element")
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        rec = self.records[start:stop]
+        return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
+
+
+def _ply_dtype(element, endian: str) -> np.dtype:
+    return np.dtype([(p.name, endian + p.code) for p in element.props])
+
+
+class _LasSource(RangeSource):
+    def __init__(self, path: Path) -> None:
+        from pcsnet.io._las import _laspy
+
+        self.laspy, self.path = _laspy(), path
+        with self.laspy.open(path) as reader:
+            self.n = int(reader.header.point_count)
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        with self.laspy.open(self.path) as reader:
+            reader.seek(start)
+            pts = reader.read_points(stop - start)
+        return np.stack([pts.x, pts.y, pts.z], axis=1).astype(np.float64)
+
+
+def open_source(path: str | Path) -> RangeSource:
+    """A :class:`RangeSource` for .npy, binary .ply, .las or .laz; InputError otherwise."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        return _NpySource(path)
+    if ext == ".ply":
+        return _PlySource(path)
+    if ext in (".las", ".laz"):
+        return _LasSource(path)
+    raise InputError(f"{path.name}: the tiled path reads {', '.join(RANGE_FORMATS)}")
+
+
+def count_points(path: str | Path) -> int | None:
+    """Points the file's header declares, or None when its format has no range reader
+    (or the header does not parse: the whole-file reader then says why)."""
+    try:
+        return open_source(path).n
+    except Exception:
+        return None
+
+
+def _finite(points: np.ndarray) -> np.ndarray:
+    return points[np.isfinite(points).all(axis=1)]
+
+
+# --------------------------------------------------------------------------- planning
+
+
+@dataclass
+class TilePlan:
+    """Tile cores ``lo, hi : (T, 3)`` (half-open, outer faces at ±inf) and the margin."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    margin: float
+
+    def __len__(self) -> int:
+        return len(self.lo)
+
+
+def plan_tiles(sample: np.ndarray, n_tiles: int, spacing: float) -> TilePlan:
+    """Cut space into ``n_tiles`` boxes holding about equal shares of ``sample : (S, 3)``:
+    the box with the most sample points is split at its median along the axis where its
+    points spread widest, until there are ``n_tiles``. Margin: MARGIN_SPACINGS·spacing."""
+    if n_tiles < 1:
+        raise ValueError(f"n_tiles must be at least 1, got {n_tiles}")
+    boxes = [(np.full(3, -np.inf), np.full(3, np.inf), sample)]
+    while len(boxes) < n_tiles:
+        i = max(range(len(boxes)), key=lambda j: len(boxes[j][2]))
+        lo, hi, pts = boxes[i]
+        if len(pts) < 2:
+            break
+        axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+        cut = float(np.median(pts[:, axis]))
+        left = pts[:, axis] < cut
+        if left.all() or not left.any():
+            break
+        hi_left, lo_right = hi.copy(), lo.copy()
+        hi_left[axis] = lo_right[axis] = cut
+        boxes[i : i + 1] = [(lo, hi_left, pts[left]), (lo_right, hi, pts[~left])]
+    lo = np.stack([b[0] for b in boxes])
+    hi = np.stack([b[1] for b in boxes])
+    return TilePlan(lo, hi, MARGIN_SPACINGS * spacing)
+
+
+def inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pad: float = 0.0) -> np.ndarray:
+    """Mask of ``points : (N, 3)`` in the half-open box [lo - pad, hi + pad)."""
+    return ((points >= lo - pad) & (points < hi + pad)).all(axis=1)
+
+
+def distance_to_seams(points: np.ndarray, plan: TilePlan) -> np.ndarray:
+    """Distance ``(N,)`` of each of ``points : (N, 3)`` to the nearest inner face of the tile
+    whose core holds it (inf for a single tile)."""
+    dist = np.full(len(points), np.inf)
+    for t in range(len(plan)):
+        own = inside(points, plan.lo[t], plan.hi[t])
+        p = points[own]
+        gaps = np.concatenate([p - plan.lo[t], plan.hi[t] - p], axis=1)  # inf at outer faces
+        dist[own] = gaps.min(axis=1) if len(p) else dist[own]
+    return dist
+
+
+def apportion(counts: np.ndarray, m: int) -> np.ndarray:
+    """Integer shares ``(T,)`` of m proportional to ``counts`` (largest remainders; ties
+    by index), each at most its count; they add up to m."""
+    counts = np.asarray(counts, dtype=np.int64)
+    if m > counts.sum():
+        raise ValueError(f"cannot take {m} points from {counts.sum()}")
+    exact = m * counts / max(1, counts.sum())
+    share = np.minimum(np.floor(exact).astype(np.int64), counts)
+    order = np.lexsort((np.arange(len(counts)), -(exact - share)))
+    while share.sum() < m:
+        for t in order:
+            if share.sum() == m:
+                break
+            if share[t] < counts[t]:
+                share[t] += 1
+    return share
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+def _sample_chunk(path: str, start: int, stop: int, k: int, seed: int):
+    """Bounds ``(lo, hi)`` of a chunk's finite points and ``k`` of them at random."""
+    pts = _finite(open_source(path).read(start, stop))
+    if len(pts) == 0:
+        return np.full(3, np.inf), np.full(3, -np.inf), pts
+    rng = np.random.default_rng([seed, start])
+    pick = rng.choice(len(pts), min(k, len(pts)), replace=False)
+    return pts.min(axis=0), pts.max(axis=0), pts[np.sort(pick)]
+
+
+def _partition_chunk(path: str, start: int, stop: int, lo, hi, margin: float):
+    """The chunk's points in each tile's core-plus-margin box (T arrays), then its core
+    counts ``(T,)``: T + 1 values."""
+    pts = _finite(open_source(path).read(start, stop))
+    pieces = [pts[inside(pts, lo[t], hi[t], margin)] for t in range(len(lo))]
+    counts = np.array([int(inside(pts, lo[t], hi[t]).sum()) for t in range(len(lo))])
+    return (*pieces, counts)
+
+
+def _simplify_tile(
+    lo, hi, share: int, record: dict[str, Any], spacing: float, pool_cap: int, *pieces
+):
+    """``share`` points ``(share, 3)`` float64 inside the core [lo, hi) of a tile whose
+    core-plus-margin points are the concatenated ``pieces``, its core input points within
+    SEAM_POOL·``spacing`` of the inner faces (at most ``pool_cap`` of them, for the seam
+    repair) and the median nearest-neighbour spacing of its outputs."""
+    kept, core_pts, seed = _tile_points(lo, hi, share, record, pieces)
+    near = _face_distance(core_pts, lo, hi) < SEAM_POOL * spacing
+    pool = core_pts[near]
+    if len(pool) > pool_cap:
+        pool = pool[np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))]
+    gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
+    return kept, pool, float(gap)
+
+
+def _face_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance ``(N,)`` of points inside the box [lo, hi) to its nearest finite face."""
+    if len(points) == 0:
+        return np.empty(0)
+    return np.concatenate([points - lo, hi - points], axis=1).min(axis=1)
+
+
+def _tile_points(lo, hi, share: int, record: dict[str, Any], pieces):
+    """The tile's ``share`` output points, its core input points and the seed."""
+    from pcsnet.pipeline import simplify
+
+    pts = np.concatenate(pieces) if pieces else np.empty((0, 3))
+    core = inside(pts, lo, hi)
+    core_pts = pts[core]
+    seed = int(record.get("seed", 0))
+    if share == 0:
+        return np.empty((0, 3)), core_pts, seed
+    wanted = int(round(share * len(pts) / max(1, len(core_pts))))
+    wanted = min(wanted, len(pts) - 1)
+    if wanted < 16 or len(pts) < 2 * MIN_POINTS:  # too few for patches: FPS of the core
+        return core_pts[np.sort(farthest_point_sampling(core_pts, share, seed))], core_pts, seed
+    fields = SimplifyParams.__dataclass_fields__
+    params = SimplifyParams(**{k: v for k, v in record.items() if k in fields})
+    params.points, params.ratio, params.mesh = wanted, None, False
+    out = simplify(pts, params).points
+    kept = out[inside(out, lo, hi)]
+    if len(kept) > share:
+        kept = kept[eliminate(kept, share)]
+    elif len(kept) < share:
+        pool = core_pts
+        if len(pool) > FILL_POOL:
+            pool = pool[np.random.default_rng(seed).choice(len(pool), FILL_POOL, replace=False)]
+        kept = np.concatenate([kept, pool[greedy_fill(out, pool, share - len(kept))]])
+    return kept, core_pts, seed
+
+
+def mend_seams(
+    points: np.ndarray, owner: np.ndarray, plan: TilePlan, pool: np.ndarray, spacing: float
+) -> tuple[np.ndarray, int]:
+    """Even the spacing across tile faces, keeping the count: of each pair of outputs of two
+    different tiles closer than SEAM_CLOSE·``spacing`` the one of the later tile goes, and as
+    many points of ``pool : (P, 3)`` (input points near the faces) come in, each the pool
+    point farthest from every output near the faces (greedy farthest insertion).
+    ``points : (M, 3)``, ``owner : (M,)`` their tiles. Returns the points and the count
+    replaced."""
+    if len(plan) < 2 or not spacing > 0:
+        return points, 0
+    dist = np.full(len(points), np.inf)
+    for t in range(len(plan)):
+        own = owner == t
+        dist[own] = _face_distance(points[own], plan.lo[t], plan.hi[t])
+    near = np.flatnonzero(dist < 2 * SEAM_CLOSE * spacing)
+    pairs = cKDTree(points[near]).query_pairs(SEAM_CLOSE * spacing, output_type="ndarray")
+    pairs = near[pairs] if len(pairs) else np.empty((0, 2), dtype=np.int64)
+    pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    drop = np.zeros(len(points), dtype=bool)
+    for a, b in pairs:
+        if not (drop[a] or drop[b]):
+            drop[b if (owner[b], b) > (owner[a], a) else a] = True
+    count = int(drop.sum())
+    if count == 0 or len(pool) < count:
+        return points, 0
+    context = points[(dist < 2 * SEAM_POOL * spacing) & ~drop]
+    added = pool[greedy_fill(context, pool, count)]
+    return np.concatenate([points[~drop], added]), count
+
+
+# --------------------------------------------------------------------------- driver
+
+
+@dataclass
+class TiledResult:
+    """Exactly M points ``(M, 3)`` float64 in the file's frame, and how they were made."""
+
+    points: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    plan: TilePlan | None = None
+
+
+class _InProcess:
+    """Runs the tasks here, one after another (the twin of the Ray run)."""
+
+    def map(self, fn, calls, returns: int | None = None):
+        return [fn(*args) for args in calls]
+
+    def get(self, values):
+        return values
+
+
+class _OnRay:
+    def __init__(self, ray) -> None:
+        self.ray = ray
+
+    def map(self, fn, calls, returns: int | None = None):
+        task = self.ray.remote(num_cpus=1, max_retries=1)(fn)
+        if returns is not None:
+            task = task.options(num_returns=returns)
+        return [task.remote(*args) for args in calls]
+
+    def get(self, refs):
+        return self.ray.get(refs)
+
+
+def simplify_tiled(
+    path: str | Path,
+    params: SimplifyParams,
+    *,
+    tile_points: int = TILE_POINTS,
+    chunk_points: int = CHUNK_POINTS,
+    ray=None,
+) -> TiledResult:
+    """Simplify the cloud in ``path`` (.npy, binary .ply, .las, .laz) to exactly
+    M = ``params.target(N)`` points by tiles (see the module's description); ``ray``: the
+    connected ray module to run the tasks on, or None to run them in this process."""
+    params.check()
+    if tile_points < 1 or chunk_points < 1:
+        raise ValueError("tile_points and chunk_points must be at least 1")
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    run = _OnRay(ray) if ray is not None else _InProcess()
+    name = str(Path(path).resolve())
+    n = open_source(name).n
+    if n < MIN_POINTS:
+        raise InputError(f"{Path(path).name}: need at least {MIN_POINTS} points, got {n}")
+    chunks = [(a, min(n, a + chunk_points)) for a in range(0, n, chunk_points)]
+    per_chunk = [max(1, math.ceil(SAMPLE_POINTS * (b - a) / n)) for a, b in chunks]
+    sampled = run.get(
+        run.map(
+            _sample_chunk,
+            [(name, a, b, k, params.seed) for (a, b), k in zip(chunks, per_chunk, strict=True)],
+        )
+    )
+    sample = np.concatenate([s[2] for s in sampled])
+    if len(sample) < 2:
+        raise InputError(f"{Path(path).name}: fewer than 2 finite points")
+    timings["sample"] = time.perf_counter() - t0
+    # the spacing M points would have on the surface the sample spans (2D scaling)
+    sample_spacing = float(np.median(cKDTree(sample).query(sample, k=2)[0][:, 1]))
+    m_guess = params.points if params.points is not None else max(1, round(params.ratio * n))
+    spacing = sample_spacing * math.sqrt(len(sample) / max(1, m_guess))
+    plan = plan_tiles(sample, max(1, math.ceil(n / tile_points)), spacing)
+    t = time.perf_counter()
+    tiles = len(plan)
+    parts = run.map(
+        _partition_chunk,
+        [(name, a, b, plan.lo, plan.hi, plan.margin) for a, b in chunks],
+        returns=tiles + 1,
+    )
+    counts = np.sum(run.get([p[tiles] for p in parts]), axis=0)
+    timings["partition"] = time.perf_counter() - t
+    m = params.target(int(counts.sum()))
+    shares = apportion(counts, m)
+    record = {k: getattr(params, k) for k in SimplifyParams.__dataclass_fields__}
+    record.update(threads=1 if ray is not None else params.threads, mesh=False)
+    if record.get("model") is not None:
+        record["model"] = str(record["model"])
+    pool_cap = max(1000, FILL_POOL // tiles)  # the seam repair's pool, all tiles together
+    t = time.perf_counter()
+    outs = run.get(
+        run.map(
+            _simplify_tile,
+            [
+                (plan.lo[i], plan.hi[i], int(shares[i]), record, spacing, pool_cap)
+                + tuple(p[i] for p in parts)
+                for i in range(tiles)
+            ],
+        )
+    )
+    timings["tiles"] = time.perf_counter() - t
+    t = time.perf_counter()
+    points = np.concatenate([o[0] for o in outs])
+    owner = np.repeat(np.arange(tiles), [len(o[0]) for o in outs])
+    gaps = [o[2] for o in outs if np.isfinite(o[2])]
+    points, replaced = mend_seams(
+        points, owner, plan, np.concatenate([o[1] for o in outs]), float(np.median(gaps or [0]))
+    )
+    timings["seams"] = time.perf_counter() - t
+    if len(points) != m:  # every tile returns its share exactly: a miss is a bug
+        raise RuntimeError(f"tiles produced {len(points)} points instead of {m}")
+    timings["total"] = time.perf_counter() - t0
+    meta = {
+        "tiled": True,
+        "input_points": int(counts.sum()),
+        "output_points": int(m),
+        "tiles": tiles,
+        "chunks": len(chunks),
+        "margin": plan.margin,
+        "tile_core_points": [int(c) for c in counts],
+        "tile_shares": [int(s) for s in shares],
+        "seam_points_replaced": replaced,
+        "seed": params.seed,
+    }
+    return TiledResult(points, meta, timings, plan)
