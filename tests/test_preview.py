@@ -24,16 +24,30 @@ def _panel_ink(png: Path, panels: int) -> list[float]:
     return [float(part.mean()) for part in np.array_split(ink, panels, axis=1)]
 
 
-def test_three_panels_with_a_mesh(tmp_path: Path, torus) -> None:
-    import trimesh
+def torus_mesh(nu: int = 48, nv: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """A ring torus (R = 1, r = 0.35) as a grid of quads split into triangles."""
+    u, v = np.meshgrid(
+        np.linspace(0, 2 * np.pi, nu, endpoint=False),
+        np.linspace(0, 2 * np.pi, nv, endpoint=False),
+        indexing="ij",
+    )
+    ring = 1.0 + 0.35 * np.cos(v)
+    verts = np.stack([ring * np.cos(u), ring * np.sin(u), 0.35 * np.sin(v)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    a, b = i * nv + j, ((i + 1) % nu) * nv + j
+    c, d = ((i + 1) % nu) * nv + (j + 1) % nv, i * nv + (j + 1) % nv
+    faces = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)]).reshape(-1, 3)
+    return verts, faces
 
-    ring = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35)
+
+def test_three_panels_with_a_mesh(tmp_path: Path, torus) -> None:
+    verts, faces = torus_mesh()
     png = render_preview(
         tmp_path / "p.png",
         torus(30_000, seed=1),
         torus(800, seed=2),
-        ring.faces,
-        ring.vertices,
+        faces,
+        verts,
         max_input=5000,
     )
     assert png == tmp_path / "p.png"
