@@ -1,0 +1,214 @@
+"""Projection of simplified points onto local polynomial fits of the input.
+
+A simplifier that moves points (the network, WLOP) can leave them off the surface the input
+samples: by its own error on clean input, by the noise it did not average out on noisy
+input. This stage takes each output point, fits a quadratic height field to the input points
+around it (weighted least squares, Gaussian weights centred on the output point, in the PCA
+frame of those points: a jet of degree 2, as in CGAL's ``jet_smooth_point_set``) and moves
+the point onto the fit along the fit's normal, keeping its tangential place, so the spacing
+the simplifier made stays. The support grows with the input's noise: with ``k`` chosen by
+:func:`support_size` from :func:`estimate_noise`, a clean input is fitted over few points
+(no smoothing of detail), a noisy one over many (the noise averages out). Only the input and
+the output points are read; nothing is learned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.sampling import as_points
+
+_CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay small
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """Noise of a cloud against its own local quadratic fits."""
+
+    sigma: float  # rms residual of the fits, corrected for the fitted degrees of freedom
+    spacing: float  # median nearest-neighbour distance of the cloud
+    radius: float  # median distance to the farthest of the fit's neighbours
+    fit_points: int  # neighbours per fit
+    samples: int  # fits measured
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _frames(nb: np.ndarray, w: np.ndarray):
+    """Weighted PCA frames of neighbourhoods ``nb : (B, k, 3)`` with weights ``w : (B, k)``:
+    centroid ``(B, 3)``, tangents ``(B, 2, 3)``, normal ``(B, 3)`` (smallest eigenvector)."""
+    wn = w / w.sum(axis=1, keepdims=True)
+    centroid = (nb * wn[:, :, None]).sum(axis=1)
+    centered = nb - centroid[:, None, :]
+    cov = np.einsum("bk,bki,bkj->bij", wn, centered, centered)
+    vecs = np.linalg.eigh(cov)[1]
+    return centroid, vecs[:, :, 1:].transpose(0, 2, 1), vecs[:, :, 0]
+
+
+def _fit(nb: np.ndarray, w: np.ndarray):
+    """Weighted quadratic height fields h = a·u² + b·uv + c·v² + d·u + e·v + f of
+    neighbourhoods ``nb : (B, k, 3)`` in their PCA frames. Returns centroid, tangents,
+    normal, coefficients ``(B, 6)`` and the residuals ``(B, k)``. A small ridge on the
+    non-constant terms (in units of the support's extent) keeps flat, collinear or
+    coincident supports solvable and planar."""
+    centroid, tangents, normal = _frames(nb, w)
+    centered = nb - centroid[:, None, :]
+    u = np.einsum("bki,bi->bk", centered, tangents[:, 0])
+    v = np.einsum("bki,bi->bk", centered, tangents[:, 1])
+    h = np.einsum("bki,bi->bk", centered, normal)
+    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)
+    gram = np.einsum("bk,bki,bkj->bij", w, design, design)
+    rhs = np.einsum("bk,bki,bk->bi", w, design, h)
+    scale2 = (w * (u * u + v * v)).sum(axis=1) / w.sum(axis=1)
+    wsum = w.sum(axis=1)
+    ridge = np.zeros((len(nb), 6, 6))
+    for j in range(3):
+        ridge[:, j, j] = 1e-6 * scale2**2 * wsum
+    for j in (3, 4):
+        ridge[:, j, j] = 1e-9 * scale2 * wsum
+    ridge[:, 5, 5] = 1e-12 * wsum
+    coef = np.linalg.solve(gram + ridge, rhs[:, :, None])[:, :, 0]
+    residual = h - (design * coef[:, None, :]).sum(axis=2)
+    return centroid, tangents, normal, coef, residual
+
+
+def estimate_noise(
+    points: np.ndarray, k: int = 32, samples: int = 2000, seed: int = 0
+) -> NoiseEstimate:
+    """Noise level of ``points : (N, 3)``: the rms residual of unweighted quadratic fits to
+    the ``k`` nearest neighbours of ``samples`` random points, times √(k / (k − 6)) (six
+    fitted coefficients), and the median nearest-neighbour spacing. On a clean surface the
+    residual is the fit's own error (cubic terms), far below the spacing; with Gaussian noise
+    of std σ it is about σ. In the points' units."""
+    pts = as_points(points)
+    n = len(pts)
+    k = min(k, n - 1)
+    if k < 8:
+        return NoiseEstimate(sigma=0.0, spacing=0.0, radius=0.0, fit_points=k, samples=0)
+    rng = np.random.default_rng(seed)
+    at = pts[rng.choice(n, size=min(samples, n), replace=False)]
+    tree = cKDTree(pts)
+    dist, idx = tree.query(at, k=k + 1, workers=-1)
+    spacing = float(np.median(dist[:, 1]))
+    radius = float(np.median(dist[:, -1]))
+    nb = pts[idx[:, 1:]]
+    residual = _fit(nb, np.ones(nb.shape[:2]))[4]
+    sigma = float(np.sqrt((residual**2).mean() * k / (k - 6)))
+    return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
+
+
+def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids ``(C, 3) float64`` and point counts ``(C,) float64`` of the occupied cells
+    of a grid of edge ``cell`` (anchored at the bounding-box minimum) over ``points : (N,
+    3)``. A count-weighted fit to the centroids sums the same points as a fit to the points
+    themselves, up to each cell's own spread: a fit over k points costs k / (mean count)."""
+    pts = as_points(points)
+    if not cell > 0:
+        raise ValueError(f"cell must be > 0, got {cell}")
+    ijk = np.floor((pts - pts.min(axis=0)) / cell).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    sums = np.stack([np.bincount(inverse, pts[:, d]) for d in range(3)], axis=1)
+    return sums / counts[:, None], counts.astype(np.float64)
+
+
+def project(
+    points: np.ndarray,
+    surface: np.ndarray,
+    k: int,
+    iterations: int = 1,
+    workers: int = -1,
+    weights: np.ndarray | None = None,
+) -> np.ndarray:
+    """Copy ``(M, 3) float64`` of ``points : (M, 3)`` moved onto local fits of ``surface :
+    (N, 3)``: for each point, the ``k`` surface points nearest it, Gaussian weights
+    exp(−d²/h²) with h the distance to the k-th of them (so the nearest count most), a
+    weighted quadratic height field in their PCA frame, and the point moved along the fit's
+    normal onto it (its tangential coordinates kept). ``weights : (N,)`` (> 0), when given,
+    multiply the Gaussian ones (the counts of :func:`aggregate`'s centroids). Repeated
+    ``iterations`` times, each from the moved points (a point far off the surface first
+    gets a support on the nearest side, then a centred one). Deterministic."""
+    pts = as_points(points).astype(np.float64)
+    surf = as_points(surface, "surface")
+    if weights is not None:
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != (len(surf),) or not np.all(weights > 0):
+            raise ValueError(f"weights must be ({len(surf)},) positive, got {weights.shape}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    k = min(int(k), len(surf))
+    if k < 6:  # a quadratic needs six points
+        return pts.copy()
+    tree = cKDTree(surf)
+    out = pts.copy()
+    for _ in range(iterations):
+        for lo in range(0, len(out), _CHUNK):
+            q = out[lo : lo + _CHUNK]
+            dist, idx = tree.query(q, k=k, workers=workers)
+            h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
+            w = np.exp(-(dist**2) / h2)
+            if weights is not None:
+                w = w * weights[idx]
+            centroid, tangents, normal, coef, _ = _fit(surf[idx], w)
+            rel = q - centroid
+            u = (rel * tangents[:, 0]).sum(axis=1)
+            v = (rel * tangents[:, 1]).sum(axis=1)
+            basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
+            height = (basis * coef).sum(axis=1)
+            out[lo : lo + _CHUNK] = (
+                centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1]
+            ) + height[:, None] * normal
+    return out
+
+
+def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
+    """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
+    the radius of the estimate's fits) is under 0.1, a clean surface sampled finely, then
+    growing linearly, 120 more points per 0.01 of σ / r, up to ``most``: the fit's variance
+    falls as 1 / k, its bias on curved parts grows with the support."""
+    if noise.radius <= 0:
+        return least
+    ratio = noise.sigma / noise.radius
+    return int(min(most, max(least, round(least + 12000.0 * max(0.0, ratio - 0.1)))))
+
+
+def project_support(
+    points: np.ndarray, surface: np.ndarray, k: int, radius: float, workers: int = -1
+) -> np.ndarray:
+    """:func:`project` onto fits over ``k`` input points; above 32, the fits are made to
+    :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
+    neighbour, :class:`NoiseEstimate`) that hold about k / 24 points each, weighted by their
+    counts, so a fit costs about 24 neighbours whatever k."""
+    if k <= 32 or radius <= 0:
+        return project(points, surface, k, workers=workers)
+    cell = radius * math.sqrt(k / 24.0 * math.pi / 32.0) / 1.2
+    centres, counts = aggregate(surface, cell)
+    kk = int(min(len(centres), max(12, round(k / counts.mean()))))
+    return project(points, centres, kk, workers=workers, weights=counts)
+
+
+def project_auto(
+    points: np.ndarray, surface: np.ndarray, seed: int = 0, workers: int = -1
+) -> tuple[np.ndarray, dict]:
+    """:func:`project_support` with ``k`` from :func:`support_size` of
+    :func:`estimate_noise` of the ``surface``. Returns the moved points and the parameters
+    used (the noise estimate, k, the median move)."""
+    noise = estimate_noise(surface, seed=seed)
+    k = support_size(noise)
+    out = project_support(points, surface, k, noise.radius, workers=workers)
+    shift = np.linalg.norm(out - as_points(points), axis=1)
+    meta = {
+        **noise.as_dict(),
+        "k": k,
+        "median_shift": float(np.median(shift)) if len(shift) else 0.0,
+    }
+    if not np.isfinite(out).all():
+        raise RuntimeError("projection produced non-finite points")
+    return out, meta

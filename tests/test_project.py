@@ -1,0 +1,110 @@
+"""Tests of pcsnet.project on clouds made in code."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from pcsnet import project as pj
+from pcsnet.sampling import sample_surface
+
+
+def _sphere(n: int, seed: int) -> np.ndarray:
+    """n points on the exact unit sphere (icosphere samples pushed out radially)."""
+    mesh = trimesh.creation.icosphere(subdivisions=4)
+    pts = sample_surface(mesh.vertices, mesh.faces, n, seed)[0]
+    return pts / np.linalg.norm(pts, axis=1, keepdims=True)
+
+
+def _radial(points: np.ndarray) -> np.ndarray:
+    return np.abs(np.linalg.norm(points, axis=1) - 1.0)
+
+
+def _project_naive(points, surface, k, weights=None):
+    """One point at a time: the same weighted quadratic fit, by numpy's lstsq."""
+    out = []
+    for q in points:
+        d = np.linalg.norm(surface - q, axis=1)
+        idx = np.argsort(d, kind="stable")[:k]
+        w = np.exp(-(d[idx] ** 2) / d[idx[-1]] ** 2)
+        if weights is not None:
+            w = w * weights[idx]
+        nb = surface[idx]
+        c = (nb * w[:, None]).sum(0) / w.sum()
+        cov = ((nb - c).T * w) @ (nb - c) / w.sum()
+        vecs = np.linalg.eigh(cov)[1]
+        n, t1, t2 = vecs[:, 0], vecs[:, 1], vecs[:, 2]
+        u, v, h = (nb - c) @ t1, (nb - c) @ t2, (nb - c) @ n
+        x = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], 1)
+        coef = np.linalg.lstsq(x * np.sqrt(w)[:, None], h * np.sqrt(w), rcond=None)[0]
+        uq, vq = (q - c) @ t1, (q - c) @ t2
+        hq = np.array([uq * uq, uq * vq, vq * vq, uq, vq, 1.0]) @ coef
+        out.append(c + uq * t1 + vq * t2 + hq * n)
+    return np.array(out)
+
+
+def test_project_matches_naive_twin():
+    surf = _sphere(3000, 0) * 1.003  # off the unit sphere, so the fit is what counts
+    q = _sphere(200, 1) * 1.02
+    fast = pj.project(q, surf, k=24)
+    np.testing.assert_allclose(fast, _project_naive(q, surf, 24), atol=1e-6)
+    wts = np.random.default_rng(0).uniform(1, 5, len(surf))
+    fast_w = pj.project(q, surf, k=24, weights=wts)
+    np.testing.assert_allclose(fast_w, _project_naive(q, surf, 24, wts), atol=1e-6)
+
+
+def test_project_puts_clean_points_back_and_keeps_tangential_place():
+    surf = _sphere(20000, 2)
+    rng = np.random.default_rng(3)
+    q = _sphere(1000, 4)
+    off = q * (1 + rng.uniform(-0.02, 0.02, (len(q), 1)))
+    out = pj.project(off, surf, k=16)
+    assert _radial(out).max() < 2e-4 < _radial(off).mean()
+    # the move is along the normal: directions from the centre barely change
+    cos = (out * off).sum(1) / np.linalg.norm(out, axis=1) / np.linalg.norm(off, axis=1)
+    assert cos.min() > 1 - 1e-5
+
+
+def test_noise_estimate_tracks_sigma():
+    clean = _sphere(50000, 5)
+    rng = np.random.default_rng(6)
+    est0 = pj.estimate_noise(clean, seed=0)
+    est = [pj.estimate_noise(clean + rng.normal(0, s, clean.shape), seed=0) for s in (0.005, 0.01)]
+    assert est0.sigma < 0.1 * est[0].sigma
+    assert 0.6 * 0.005 < est[0].sigma < 1.2 * 0.005 and 0.6 * 0.01 < est[1].sigma < 1.2 * 0.01
+    assert est0.spacing > 0 and est0.radius > est0.spacing
+
+
+def test_aggregate_keeps_the_sum():
+    pts = _sphere(5000, 7)
+    centres, counts = pj.aggregate(pts, 0.1)
+    assert counts.sum() == len(pts) and len(centres) < len(pts)
+    np.testing.assert_allclose((centres * counts[:, None]).sum(0), pts.sum(0), atol=1e-9)
+    with pytest.raises(ValueError, match="cell"):
+        pj.aggregate(pts, 0.0)
+
+
+def test_support_grows_with_noise_and_denoises():
+    clean = _sphere(60000, 8)
+    q = _sphere(3000, 9)
+    rng = np.random.default_rng(10)
+    noisy = clean + rng.normal(0, 0.01, clean.shape)
+    out0, meta0 = pj.project_auto(q * 1.01, clean)
+    out1, meta1 = pj.project_auto(noisy[:3000], noisy)
+    assert meta0["k"] == 12 < meta1["k"]
+    assert _radial(out0).mean() < 1e-4
+    assert _radial(out1).mean() < 0.3 * _radial(noisy[:3000]).mean()
+    again, _ = pj.project_auto(noisy[:3000], noisy)
+    np.testing.assert_array_equal(out1, again)
+
+
+def test_aggregated_support_matches_the_full_fit():
+    clean = _sphere(60000, 12)
+    noisy = clean + np.random.default_rng(13).normal(0, 0.01, clean.shape)
+    q = noisy[:2000]
+    est = pj.estimate_noise(noisy)
+    full = pj.project(q, noisy, 192)
+    fast = pj.project_support(q, noisy, 192, est.radius)
+    # the same noise left, to within a tenth
+    assert abs(_radial(fast).mean() - _radial(full).mean()) < 0.1 * _radial(full).mean()
