@@ -26,7 +26,7 @@ from typing import Any
 
 from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
 from pcsnet.pipeline import SimplifyParams
-from pcsnet.tiles import count_points
+from pcsnet.tiles import TILE_POINTS, count_points
 
 REPORT_NAME = "batch-report.json"
 SIDECAR_SUFFIX = ".json"
@@ -127,6 +127,7 @@ def process_file(
     attributes: str = "keep",
     max_points: int = 50_000_000,
     tile_threshold: int = TILE_THRESHOLD,
+    tile_points: int = TILE_POINTS,
 ) -> dict[str, Any]:
     """Simplify one file as ``pcsnet simplify`` does and write its outputs and sidecar.
 
@@ -145,7 +146,9 @@ def process_file(
         fields = {f.name for f in dataclasses.fields(SimplifyParams)}
         params = SimplifyParams(**{k: v for k, v in record.items() if k in fields})
         params.check()
-        n_in, n_out, meta = _simplify_file(item, params, attributes, max_points, tile_threshold)
+        n_in, n_out, meta = _simplify_file(
+            item, params, attributes, max_points, tile_threshold, tile_points
+        )
         side = {
             "input": item.source.name,
             "input_sha256": sha,
@@ -171,6 +174,7 @@ def _simplify_file(
     attributes: str,
     max_points: int,
     tile_threshold: int,
+    tile_points: int,
 ) -> tuple[int, int, dict[str, Any]]:
     from pcsnet.attributes import write_outputs
     from pcsnet.io import read_points
@@ -179,7 +183,7 @@ def _simplify_file(
     item.output.parent.mkdir(parents=True, exist_ok=True)
     n = count_points(item.source)
     if n is not None and n > tile_threshold:
-        return _simplify_tiled_file(item, params, n, max_points)
+        return _simplify_tiled_file(item, params, n, max_points, tile_points)
     cloud = read_points(item.source, max_points=max_points, min_points=1)
     result = simplify(cloud.points, params)
     write_outputs(cloud, result, attributes, item.output, item.mesh)
@@ -187,7 +191,7 @@ def _simplify_file(
 
 
 def _simplify_tiled_file(
-    item: BatchItem, params: SimplifyParams, n: int, max_points: int
+    item: BatchItem, params: SimplifyParams, n: int, max_points: int, tile_points: int
 ) -> tuple[int, int, dict[str, Any]]:
     """The tiled path, on the Ray this task runs in (or in this process without one); the
     output holds the points only (x y z)."""
@@ -203,7 +207,7 @@ def _simplify_tiled_file(
     except ImportError:
         ray = None
     on_ray = ray if ray is not None and ray.is_initialized() else None
-    result = simplify_tiled(item.source, params, ray=on_ray)
+    result = simplify_tiled(item.source, params, tile_points=tile_points, ray=on_ray)
     write_points(item.output, result.points)
     result.meta["timings"] = result.timings
     return result.meta["input_points"], len(result.points), result.meta
@@ -262,6 +266,7 @@ def run_batch(
     attributes: str = "keep",
     max_points: int = 50_000_000,
     tile_threshold: int = TILE_THRESHOLD,
+    tile_points: int = TILE_POINTS,
     report_path: str | os.PathLike[str] | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
@@ -279,7 +284,7 @@ def run_batch(
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
         pending = {
-            task.remote(item, record, attributes, max_points, tile_threshold): i
+            task.remote(item, record, attributes, max_points, tile_threshold, tile_points): i
             for i, item in enumerate(items)
         }
         entries: list[dict[str, Any] | None] = [None] * len(items)
@@ -377,6 +382,7 @@ def add_arguments(b) -> None:
         default=TILE_THRESHOLD,
         help="inputs with more points are simplified as spatial tiles",
     )
+    b.add_argument("--tile-points", type=int, default=TILE_POINTS, help="core points per tile")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.add_argument("--json", action="store_true", help="print the report as JSON")
 
@@ -393,6 +399,8 @@ def cmd_batch(args) -> int:
         raise ParameterError(f"--ratio must be in (0, 1), got {args.ratio}")
     if args.num_cpus < 0:
         raise ParameterError(f"--num-cpus must be 0 (all) or more, got {args.num_cpus}")
+    if args.tile_points < 1000:
+        raise ParameterError(f"--tile-points must be at least 1000, got {args.tile_points}")
     if args.tile_threshold < 1:
         raise ParameterError(f"--tile-threshold must be at least 1, got {args.tile_threshold}")
     ratio = args.ratio if args.points is None else None
@@ -437,6 +445,7 @@ def cmd_batch(args) -> int:
             attributes=args.attributes,
             max_points=args.max_points,
             tile_threshold=args.tile_threshold,
+            tile_points=args.tile_points,
             report_path=report_path,
             progress=progress,
         )

@@ -3,10 +3,10 @@ overlap margin, each tile a task, read from the file by range, stitched to exact
 
 1. Sample: every chunk of the file (a range of point indices) gives its bounds and a random
    sample of its points (``SAMPLE_POINTS`` in all).
-2. Plan: the sample is cut by median splits of the most populous tile along its widest axis
-   until there are ``ceil(N / tile_points)`` tiles; the tiles' cores tile space (half-open
-   boxes, the outer faces at infinity), each has a margin of ``MARGIN_SPACINGS`` output
-   spacings (the spacing M points would have, from the sample's own spacing).
+2. Plan: a k-d tree of ``ceil(N / tile_points)`` leaves on the sample, each cut across the
+   widest axis at the quantile that shares the sample evenly; the tiles' cores tile space
+   (half-open boxes, the outer faces at infinity), each has a margin of ``MARGIN_SPACINGS``
+   output spacings (the spacing M points would have, from the sample's own spacing).
 3. Partition: every chunk hands each tile the points in its core-plus-margin box and counts
    the points in each core; M is shared among the tiles in proportion to their core counts
    (largest remainders), so the shares add up to M exactly.
@@ -14,7 +14,10 @@ overlap margin, each tile a task, read from the file by range, stitched to exact
    target scaled to that larger set, keeps the outputs inside its core, and then reaches its
    share exactly: the most crowded are removed by weighted sample elimination, or the input
    core points farthest from every output (margin outputs included) are added.
-5. Stitch: the tiles' points, in tile order. Cores are disjoint, so no point is kept twice.
+5. Stitch: the tiles' points, in tile order (cores are disjoint: no point is kept twice),
+   then :func:`mend_seams`: two independent samplings cut at a face leave pairs closer than
+   anywhere inside a tile; one of each such pair is replaced by the input point near the
+   faces farthest from every output, which keeps the count.
 
 No task holds the whole cloud: chunks are read by range (NPY and binary PLY by memory map,
 LAS/LAZ by laspy's seek), and each tile task holds only its own core and margin. With Ray
@@ -175,27 +178,34 @@ class TilePlan:
 
 
 def plan_tiles(sample: np.ndarray, n_tiles: int, spacing: float) -> TilePlan:
-    """Cut space into ``n_tiles`` boxes holding about equal shares of ``sample : (S, 3)``:
-    the box with the most sample points is split at its median along the axis where its
-    points spread widest, until there are ``n_tiles``. Margin: MARGIN_SPACINGS·spacing."""
+    """Cut space into ``n_tiles`` boxes holding equal shares of ``sample : (S, 3)``: a box
+    that is to hold k tiles is cut across the axis where its points spread widest, at the
+    quantile that leaves floor(k/2) tiles' worth on the low side, and each side is cut again
+    (a k-d tree with k leaves). Margin: MARGIN_SPACINGS·``spacing``."""
     if n_tiles < 1:
         raise ValueError(f"n_tiles must be at least 1, got {n_tiles}")
-    boxes = [(np.full(3, -np.inf), np.full(3, np.inf), sample)]
-    while len(boxes) < n_tiles:
-        i = max(range(len(boxes)), key=lambda j: len(boxes[j][2]))
-        lo, hi, pts = boxes[i]
-        if len(pts) < 2:
-            break
+    leaves: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def cut(lo: np.ndarray, hi: np.ndarray, pts: np.ndarray, k: int) -> None:
+        if k == 1 or len(pts) < 2:
+            leaves.append((lo, hi))
+            return
         axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
-        cut = float(np.median(pts[:, axis]))
-        left = pts[:, axis] < cut
-        if left.all() or not left.any():
-            break
-        hi_left, lo_right = hi.copy(), lo.copy()
-        hi_left[axis] = lo_right[axis] = cut
-        boxes[i : i + 1] = [(lo, hi_left, pts[left]), (lo_right, hi, pts[~left])]
-    lo = np.stack([b[0] for b in boxes])
-    hi = np.stack([b[1] for b in boxes])
+        order = np.argsort(pts[:, axis], kind="stable")
+        split = len(pts) * (k // 2) // k
+        at = float(pts[order[split], axis])
+        low = pts[:, axis] < at
+        if low.all() or not low.any():  # all on one value: no cut separates them
+            leaves.append((lo, hi))
+            return
+        hi_low, lo_high = hi.copy(), lo.copy()
+        hi_low[axis] = lo_high[axis] = at
+        cut(lo, hi_low, pts[low], k // 2)
+        cut(lo_high, hi, pts[~low], k - k // 2)
+
+    cut(np.full(3, -np.inf), np.full(3, np.inf), np.asarray(sample, dtype=np.float64), n_tiles)
+    lo = np.stack([b[0] for b in leaves])
+    hi = np.stack([b[1] for b in leaves])
     return TilePlan(lo, hi, MARGIN_SPACINGS * spacing)
 
 

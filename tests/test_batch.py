@@ -34,6 +34,7 @@ from pcsnet.cli import main
 from pcsnet.errors import ParameterError
 from pcsnet.io import read_points, write_points
 from pcsnet.pipeline import SimplifyParams
+from pcsnet.tiles import simplify_tiled
 
 PARAMS = SimplifyParams(points=150, relax=5, threads=1)
 
@@ -152,6 +153,33 @@ def test_batch_on_local_ray(tmp_path: Path, torus, local_ray, capsys) -> None:
     assert main(["batch", *map(str, sources), "-o", str(out), "--points", "150", "--quiet"]) == 0
 
 
+def _sheet(path: Path, n: int = 24000) -> Path:
+    xy = np.random.default_rng(5).uniform(0.0, 1.0, (n, 2))
+    np.save(path, np.c_[xy, 0.05 * np.sin(6 * xy[:, 0])])
+    return path
+
+
+def _tiled_here(path: Path, points: int) -> np.ndarray:
+    """The tiled path in this process, as the batch's tile flags below ask for it."""
+    params = SimplifyParams(points=points, relax=5, threads=1)
+    return simplify_tiled(path, params, tile_points=8000).points
+
+
+TILE_FLAGS = ["--tile-threshold", "10000", "--tile-points", "8000"]
+
+
+def test_large_file_takes_the_tiled_path_on_local_ray(tmp_path: Path, local_ray) -> None:
+    source = _sheet(tmp_path / "sheet.npy")
+    out = tmp_path / "out"
+    args = ["batch", str(source), "-o", str(out), "--points", "2400", "--relax", "5"]
+    assert main([*args, "--quiet", *TILE_FLAGS]) == 0
+    side = json.loads((out / "sheet.ply.json").read_text())
+    assert side["meta"]["tiled"] and side["meta"]["tiles"] == 3
+    got = read_points(out / "sheet.ply").points
+    assert got.shape == (2400, 3)
+    np.testing.assert_array_equal(got, _tiled_here(source, 2400))
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -233,3 +261,12 @@ def test_batch_on_two_node_cluster(tmp_path: Path, torus, two_node_cluster) -> N
     assert report["nodes"] == 2  # both nodes ran files
     for source in sources:
         assert len(read_points(out / source.name).points) == 300
+    # one large cloud by tiles on both nodes: the same points as in this process
+    big = _sheet(tmp_path / "in" / "sheet.npy")
+    cmd = [sys.executable, "-m", "pcsnet.cli", "batch", str(big), "-o", str(out), *TILE_FLAGS]
+    cmd += ["--points", "2400", "--relax", "5", "--quiet", "--address", address]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    side = json.loads((out / "sheet.ply.json").read_text())
+    assert side["meta"]["tiles"] == 3
+    np.testing.assert_array_equal(read_points(out / "sheet.ply").points, _tiled_here(big, 2400))

@@ -1,0 +1,127 @@
+"""Tiled simplification: range reads equal whole-file reads, the plan and the shares, and
+the stitched result (exactly M, no duplicates, even spacing across tile faces)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pcsnet.io import read_points, write_points
+from pcsnet.pipeline import SimplifyParams
+from pcsnet.tiles import (
+    apportion,
+    count_points,
+    distance_to_seams,
+    inside,
+    mend_seams,
+    open_source,
+    plan_tiles,
+    simplify_tiled,
+)
+
+
+def wavy_sheet(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) points uniform over a gently waved unit square."""
+    xy = np.random.default_rng(seed).uniform(0.0, 1.0, (n, 2))
+    return np.c_[xy, 0.05 * np.sin(6 * xy[:, 0]) * np.cos(5 * xy[:, 1])]
+
+
+@pytest.mark.parametrize("ext", [".npy", ".ply", ".laz"])
+def test_range_reads_match_the_whole_file_reader(tmp_path: Path, ext: str) -> None:
+    if ext == ".laz":
+        pytest.importorskip("laspy")
+        pytest.importorskip("lazrs")
+    pts = wavy_sheet(5000) * 100.0
+    path = tmp_path / f"cloud{ext}"
+    if ext == ".npy":
+        np.save(path, pts.astype(np.float32))
+    else:
+        write_points(path, pts)
+    whole = read_points(path).points
+    source = open_source(path)
+    assert source.n == count_points(path) == 5000
+    parts = [source.read(a, min(5000, a + 1234)) for a in range(0, 5000, 1234)]
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
+
+
+def test_count_points_is_none_without_a_range_reader(tmp_path: Path) -> None:
+    path = tmp_path / "cloud.xyz"
+    write_points(path, wavy_sheet(100))
+    assert count_points(path) is None
+    ascii_ply = tmp_path / "ascii.ply"
+    write_points(ascii_ply, wavy_sheet(100), ascii=True)
+    assert count_points(ascii_ply) is None
+
+
+def test_apportion_adds_up_and_respects_counts() -> None:
+    counts = np.array([10, 0, 7, 3, 1000])
+    for m in (1, 5, 17, 500, 1020):
+        share = apportion(counts, m)
+        assert share.sum() == m and (share <= counts).all()
+    np.testing.assert_array_equal(apportion(np.array([5, 5]), 5), [3, 2])  # ties by index
+    with pytest.raises(ValueError):
+        apportion(np.array([1, 2]), 4)
+
+
+def test_plan_tiles_partitions_space_evenly() -> None:
+    sample = wavy_sheet(20000, seed=1)
+    plan = plan_tiles(sample, 6, 0.01)
+    assert len(plan) == 6 and plan.margin == pytest.approx(0.04)
+    owners = np.stack([inside(sample, plan.lo[t], plan.hi[t]) for t in range(6)])
+    assert (owners.sum(axis=0) == 1).all()  # every point in exactly one core
+    sizes = owners.sum(axis=1)
+    assert sizes.max() - sizes.min() <= 2
+
+
+def test_mend_seams_keeps_the_count_and_lifts_close_pairs() -> None:
+    rng = np.random.default_rng(0)
+    left = rng.uniform([0, 0, 0], [0.5, 1, 0], (400, 3))
+    right = rng.uniform([0.5, 0, 0], [1, 1, 0], (400, 3))
+    plan = plan_tiles(np.r_[left, right], 2, 0.01)
+    points = np.r_[left, right]
+    owner = np.repeat([0, 1], 400)
+    pool = rng.uniform([0.45, 0, 0], [0.55, 1, 0], (2000, 3))
+    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+    mended, replaced = mend_seams(points, owner, plan, pool, spacing)
+    assert len(mended) == len(points) and replaced > 0
+    assert len(np.unique(mended, axis=0)) == len(mended)
+
+
+def _seam_ratio(points: np.ndarray, plan) -> float:
+    """Mean nearest-neighbour spacing of the outputs within one median spacing of a tile
+    face over that of the outputs farther than three spacings from every face."""
+    d = cKDTree(points).query(points, k=2)[0][:, 1]
+    s = float(np.median(d))
+    dist = distance_to_seams(points, plan)
+    border, interior = d[dist < s], d[dist > 3 * s]
+    assert len(border) > 50 and len(interior) > 50
+    return float(border.mean() / interior.mean())
+
+
+def test_tiled_result_is_exact_without_duplicates_or_seams(tmp_path: Path) -> None:
+    path = tmp_path / "sheet.npy"
+    np.save(path, wavy_sheet(40000))
+    params = SimplifyParams(points=4000, threads=1)
+    result = simplify_tiled(path, params, tile_points=10000, chunk_points=15000)
+    assert result.meta["tiles"] == 4 and result.meta["chunks"] == 3
+    assert result.points.shape == (4000, 3)
+    assert len(np.unique(result.points, axis=0)) == 4000
+    assert sum(result.meta["tile_shares"]) == 4000
+    assert abs(_seam_ratio(result.points, result.plan) - 1.0) < 0.10
+    # no gap: every input point has an output within a few output spacings
+    d_out = float(np.median(cKDTree(result.points).query(result.points, k=2)[0][:, 1]))
+    gap = cKDTree(result.points).query(wavy_sheet(40000), k=1)[0].max()
+    assert gap < 3 * d_out
+    again = simplify_tiled(path, params, tile_points=10000, chunk_points=15000)
+    np.testing.assert_array_equal(again.points, result.points)  # same seed, same output
+
+
+def test_one_tile_is_plain_simplify_of_the_core(tmp_path: Path) -> None:
+    path = tmp_path / "sheet.ply"
+    write_points(path, wavy_sheet(3000, seed=2))
+    result = simplify_tiled(path, SimplifyParams(points=300, relax=5, threads=1))
+    assert result.meta["tiles"] == 1 and result.meta["seam_points_replaced"] == 0
+    assert result.points.shape == (300, 3)
