@@ -103,8 +103,7 @@ def test_runtime_rejects_missing_and_corrupt_models(tmp_path):
 
 
 SHIPPED = ROOT / "models" / "pcsnet-uniform.onnx"
-# the shipped uniform model, the networks it and the other shipped uniform models build on, and
-# the model shipped before it (pcsnet-uniform-k16)
+# the shipped uniform model and the base network it builds on
 UNIFORM = sorted((ROOT / "models").glob("pcsnet-uniform*.onnx"))
 
 
