@@ -1,9 +1,22 @@
 # syntax=docker/dockerfile:1
-# PCS-Net service image: runtime dependencies only (no torch), the shipped model from
-# models/, a non-root user, /data for jobs. Build from the repository root:
+# PCS-Net service image: runtime dependencies only (no torch, no Open3D unless asked for), the
+# shipped models inside the installed package, the viewer page, a non-root user, /data for
+# jobs. Build from the repository root:
 #   docker build -f docker/Dockerfile -t pcsnet-service .
+#   docker build -f docker/Dockerfile --build-arg EXTRAS=las,open3d -t pcsnet-service .
 
 ARG PYTHON_IMAGE=python:3.11-slim
+ARG NODE_IMAGE=node:20-slim
+# extras of pyproject.toml installed beside the runtime dependencies (comma-separated): las
+# for LAS/LAZ; open3d adds the bpa and poisson meshers and the ms baseline
+ARG EXTRAS=las
+
+# ---------------------------------------------------------------- viewer: three.js from npm
+FROM ${NODE_IMAGE} AS viewer
+WORKDIR /viewer
+COPY viewer/package.json viewer/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+COPY viewer/ ./
 
 # ---------------------------------------------------------------- builder: compiles Co3Ne
 FROM ${PYTHON_IMAGE} AS builder
@@ -14,12 +27,11 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH
 RUN python -m venv /opt/venv
 WORKDIR /src
 
-# Runtime dependencies first (from pyproject.toml's [project] list plus the las extra:
-# laspy and its LAZ backend lazrs, for LAS/LAZ uploads; and the open3d extra where there is
-# one, for the ball-pivoting fallback; not the train/dev extras), so that a source change
-# does not reinstall them.
+# Runtime dependencies first (pyproject.toml's [project] list plus the EXTRAS; not the
+# train/dev extras), so that a source change does not reinstall them.
+ARG EXTRAS
 COPY pyproject.toml ./
-RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; x = p['optional-dependencies']; print('\n'.join(p['dependencies'] + x['las'] + x.get('open3d', [])))" > /tmp/requirements.txt \
+RUN EXTRAS="$EXTRAS" python -c "import os, tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; x = p['optional-dependencies']; print('\n'.join(p['dependencies'] + [r for e in os.environ.get('EXTRAS', 'las').split(',') if e for r in x[e]]))" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
 
 # The package itself; setup.py builds pcsnet._co3ne against the static geogram library of
@@ -27,27 +39,30 @@ RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['p
 COPY . .
 RUN find pcsnet -name '_co3ne*.so' -delete \
     && pip install --no-deps . \
-    && cd / && python -c "import pcsnet._co3ne, service.main, laspy, lazrs" \
+    && cd / && python -c "import pcsnet._co3ne, service.main; from pcsnet.models import models_dir; assert (models_dir() / 'pcsnet-uniform.onnx').is_file()" \
     && ! pip show torch >/dev/null 2>&1
 
 # ---------------------------------------------------------------- runtime
 FROM ${PYTHON_IMAGE} AS runtime
-# shared libraries open3d (ball-pivoting fallback, some baselines) loads at import
+ARG EXTRAS
+# libgomp for onnxruntime and geogram; the shared libraries open3d loads at import only when
+# the open3d extra is in
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends \
-        libgomp1 libgl1 libegl1 libx11-6 libusb-1.0-0 libudev1 \
+    && apt-get install -y --no-install-recommends libgomp1 \
+    && case ",$EXTRAS," in *,open3d,*) apt-get install -y --no-install-recommends \
+        libgl1 libegl1 libx11-6 libusb-1.0-0 libudev1 ;; esac \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --create-home --uid 10001 --user-group pcsnet \
     && mkdir -p /data \
     && chown pcsnet:pcsnet /data
 
 COPY --from=builder /opt/venv /opt/venv
-COPY models/ /app/models/
+COPY --from=viewer /viewer /app/viewer
 
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
-    PCSNET_MODEL_PATH=/app/models/pcsnet-uniform.onnx \
+    PCSNET_VIEWER_DIR=/app/viewer \
     PCSNET_DATA_DIR=/data
 
 USER pcsnet

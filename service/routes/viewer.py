@@ -7,6 +7,7 @@ with one line that says so."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from fastapi import APIRouter
@@ -14,7 +15,11 @@ from fastapi.responses import FileResponse
 
 from service.errors import ApiError
 
-VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
+# the viewer/ folder of the source tree; an image or an install that keeps it elsewhere sets
+# PCSNET_VIEWER_DIR
+VIEWER_DIR = Path(
+    os.environ.get("PCSNET_VIEWER_DIR") or Path(__file__).resolve().parents[2] / "viewer"
+)
 PAGE_FILES = {
     "app.js": "text/javascript",
     "clouds.js": "text/javascript",
