@@ -282,7 +282,8 @@ def run_batch(
     owned = not ray.is_initialized()  # a caller's Ray stays up; one started here stops here
     ray = connect(address, num_cpus)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+        # SPREAD: files go round the nodes rather than filling the first one
+        task = ray.remote(num_cpus=1, max_retries=0, scheduling_strategy="SPREAD")(_ray_task)
         pending = {
             task.remote(item, record, attributes, max_points, tile_threshold, tile_points): i
             for i, item in enumerate(items)

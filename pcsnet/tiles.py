@@ -378,7 +378,7 @@ class _OnRay:
         self.ray = ray
 
     def map(self, fn, calls, returns: int | None = None):
-        task = self.ray.remote(num_cpus=1, max_retries=1)(fn)
+        task = self.ray.remote(num_cpus=1, max_retries=1, scheduling_strategy="SPREAD")(fn)
         if returns is not None:
             task = task.options(num_returns=returns)
         return [task.remote(*args) for args in calls]
