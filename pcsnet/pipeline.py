@@ -94,6 +94,10 @@ class SimplifyParams:
     # the network's refinement steps (models that have them): "auto" uses them when the cloud
     # is cut into at least REFINE_MIN_PATCHES patches, "on" always, "off" never
     refine: str = "auto"
+    # projection of the output onto local quadratic fits of the input points, the support
+    # sized from the input's measured noise (pcsnet.project): "jet" always, "none" never,
+    # "auto" for the network's output only (the baselines stay as their authors made them)
+    project: str = "auto"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -132,6 +136,8 @@ class SimplifyParams:
             )
         if not 0 <= self.lloyd <= 20:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
+        if self.project not in ("auto", "jet", "none"):
+            raise ParameterError(f"project must be auto, jet or none, got {self.project!r}")
         if self.refine not in ("auto", "on", "off"):
             raise ParameterError(f"refine must be auto, on or off, got {self.refine!r}")
         if self.trim not in ("fps", "elimination"):
@@ -200,6 +206,13 @@ def simplify(
         report("simplify", 0.0)
         out = np.asarray(BASELINES[params.method](unit, m_target, params.seed), dtype=np.float64)
         timings["simplify"] = time.perf_counter() - t
+    if params.project == "jet" or (params.project == "auto" and params.method == "pcsnet"):
+        from pcsnet.project import project_auto
+
+        report("project", 0.0)
+        t = time.perf_counter()
+        out, meta["project"] = project_auto(out, unit, seed=params.seed)
+        timings["project"] = time.perf_counter() - t
     if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
         raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
     result = Result(points=frame.inverse(out), timings=timings, meta=meta)

@@ -41,31 +41,30 @@ class NoiseEstimate:
 
 def _frames(nb: np.ndarray, w: np.ndarray):
     """Weighted PCA frames of neighbourhoods ``nb : (B, k, 3)`` with weights ``w : (B, k)``:
-    centroid ``(B, 3)``, tangents ``(B, 2, 3)``, normal ``(B, 3)`` (smallest eigenvector)."""
+    centroid ``(B, 3)`` and the eigenvectors ``(B, 3, 3)`` as columns, smallest (the normal)
+    first."""
     wn = w / w.sum(axis=1, keepdims=True)
     centroid = (nb * wn[:, :, None]).sum(axis=1)
     centered = nb - centroid[:, None, :]
-    cov = np.einsum("bk,bki,bkj->bij", wn, centered, centered)
-    vecs = np.linalg.eigh(cov)[1]
-    return centroid, vecs[:, :, 1:].transpose(0, 2, 1), vecs[:, :, 0]
+    cov = (centered * wn[:, :, None]).transpose(0, 2, 1) @ centered
+    return centroid, np.linalg.eigh(cov)[1]
 
 
 def _fit(nb: np.ndarray, w: np.ndarray):
     """Weighted quadratic height fields h = a·u² + b·uv + c·v² + d·u + e·v + f of
-    neighbourhoods ``nb : (B, k, 3)`` in their PCA frames. Returns centroid, tangents,
-    normal, coefficients ``(B, 6)`` and the residuals ``(B, k)``. A small ridge on the
-    non-constant terms (in units of the support's extent) keeps flat, collinear or
-    coincident supports solvable and planar."""
-    centroid, tangents, normal = _frames(nb, w)
-    centered = nb - centroid[:, None, :]
-    u = np.einsum("bki,bi->bk", centered, tangents[:, 0])
-    v = np.einsum("bki,bi->bk", centered, tangents[:, 1])
-    h = np.einsum("bki,bi->bk", centered, normal)
+    neighbourhoods ``nb : (B, k, 3)`` in their PCA frames. Returns centroid ``(B, 3)``,
+    tangents ``(B, 2, 3)``, normal ``(B, 3)``, coefficients ``(B, 6)`` and the residuals
+    ``(B, k)``. A small ridge on the non-constant terms (in units of the support's extent)
+    keeps flat, collinear or coincident supports solvable and planar."""
+    centroid, vecs = _frames(nb, w)
+    local = (nb - centroid[:, None, :]) @ vecs  # (B, k, 3): h, u, v
+    h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
     design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)
-    gram = np.einsum("bk,bki,bkj->bij", w, design, design)
-    rhs = np.einsum("bk,bki,bk->bi", w, design, h)
-    scale2 = (w * (u * u + v * v)).sum(axis=1) / w.sum(axis=1)
+    weighted = design * w[:, :, None]
+    gram = weighted.transpose(0, 2, 1) @ design
+    rhs = (weighted * h[:, :, None]).sum(axis=1)
     wsum = w.sum(axis=1)
+    scale2 = (w * (u * u + v * v)).sum(axis=1) / wsum
     ridge = np.zeros((len(nb), 6, 6))
     for j in range(3):
         ridge[:, j, j] = 1e-6 * scale2**2 * wsum
@@ -74,7 +73,8 @@ def _fit(nb: np.ndarray, w: np.ndarray):
     ridge[:, 5, 5] = 1e-12 * wsum
     coef = np.linalg.solve(gram + ridge, rhs[:, :, None])[:, :, 0]
     residual = h - (design * coef[:, None, :]).sum(axis=2)
-    return centroid, tangents, normal, coef, residual
+    tangents = vecs[:, :, 1:].transpose(0, 2, 1)
+    return centroid, tangents, vecs[:, :, 0], coef, residual
 
 
 def estimate_noise(
@@ -171,12 +171,12 @@ def project(
 def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
     the radius of the estimate's fits) is under 0.1, a clean surface sampled finely, then
-    growing linearly, 120 more points per 0.01 of σ / r, up to ``most``: the fit's variance
+    growing linearly, 12 more points per 0.01 of σ / r, up to ``most``: the fit's variance
     falls as 1 / k, its bias on curved parts grows with the support."""
     if noise.radius <= 0:
         return least
     ratio = noise.sigma / noise.radius
-    return int(min(most, max(least, round(least + 12000.0 * max(0.0, ratio - 0.1)))))
+    return int(min(most, max(least, round(least + 1200.0 * max(0.0, ratio - 0.1)))))
 
 
 def project_support(
@@ -184,12 +184,16 @@ def project_support(
 ) -> np.ndarray:
     """:func:`project` onto fits over ``k`` input points; above 32, the fits are made to
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
-    neighbour, :class:`NoiseEstimate`) that hold about k / 24 points each, weighted by their
-    counts, so a fit costs about 24 neighbours whatever k."""
+    neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
+    k / 24 points each, weighted by their counts, so a fit costs about 24 neighbours
+    whatever k."""
     if k <= 32 or radius <= 0:
         return project(points, surface, k, workers=workers)
-    cell = radius * math.sqrt(k / 24.0 * math.pi / 32.0) / 1.2
+    per_cell = k / 24.0
+    cell = radius * math.sqrt(per_cell * math.pi / 32.0)
     centres, counts = aggregate(surface, cell)
+    if counts.mean() < 0.8 * per_cell:  # on a surface the count grows as cell²: one correction
+        centres, counts = aggregate(surface, cell * math.sqrt(per_cell / counts.mean()))
     kk = int(min(len(centres), max(12, round(k / counts.mean()))))
     return project(points, centres, kk, workers=workers, weights=counts)
 

@@ -108,3 +108,19 @@ def test_aggregated_support_matches_the_full_fit():
     fast = pj.project_support(q, noisy, 192, est.radius)
     # the same noise left, to within a tenth
     assert abs(_radial(fast).mean() - _radial(full).mean()) < 0.1 * _radial(full).mean()
+
+
+def test_pipeline_stage_is_named_switchable_and_recorded():
+    from pcsnet.errors import ParameterError
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    clean = _sphere(20000, 14)
+    noisy = clean + np.random.default_rng(15).normal(0, 0.01, clean.shape)
+    plain = simplify(noisy, SimplifyParams(points=1000, method="fps"))
+    assert "project" not in plain.meta  # auto: the baselines stay as they are
+    fitted = simplify(noisy, SimplifyParams(points=1000, method="fps", project="jet"))
+    assert fitted.points.shape == (1000, 3) and fitted.meta["project"]["k"] > 12
+    assert "project" in fitted.timings
+    assert _radial(fitted.points).mean() < 0.5 * _radial(plain.points).mean()
+    with pytest.raises(ParameterError, match="project"):
+        SimplifyParams(points=10, project="mls").check()
