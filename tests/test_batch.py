@@ -270,3 +270,17 @@ def test_batch_on_two_node_cluster(tmp_path: Path, torus, two_node_cluster) -> N
     side = json.loads((out / "sheet.ply.json").read_text())
     assert side["meta"]["tiles"] == 3
     np.testing.assert_array_equal(read_points(out / "sheet.ply").points, _tiled_here(big, 2400))
+
+
+def test_simplify_on_ray_is_simplify(torus, local_ray) -> None:
+    from pcsnet.distributed import simplify_on_ray
+    from pcsnet.errors import ParameterError as BadParameter
+    from pcsnet.pipeline import simplify
+
+    points = torus(2000, seed=3)
+    stages: list[str] = []
+    got = simplify_on_ray(points, PARAMS, None, lambda stage, f: stages.append(stage))
+    np.testing.assert_array_equal(got.points, simplify(points, PARAMS).points)
+    assert stages == ["infer", "done"]
+    with pytest.raises(BadParameter, match="fewer than"):
+        simplify_on_ray(points, SimplifyParams(points=5000), None)
