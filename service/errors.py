@@ -26,6 +26,7 @@ from pcsnet.errors import (
     TooLargeError,
     UnsupportedFormatError,
 )
+from service.redact import redact_paths
 
 STATUS_OF = {
     InputError: 400,
@@ -127,7 +128,8 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
 
 
 async def _pcsnet_error(request: Request, exc: PcsnetError) -> JSONResponse:
-    return error_response(status_of(exc), exc.code, str(exc))
+    # the server's folders mean nothing to a client
+    return error_response(status_of(exc), exc.code, redact_paths(str(exc)))
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

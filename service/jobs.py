@@ -22,7 +22,7 @@ from service import compute
 from service.compute import SimplifyRequest
 from service.errors import is_disk_full
 from service.pool import WorkerPool
-from service.redact import public_reason
+from service.redact import public_reason, redact_paths
 from service.settings import Settings
 from service.store import JOB_ID, Job, JobStore, new_job_id
 from service.uploads import point_extension, save_upload
@@ -239,7 +239,7 @@ class JobManager:
                 self.store.requeue(job_id)
             return
         except PcsnetError as exc:
-            self._fail(job_id, exc.code, str(exc))
+            self._fail(job_id, exc.code, redact_paths(str(exc)))
             extra = {"event": "job_failed", "job_id": job_id, "error": str(exc)}
             log.info("job failed", extra=extra)
         except Exception as exc:  # a bug: keep the trace in the log, a short reason in the job

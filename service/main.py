@@ -17,6 +17,7 @@ from service.connections import bounded_protocol
 from service.docs import install_docs
 from service.errors import ERROR_RESPONSES, install_error_handlers
 from service.lock import lock_data_dir
+from service.redact import redact_paths
 from service.request_log import RequestLogMiddleware, configure_logging
 from service.routes import health, jobs, model, simplify, viewer
 from service.settings import Settings
@@ -75,8 +76,8 @@ def serve(host: str | None = None, port: int | None = None) -> None:
     except ValidationError as exc:
         print(f"pcsnet serve: error: {_settings_error(exc)}", file=sys.stderr)
         raise SystemExit(2) from None
-    except PcsnetError as exc:
-        print(f"pcsnet serve: error: {exc}", file=sys.stderr)
+    except PcsnetError as exc:  # the configured paths are the operator's: names suffice
+        print(f"pcsnet serve: error: {redact_paths(str(exc))}", file=sys.stderr)
         raise SystemExit(2) from None
     uvicorn.run(
         create_app(settings),
