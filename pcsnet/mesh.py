@@ -31,9 +31,10 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import DependencyError, InputError, ParameterError
+from pcsnet.options import MESHERS
 from pcsnet.sampling import as_points, nearest_neighbor_spacing
 
-METHODS = ("co3ne", "bpa", "poisson")
+METHODS = MESHERS
 
 # Co3Ne radius in units of the mean NN spacing: 5x kept blue-noise samples watertight on real
 # meshes; below ~2.5x random subsets fall apart (DESIGN.md, known facts).

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
+from pcsnet.options import MESHERS, METHODS, MODES, REFINE, SALIENCY_SOURCES, TRIMS, choices
 from pcsnet.patches import (
     extract_patches,
     fps_seeds,
@@ -38,7 +39,6 @@ from pcsnet.sampling import (
 )
 
 Progress = Callable[[str, float], None]
-METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "jetwlop", "ms")
 MIN_POINTS = 32
 SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
 
@@ -126,8 +126,8 @@ class SimplifyParams:
             raise ParameterError(
                 f"unknown method {self.method!r}; choose from {', '.join(METHODS)}"
             )
-        if self.mode not in ("uniform", "adaptive"):
-            raise ParameterError(f"mode must be uniform or adaptive, got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ParameterError(f"mode must be {choices(MODES)}, got {self.mode!r}")
         if not 0 <= self.relax <= 100:
             raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
         if self.oversample != 0 and not 1.0 <= self.oversample <= 4.0:
@@ -138,14 +138,16 @@ class SimplifyParams:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
         if self.project not in ("auto", "jet", "none"):
             raise ParameterError(f"project must be auto, jet or none, got {self.project!r}")
-        if self.refine not in ("auto", "on", "off"):
-            raise ParameterError(f"refine must be auto, on or off, got {self.refine!r}")
-        if self.trim not in ("fps", "elimination"):
-            raise ParameterError(f"trim must be fps or elimination, got {self.trim!r}")
-        if self.saliency not in ("geometric", "network"):
-            raise ParameterError(f"saliency must be geometric or network, got {self.saliency!r}")
-        if self.mesher not in ("co3ne", "bpa", "poisson"):
-            raise ParameterError(f"mesher must be co3ne, bpa or poisson, got {self.mesher!r}")
+        if self.refine not in REFINE:
+            raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
+        if self.trim not in TRIMS:
+            raise ParameterError(f"trim must be {choices(TRIMS)}, got {self.trim!r}")
+        if self.saliency not in SALIENCY_SOURCES:
+            raise ParameterError(
+                f"saliency must be {choices(SALIENCY_SOURCES)}, got {self.saliency!r}"
+            )
+        if self.mesher not in MESHERS:
+            raise ParameterError(f"mesher must be {choices(MESHERS)}, got {self.mesher!r}")
 
 
 @dataclass
@@ -196,7 +198,7 @@ def simplify(
         "output_points": m_target,
         "seed": params.seed,
     }
-    report("patch", 0.0)
+    # stages are reported in the order of pcsnet.options.STAGES
     if params.method == "pcsnet":
         out = _network(unit, m_target, params, report, timings, meta)
     else:
@@ -288,6 +290,7 @@ def _network(
 
             sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed)
         timings["saliency"] = time.perf_counter() - t
+        report("patch", 0.0)
         t = time.perf_counter()
         seeds, radii = adaptive_seeds(unit, sal, k, params.seed)
         k = len(seeds)
@@ -298,6 +301,7 @@ def _network(
             "max": float(sal.max()),
         }
     else:
+        report("patch", 0.0)
         t = time.perf_counter()
         seeds = lloyd_seeds(unit, fps_seeds(unit, k, params.seed), params.lloyd, params.seed)
         labels = voronoi_assign(unit, unit[seeds])

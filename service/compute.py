@@ -21,7 +21,8 @@ from pcsnet.io import (
     write_mesh,
     write_points,
 )
-from pcsnet.pipeline import METHODS, MIN_POINTS, Progress, Result, SimplifyParams, simplify
+from pcsnet.options import ATTRIBUTES, METHODS, MODES, OUTPUT_FORMATS
+from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
 from pcsnet.sampling import dedupe
 from service.settings import Settings
 
@@ -83,16 +84,16 @@ class SimplifyRequest:
 def simplify_form(
     points: Annotated[int | None, Form(ge=1, description="target point count M")] = None,
     ratio: Annotated[float | None, Form(gt=0, lt=1, description="M = round(ratio·N)")] = None,
-    mode: Annotated[Literal["uniform", "adaptive"], Form()] = "uniform",
+    mode: Annotated[Literal[MODES], Form()] = "uniform",
     output: Annotated[Literal["points", "mesh"], Form()] = "points",
     format: Annotated[
-        Literal["ply", "obj", "xyz", "pcd", "las", "laz"] | None,
+        Literal[OUTPUT_FORMATS] | None,
         Form(description="ply (default), xyz pcd las laz for points, obj for meshes"),
     ] = None,
     method: Annotated[Literal[METHODS], Form(description="pcsnet or a baseline")] = "pcsnet",
     seed: Annotated[int, Form(ge=0, le=2**32 - 1)] = 0,
     attributes: Annotated[
-        Literal["keep", "drop"],
+        Literal[ATTRIBUTES],
         Form(description="keep: colour, intensity, classification... of the nearest input point"),
     ] = "keep",
 ) -> SimplifyRequest:

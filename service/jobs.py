@@ -18,6 +18,7 @@ import numpy as np
 from fastapi import UploadFile
 
 from pcsnet.errors import PcsnetError
+from pcsnet.options import overall_progress
 from service import compute
 from service.compute import SimplifyRequest
 from service.errors import is_disk_full
@@ -29,19 +30,6 @@ from service.uploads import point_extension, save_upload
 
 log = logging.getLogger("pcsnet.service")
 
-# Share of the overall progress each pipeline stage covers ("simplify" is a baseline's
-# single stage; the pipeline's own "done" means its part is over and writing begins).
-STAGE_SPAN = {
-    "read": (0.0, 0.05),
-    "saliency": (0.05, 0.1),
-    "patch": (0.1, 0.15),
-    "simplify": (0.05, 0.75),
-    "infer": (0.15, 0.7),
-    "merge": (0.7, 0.75),
-    "relax": (0.75, 0.85),
-    "mesh": (0.85, 0.95),
-    "write": (0.95, 1.0),
-}
 INPUT = "points.npy"  # the parsed upload, kept until the job ends
 INTERRUPTED = "the server stopped while this job was running; submit it again"
 DISK_FULL_JOB = "the server ran out of disk space while running this job; submit it again later"
@@ -221,7 +209,7 @@ class JobManager:
         folder = self.job_dir(job_id)
         try:
             req = SimplifyRequest.from_json(job.request)
-            report = self._reporter(job_id)
+            report = self._reporter(job_id, req.method, req.mode)
             report("read", 0.0)
             t = time.perf_counter()
             points = np.load(folder / INPUT, allow_pickle=False)
@@ -257,9 +245,11 @@ class JobManager:
         with contextlib.suppress(OSError):  # the input is no longer needed once finished
             os.unlink(folder / INPUT)
 
-    def _reporter(self, job_id: str):
-        """The pipeline's progress callback: overall progress in [0, 1], written when the
-        stage changes or the progress moved by a percent; aborts a deleted job."""
+    def _reporter(self, job_id: str, method: str, mode: str):
+        """The pipeline's progress callback: overall progress in [0, 1] (the stages and
+        weights of pcsnet.options.STAGES; the pipeline's "done" is the start of "write"),
+        written when the stage changes or the progress moved by a percent; aborts a deleted
+        job."""
         last = {"stage": "", "progress": -1.0}
 
         def report(stage: str, fraction: float) -> None:
@@ -267,9 +257,9 @@ class JobManager:
                 raise _Cancelled
             if self._stopping.is_set():
                 raise _Stopping
+            at = overall_progress(method, mode, stage, fraction)
             stage = "write" if stage == "done" else stage
-            lo, hi = STAGE_SPAN.get(stage, (last["progress"], last["progress"]))
-            overall = max(last["progress"], lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
+            overall = last["progress"] if at is None else max(last["progress"], at)
             if stage != last["stage"] or overall - last["progress"] >= 0.01:
                 self.store.progress(job_id, stage, overall)
                 last.update(stage=stage, progress=overall)

@@ -1,0 +1,70 @@
+"""The values the pipeline accepts and the stages it reports, in one place: the pipeline
+validates against these, and the CLI's choices and help, the service's form fields and both
+progress displays are built from them.
+
+Plain tuples and dicts, no imports: every layer may use this module.
+"""
+
+from __future__ import annotations
+
+# simplification methods: the network, then the baselines (pcsnet.baselines.BASELINES)
+METHODS = ("pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "jetwlop", "ms")
+MODES = ("uniform", "adaptive")
+# co3ne and bpa keep the points as vertices; poisson makes new ones (pcsnet.mesh)
+MESHERS = ("co3ne", "bpa", "poisson")
+SALIENCY_SOURCES = ("geometric", "network")  # adaptive mode's ŝ
+TRIMS = ("elimination", "fps")  # how the merge removes the uniform-mode surplus
+REFINE = ("auto", "on", "off")  # the network's refinement steps
+ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
+
+# output file formats (names as the service takes them, suffixes without the dot)
+POINT_FORMATS = ("ply", "xyz", "pcd", "las", "laz")
+MESH_FORMATS = ("ply", "obj")
+OUTPUT_FORMATS = tuple(dict.fromkeys(POINT_FORMATS + MESH_FORMATS))
+
+# The stages a run reports, in the order it reports them, each with its share of the work
+# (relative weights, summed per list). "read" is the caller's parse, "write" the caller's
+# encoding; the pipeline reports the rest through its ``progress(stage, fraction)`` callback
+# and "done" when its part is over (= the start of "write"). A stage that does not run (no
+# mesh, no relaxation) is skipped over.
+_TAIL = (("project", 5), ("mesh", 10), ("write", 5))
+STAGES: dict[str, tuple[tuple[str, int], ...]] = {
+    "uniform": (("read", 5), ("patch", 5), ("infer", 55), ("merge", 5), ("relax", 10), *_TAIL),
+    "adaptive": (
+        ("read", 5),
+        ("saliency", 5),
+        ("patch", 5),
+        ("infer", 50),
+        ("merge", 5),
+        ("relax", 10),
+        *_TAIL,
+    ),
+    # a baseline (any method but pcsnet) runs as one "simplify" stage, in either mode
+    "baseline": (("read", 5), ("simplify", 70), *_TAIL),
+}
+
+
+def stages(method: str, mode: str) -> tuple[tuple[str, int], ...]:
+    """``(stage, weight)`` pairs, in report order, of a run of ``method`` in ``mode``."""
+    return STAGES["baseline"] if method != "pcsnet" else STAGES[mode]
+
+
+def overall_progress(method: str, mode: str, stage: str, fraction: float) -> float | None:
+    """Overall progress in [0, 1] of a run that reports ``(stage, fraction)``: the weights of
+    the stages before ``stage`` plus ``fraction`` (clipped to [0, 1]) of its own, over the
+    total. "done" is the start of "write"; None for a stage the list does not name."""
+    order = stages(method, mode)
+    if stage == "done":
+        stage, fraction = "write", 0.0
+    names = [name for name, _ in order]
+    if stage not in names:
+        return None
+    i = names.index(stage)
+    total = sum(w for _, w in order)
+    before = sum(w for _, w in order[:i])
+    return (before + order[i][1] * min(max(fraction, 0.0), 1.0)) / total
+
+
+def choices(values: tuple[str, ...]) -> str:
+    """``a, b or c``: the values as a help text or an error message names them."""
+    return values[0] if len(values) == 1 else f"{', '.join(values[:-1])} or {values[-1]}"
