@@ -346,6 +346,13 @@ def test_cli_output_equal_to_input_is_refused(small_cloud, tmp_path):
     assert small_cloud.read_bytes() == before
 
 
+def test_cli_os_error_names_no_path(small_cloud, tmp_path):
+    """An output folder that cannot be made (a file is in the way): one line, the name only."""
+    (tmp_path / "taken").write_text("a file, not a folder")
+    done = _cli("simplify", str(small_cloud), "-o", str(tmp_path / "taken" / "out.ply"))
+    assert_one_line_refusal(done, "taken")
+
+
 # ------------------------------------------------------------------- 9: slow headers
 
 
