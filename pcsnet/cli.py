@@ -15,10 +15,20 @@ import time
 from pathlib import Path
 
 from pcsnet.errors import PcsnetError
-from pcsnet.pipeline import METHODS, SimplifyParams
+from pcsnet.options import (
+    ATTRIBUTES,
+    MESH_FORMATS,
+    MESHERS,
+    METHODS,
+    MODES,
+    POINT_FORMATS,
+    SALIENCY_SOURCES,
+    overall_progress,
+)
+from pcsnet.pipeline import SimplifyParams
 
-POINT_OUTPUTS = (".ply", ".xyz", ".pcd", ".las", ".laz")
-MESH_OUTPUTS = (".ply", ".obj")
+POINT_OUTPUTS = tuple(f".{f}" for f in POINT_FORMATS)
+MESH_OUTPUTS = tuple(f".{f}" for f in MESH_FORMATS)
 
 
 def _version() -> str:
@@ -36,20 +46,24 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "input", help="input cloud: .ply .xyz .txt .pts .csv .obj .off .pcd .npy .las .laz"
     )
-    s.add_argument("-o", "--output", required=True, help="output points (.ply .xyz .pcd .las .laz)")
+    s.add_argument(
+        "-o", "--output", required=True, help=f"output points ({' '.join(POINT_OUTPUTS)})"
+    )
     size = s.add_mutually_exclusive_group()
     size.add_argument("--points", type=int, help="number of output points M")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
-    s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    s.add_argument("--mode", choices=MODES, default="uniform")
     s.add_argument(
         "--saliency",
-        choices=["geometric", "network"],
+        choices=SALIENCY_SOURCES,
         default="geometric",
         help="adaptive mode: saliency from the geometry of the input or from the saliency network",
     )
     s.add_argument("--method", choices=METHODS, default="pcsnet", help="network or a baseline")
-    s.add_argument("--mesh", help="also write a mesh of the output points (.ply or .obj)")
-    s.add_argument("--mesher", choices=["co3ne", "bpa", "poisson"], default="co3ne")
+    s.add_argument(
+        "--mesh", help=f"also write a mesh of the output points ({' or '.join(MESH_OUTPUTS)})"
+    )
+    s.add_argument("--mesher", choices=MESHERS, default="co3ne")
     s.add_argument("--model", help="ONNX model (default: the shipped models/pcsnet-uniform.onnx)")
     s.add_argument(
         "--relax",
@@ -73,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--preview", help="also draw input, output and mesh into a .png (.[viz] extra)")
     s.add_argument(
         "--attributes",
-        choices=["keep", "drop"],
+        choices=ATTRIBUTES,
         default="keep",
         help="keep (default): each output point takes the colour, intensity, classification "
         "and other fields of its nearest input point, plus an oriented normal; drop: x y z only",
@@ -122,10 +136,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class _Bar:
-    """tqdm bar over pipeline stages (stage name + fraction), on stderr."""
+    """tqdm bar over pipeline stages (stage name + fraction), on stderr; the stages' order
+    and weights are those of ``method`` in ``mode`` (pcsnet.options.STAGES)."""
 
-    def __init__(self, enabled: bool) -> None:
+    def __init__(self, enabled: bool, method: str = "pcsnet", mode: str = "uniform") -> None:
         self.bar = None
+        self.method, self.mode = method, mode
         if enabled:
             from tqdm import tqdm
 
@@ -134,21 +150,10 @@ class _Bar:
     def __call__(self, stage: str, fraction: float) -> None:
         if self.bar is None:
             return
-        weights = {
-            "read": 0,
-            "saliency": 2,
-            "patch": 5,
-            "simplify": 10,
-            "infer": 10,
-            "merge": 75,
-            "relax": 78,
-            "mesh": 90,
-            "done": 100,
-        }
-        base = weights.get(stage, self.bar.n)
-        span = {"infer": 70}.get(stage, 0)
+        overall = overall_progress(self.method, self.mode, stage, fraction)
         self.bar.set_description(stage)
-        self.bar.n = min(100, base + span * fraction)
+        if overall is not None:  # an unnamed stage keeps the bar where it is
+            self.bar.n = round(100 * overall, 1)
         self.bar.refresh()
 
     def close(self) -> None:
@@ -226,7 +231,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
     )
     params.check()
     show = not args.quiet and sys.stderr.isatty()
-    bar = _Bar(show)
+    bar = _Bar(show, params.method, params.mode)
     t = time.perf_counter()
     cloud = read_points(
         args.input,
