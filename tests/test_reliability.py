@@ -362,8 +362,8 @@ def test_slow_headers_are_bounded(service_model, tmp_path):
     result = faults.slow_headers(
         service_model, tmp_path, connections=30, header_timeout=1.0, max_connections=20
     )
-    assert result["refused_503_at_once"] == 10
-    assert result["closed_408_after_timeout"] == 20 and result["healthz_after"] == 200
+    refused, timed_out = result["refused_503_at_once"], result["closed_408_after_timeout"]
+    assert 10 <= refused <= 12 and refused + timed_out == 30 and result["healthz_after"] == 200
 
 
 # ------------------------------------------------------------------- docs and model card
