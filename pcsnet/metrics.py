@@ -360,10 +360,11 @@ def mesh_health(
 
     vertices : (V, 3) float, faces : (F, 3) int. ``n_points``: how many leading vertices are
     input points (default V). Returns ``n_vertices``, ``n_faces``, ``boundary_edges`` (edges
-    of one face), ``non_manifold_edges`` (edges of more than two faces), ``degenerate_faces``
-    (a repeated vertex index), ``components`` (connected parts of the faces), ``euler``
-    (V_used - E + F), ``watertight`` (faces present, no boundary nor non-manifold edge) and
-    ``points_used`` (share of the first ``n_points`` vertices referenced by a face).
+    of one face), ``holes`` (boundary loops: connected parts of those edges),
+    ``non_manifold_edges`` (edges of more than two faces), ``degenerate_faces`` (a repeated
+    vertex index), ``components`` (connected parts of the faces), ``euler`` (V_used - E + F),
+    ``watertight`` (faces present, no boundary nor non-manifold edge) and ``points_used``
+    (share of the first ``n_points`` vertices referenced by a face).
     """
     v = as_points(vertices, "vertices")
     f = _as_faces(faces, len(v))
@@ -373,7 +374,7 @@ def mesh_health(
     degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     key = edges[:, 0] * max(len(v), 1) + edges[:, 1]
-    _, counts = np.unique(key, return_counts=True)
+    uniq, counts = np.unique(key, return_counts=True)
     used = np.unique(f)
     if len(f):
         graph = coo_matrix(
@@ -384,11 +385,19 @@ def mesh_health(
     else:
         components = 0
     boundary = int((counts == 1).sum())
+    holes = 0
+    if boundary:  # boundary loops: connected parts of the graph of the one-face edges
+        one = uniq[counts == 1]
+        a, b = one // max(len(v), 1), one % max(len(v), 1)
+        loops = coo_matrix((np.ones(len(one)), (a, b)), shape=(len(v), len(v)))
+        _, lab = connected_components(loops, directed=False)
+        holes = int(len(np.unique(lab[np.unique(np.r_[a, b])])))
     non_manifold = int((counts > 2).sum())
     return {
         "n_vertices": int(len(v)),
         "n_faces": int(len(f)),
         "boundary_edges": boundary,
+        "holes": holes,
         "non_manifold_edges": non_manifold,
         "degenerate_faces": int(degenerate.sum()),
         "components": components,

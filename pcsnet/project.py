@@ -170,31 +170,31 @@ def project(
 
 def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
-    the radius of the estimate's fits) is under 0.1, a clean surface sampled finely, then
-    growing linearly, 12 more points per 0.01 of σ / r, up to ``most``: the fit's variance
-    falls as 1 / k, its bias on curved parts grows with the support."""
+    the radius of the estimate's fits) is under 0.08, a clean surface sampled finely, then
+    15 more points per 0.01 of σ / r, up to ``most``: the fit's variance falls as 1 / k, its
+    bias on curved parts grows with the support."""
     if noise.radius <= 0:
         return least
     ratio = noise.sigma / noise.radius
-    return int(min(most, max(least, round(least + 1200.0 * max(0.0, ratio - 0.1)))))
+    return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.08)))))
 
 
 def project_support(
     points: np.ndarray, surface: np.ndarray, k: int, radius: float, workers: int = -1
 ) -> np.ndarray:
-    """:func:`project` onto fits over ``k`` input points; above 32, the fits are made to
+    """:func:`project` onto fits over ``k`` input points; above 64, the fits are made to
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
     neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
-    k / 24 points each, weighted by their counts, so a fit costs about 24 neighbours
+    k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
     whatever k."""
-    if k <= 32 or radius <= 0:
+    if k <= 64 or radius <= 0:
         return project(points, surface, k, workers=workers)
-    per_cell = k / 24.0
+    per_cell = k / 64.0
     cell = radius * math.sqrt(per_cell * math.pi / 32.0)
     centres, counts = aggregate(surface, cell)
     if counts.mean() < 0.8 * per_cell:  # on a surface the count grows as cell²: one correction
         centres, counts = aggregate(surface, cell * math.sqrt(per_cell / counts.mean()))
-    kk = int(min(len(centres), max(12, round(k / counts.mean()))))
+    kk = int(min(len(centres), max(32, round(k / counts.mean()))))
     return project(points, centres, kk, workers=workers, weights=counts)
 
 
