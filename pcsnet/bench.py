@@ -6,11 +6,15 @@ simplifies them to 10% (15K), the result is meshed with Co3Ne (MS brings its own
 scored with :func:`pcsnet.metrics.evaluate`; ``saliency_ratio`` says where the points go: the
 mean coarse saliency of the clean cloud at the output points over its mean over the clean
 cloud (1: spread like the input; above 1: concentrated on detail, as adaptive mode wants).
-Speed: the same methods on larger clouds, seconds per stage. Results go to
-``OUT/results.md`` and raw JSON beside it.
+Scan-like input (``scans``: noise levels of :func:`pcsnet.scanner.scan`) replaces the i.i.d.
+samples by a virtual range scan of the same GT mesh; those rows carry ``input = "scan"``.
+Real scans (no GT): :func:`real_scans` reports what can be measured without one. Speed: the
+same methods on larger clouds, seconds per stage. Results go to ``OUT/results.md`` and raw
+JSON beside it.
 
 Methods: ``pcsnet`` (shipped model), ``pcsnet@PATH`` (another ONNX model), and the
-baselines ``fps random voxel pdisk wlop ms``.
+baselines ``fps random voxel pdisk wlop jetwlop ms``; any of them followed by pipeline
+settings such as ``,project=jet``.
 """
 
 from __future__ import annotations
@@ -31,9 +35,10 @@ from pcsnet.saliency import coarse_saliency
 from pcsnet.sampling import sample_surface, spacing_cv, unit_sphere_frame
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-DEFAULT_METHODS = ["pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "ms"]
+DEFAULT_METHODS = ["pcsnet", "fps", "random", "voxel", "pdisk", "wlop", "jetwlop", "ms"]
 METRIC_KEYS = ["chamfer", "hausdorff", "p2f", "G", "theta_avg", "pct_under_30"]
-HEALTH_KEYS = ["components", "boundary_edges", "non_manifold_edges"]
+HEALTH_KEYS = ["components", "holes", "boundary_edges", "non_manifold_edges"]
+ANCHOR = "jetwlop"  # the classical pipeline every method is judged against
 
 
 def _method_params(method: str, m: int, seed: int, mesh: bool, threads: int = 0) -> SimplifyParams:
@@ -54,7 +59,7 @@ def _method_params(method: str, m: int, seed: int, mesh: bool, threads: int = 0)
         model = name.split("@", 1)[1] if "@" in name else None
         extra.setdefault("threads", threads)
         return SimplifyParams(points=m, method="pcsnet", model=model, seed=seed, mesh=mesh, **extra)
-    return SimplifyParams(points=m, method=name, seed=seed, mesh=mesh and name != "ms")
+    return SimplifyParams(points=m, method=name, seed=seed, mesh=mesh and name != "ms", **extra)
 
 
 def run_method(
@@ -89,9 +94,13 @@ def quality(
     log=print,
     on_row=None,
     threads: int = 0,
+    scans: list[float] = (),
 ) -> list[dict]:
-    """One row per (mesh, noise, method) with the six metrics, health and seconds;
-    ``on_row(rows)`` is called after each row (the CLI saves partial results with it)."""
+    """One row per (mesh, input, noise, method) with the six metrics, health and seconds;
+    ``noises`` are Gaussian noise levels on i.i.d. samples (``input = "iid"``), ``scans``
+    the noise levels of :func:`pcsnet.scanner.scan` clouds of the same meshes (``input =
+    "scan"``, seeded by the mesh's index). ``on_row(rows)`` is called after each row (the
+    CLI saves partial results with it)."""
     from pcsnet.io import read_mesh
     from pcsnet.metrics import evaluate, point_to_face
 
@@ -104,9 +113,14 @@ def quality(
         # where the points go: the clean cloud's coarse saliency (the adaptive target)
         truth_sal = coarse_saliency(clean, SALIENCY_POINTS, seed=fi)
         clean_tree = cKDTree(clean)
-        for noise in noises:
-            rng = np.random.default_rng(1000 + fi)
-            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+        for kind, noise in [("iid", x) for x in noises] + [("scan", x) for x in scans]:
+            if kind == "scan":
+                from pcsnet.scanner import ScanParams, scan
+
+                cloud = scan(v, fc, n_input, ScanParams(noise=noise), seed=fi)[0]
+            else:
+                rng = np.random.default_rng(1000 + fi)
+                cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
             input_p2f = float(point_to_face(cloud, v, fc))
             m = int(round(ratio * n_input))
             for method in methods:
@@ -124,12 +138,13 @@ def quality(
                     row = {k: float("nan") for k in METRIC_KEYS + HEALTH_KEYS}
                     row.update(spacing_cv=float("nan"), saliency_ratio=float("nan"))
                     row.update(seconds=float("nan"), error=str(err)[:200])
-                row.update(mesh=f.stem, noise=noise, method=method, input_p2f=input_p2f)
+                row.update(mesh=f.stem, input=kind, noise=noise, method=method)
+                row["input_p2f"] = input_p2f
                 rows.append(row)
                 if on_row is not None:
                     on_row(rows)
                 log(
-                    f"[{fi + 1}/{len(files)}] {f.stem} σ={noise:g} {method:>8}: "
+                    f"[{fi + 1}/{len(files)}] {f.stem} {kind} σ={noise:g} {method:>8}: "
                     f"p2f {row['p2f']:.5f} Dc {row['chamfer']:.3e} G {row['G']:.3f} "
                     f"<30° {row['pct_under_30']:.1f}% comps {row['components']} "
                     f"{row['seconds']:.2f}s {row['error']}"
@@ -306,17 +321,31 @@ def _fmt(x) -> str:
     return str(x)
 
 
+def _levels(rows: list[dict]) -> list[tuple[str, float]]:
+    """The (input, noise) levels of ``rows``: i.i.d. first, then scans, by noise. Rows saved
+    before scan input existed count as i.i.d."""
+    return sorted(
+        {(r.get("input", "iid"), r["noise"]) for r in rows}, key=lambda x: (x[0] != "iid", x)
+    )
+
+
+def _label(level: tuple[str, float]) -> str:
+    kind, noise = level
+    return f"σ = {noise:g}" if kind == "iid" else f"scan, σ = {noise:g}"
+
+
 def quality_table(rows: list[dict], methods: list[str]) -> str:
-    """Markdown: mean of each metric over meshes, per noise level and method."""
+    """Markdown: mean of each metric over meshes, per input, noise level and method."""
     out = []
-    for noise in sorted({r["noise"] for r in rows}):
-        sel = [r for r in rows if r["noise"] == noise]
+    for level in _levels(rows):
+        sel = [r for r in rows if (r.get("input", "iid"), r["noise"]) == level]
         n_mesh = len({r["mesh"] for r in sel})
         inp = np.mean([r["input_p2f"] for r in sel])
         out.append(
-            f"\n#### σ = {noise:g} ({n_mesh} meshes; p2f of the noisy input: {_fmt(float(inp))})\n"
+            f"\n#### {_label(level)} ({n_mesh} meshes; p2f of the input: {_fmt(float(inp))})\n"
         )
-        cols = METRIC_KEYS + ["spacing_cv", "saliency_ratio", "components", "seconds", "failed"]
+        cols = METRIC_KEYS + ["spacing_cv", "saliency_ratio", "components", "holes", "seconds"]
+        cols.append("failed")
         out.append("| method | " + " | ".join(cols) + " |")
         out.append("|" + "---|" * (len(cols) + 1))
         for method in methods:
@@ -332,21 +361,22 @@ def quality_table(rows: list[dict], methods: list[str]) -> str:
 
 
 def wins_losses(rows: list[dict], a: str, b: str) -> str:
-    """Per-noise count of meshes where method a beats b on each metric (lower is better,
+    """Per-level count of meshes where method a beats b on each metric (lower is better,
     except G and theta_avg)."""
     lines = []
     higher = {"G", "theta_avg"}
-    for noise in sorted({r["noise"] for r in rows}):
-        ra = {
-            r["mesh"]: r
-            for r in rows
-            if r["method"] == a and r["noise"] == noise and not r["error"]
-        }
-        rb = {
-            r["mesh"]: r
-            for r in rows
-            if r["method"] == b and r["noise"] == noise and not r["error"]
-        }
+    for level in _levels(rows):
+
+        def of(method: str, level: tuple[str, float] = level) -> dict:
+            return {
+                r["mesh"]: r
+                for r in rows
+                if r["method"] == method
+                and (r.get("input", "iid"), r["noise"]) == level
+                and not r["error"]
+            }
+
+        ra, rb = of(a), of(b)
         common = sorted(set(ra) & set(rb))
         if not common:
             continue
@@ -356,7 +386,7 @@ def wins_losses(rows: list[dict], a: str, b: str) -> str:
                 (ra[m][k] > rb[m][k]) if k in higher else (ra[m][k] < rb[m][k]) for m in common
             )
             parts.append(f"{k} {wins}/{len(common)}")
-        lines.append(f"- σ = {noise:g}: {a} better than {b} on " + ", ".join(parts))
+        lines.append(f"- {_label(level)}: {a} better than {b} on " + ", ".join(parts))
     return "\n".join(lines)
 
 
@@ -437,7 +467,7 @@ def load_rows(paths: list[Path]) -> list[dict]:
     seen: set[tuple] = set()
     for p in paths:
         for r in json.loads(Path(p).read_text()):
-            key = (r["mesh"], r["noise"], r["method"])
+            key = (r["mesh"], r.get("input", "iid"), r["noise"], r["method"])
             if key in seen:
                 raise ValueError(f"{p}: row {key} is already in an earlier file")
             seen.add(key)
@@ -446,13 +476,18 @@ def load_rows(paths: list[Path]) -> list[dict]:
 
 
 def quality_sections(rows: list[dict], methods: list[str], split: str) -> list[str]:
-    """The quality table and, when WLOP is there, each network's mesh-by-mesh count."""
+    """The quality table and each network's mesh-by-mesh count against the anchor
+    (``jetwlop``) when it is there, else against WLOP."""
     out = [f"### Quality on the `{split}` split (150K → 15K, Co3Ne meshes)\n"]
     out.append(quality_table(rows, methods))
-    if any(r["method"] == "wlop" for r in rows):
+    present = {r["method"] for r in rows}
+    anchor = ANCHOR if ANCHOR in present else "wlop" if "wlop" in present else None
+    if anchor:
         for m in methods:
-            if m.startswith("pcsnet"):
-                out.append(f"\n**{m} vs WLOP, mesh by mesh**\n\n" + wins_losses(rows, m, "wlop"))
+            if m != anchor and (m.startswith("pcsnet") or "project=" in m):
+                out.append(
+                    f"\n**{m} vs {anchor}, mesh by mesh**\n\n" + wins_losses(rows, m, anchor)
+                )
     return out
 
 

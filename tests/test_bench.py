@@ -92,6 +92,41 @@ def test_method_names_carry_model_and_options():
     assert (p.mode, p.resample, p.saliency) == ("adaptive", False, "network")
 
 
+def test_baseline_options_reach_the_pipeline():
+    p = bench._method_params("fps,project=jet", 100, 0, True)
+    assert (p.method, p.project, p.mesh) == ("fps", "jet", True)
+    assert bench._method_params("jetwlop", 100, 0, True).method == "jetwlop"
+
+
+def test_scan_input_rows_and_anchor_counts(tmp_path):
+    pytest.importorskip("open3d")
+    data = fake_data(tmp_path)
+    rows = bench.quality(
+        data,
+        "test",
+        ["fps", "fps,project=jet"],
+        [0.0],
+        None,
+        n_input=4000,
+        log=lambda m: None,
+        scans=[0.005],
+    )
+    assert sorted({(r["input"], r["noise"]) for r in rows}) == [("iid", 0.0), ("scan", 0.005)]
+    assert all(not r["error"] and "holes" in r for r in rows)
+    scan_p2f = [r["input_p2f"] for r in rows if r["input"] == "scan"]
+    assert min(scan_p2f) > max(r["input_p2f"] for r in rows if r["input"] == "iid")
+    # the projection brings FPS's picks of the noisy scan closer to the surface
+    p2f = {(r["mesh"], r["method"]): r["p2f"] for r in rows if r["input"] == "scan"}
+    assert all(p2f[(m, "fps,project=jet")] < p2f[(m, "fps")] for m, _ in p2f)
+    table = bench.quality_table(rows, ["fps", "fps,project=jet"])
+    assert "scan, σ = 0.005" in table and "holes" in table
+    text = "\n".join(bench.quality_sections(rows, ["fps", "fps,project=jet"], "test"))
+    assert "fps,project=jet vs fps" not in text  # no anchor among these methods
+    anchored = [dict(r, method="jetwlop") if r["method"] == "fps" else r for r in rows]
+    text = "\n".join(bench.quality_sections(anchored, ["fps,project=jet", "jetwlop"], "test"))
+    assert "fps,project=jet vs jetwlop" in text and "scan, σ = 0.005: " in text
+
+
 def test_rows_of_separate_runs_merge_into_one_table(tmp_path):
     import json
 
