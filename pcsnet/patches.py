@@ -77,6 +77,41 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     return idx
 
 
+def lloyd_seeds_naive(
+    points: np.ndarray, seeds: np.ndarray, iterations: int, seed: int
+) -> np.ndarray:
+    """Brute-force twin of :func:`lloyd_seeds` (O(N²) memory, small inputs only): the same
+    subsample and area weights, with cells, centroids and the snap to the nearest point
+    computed by full scans, one cell at a time."""
+    pts = as_points(points)
+    idx = np.asarray(seeds, dtype=np.int64)
+    if iterations <= 0 or len(idx) < 2:
+        return idx
+    n, k = len(pts), len(idx)
+    size = min(n, max(LLOYD_MIN_POINTS, LLOYD_POINTS_PER_CELL * k))
+    sub = np.arange(n)
+    if size < n:
+        sub = np.sort(np.random.default_rng(seed + 1).choice(n, size, replace=False))
+    cloud = pts[sub]
+    d = np.linalg.norm(cloud[:, None, :] - cloud[None, :, :], axis=2)
+    # distance to the 8th nearest other point (column 0 of a sorted row is the point itself)
+    area = np.maximum(np.sort(d, axis=1)[:, min(9, len(cloud)) - 1] ** 2, 1e-30)
+    for _ in range(iterations):
+        to_seed = np.linalg.norm(cloud[:, None, :] - pts[idx][None, :, :], axis=2)
+        label = to_seed.argmin(axis=1)
+        new = idx.copy()
+        for j in range(k):
+            cell = label == j
+            if not cell.any():  # an empty cell keeps its seed
+                continue
+            centroid = (area[cell, None] * cloud[cell]).sum(axis=0) / area[cell].sum()
+            new[j] = sub[np.linalg.norm(cloud - centroid, axis=1).argmin()]
+        if len(np.unique(new)) < k:
+            break
+        idx = new
+    return idx
+
+
 def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """Cell label ``(N,) int64`` of each point of ``points : (N, 3)``: the index of its nearest
     row of ``seeds : (K, 3)`` (ties go to the lower index, as the KD-tree returns them)."""

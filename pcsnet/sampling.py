@@ -249,9 +249,9 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
     its neighbours closer than 2r (r: the spacing m points would have, estimated from the
     candidates' own median spacing), and the most crowded points are removed until m remain,
     each removal lowering its neighbours' weights. Removals run in rounds: every point whose
-    weight (ties by index) is above all its living neighbours' can go in the same round, so
-    the result is that of the one-at-a-time greedy up to the order of independent removals
-    (a round takes only local maxima among the heaviest surplus points).
+    weight (ties: the higher index) is above all its living neighbours' can go in the same
+    round, so the result equals the one-at-a-time greedy's (:func:`eliminate_naive`): a round
+    takes only local maxima among the heaviest surplus points, which the greedy removes too.
     Where FPS trimming keeps the points that cover the holes and lets
     the surplus fall anywhere, this takes the surplus out where the points crowd; it evens a
     merged set whose patches came out at slightly different densities. Deterministic."""
@@ -278,23 +278,47 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
         top = alive.copy()
         top[pa[~a_wins]] = False
         top[pb[a_wins]] = False
-        # ... and among the `surplus` heaviest: the one-at-a-time greedy would take them
-        # before any lighter point (a lighter local maximum may still drop out of the top
-        # once its crowded neighbours have gone)
+        # ... and among the `surplus` heaviest (weight, then index): the one-at-a-time
+        # greedy would take them before any lighter point (a lighter local maximum may still
+        # drop out of the top once its crowded neighbours have gone)
         surplus = left - m
         living = np.flatnonzero(alive)
-        thr = np.partition(w[living], len(living) - surplus)[len(living) - surplus]
-        cand_idx = np.flatnonzero(top & (w >= thr))
-        if len(cand_idx) > surplus:
-            cand_idx = cand_idx[np.lexsort((cand_idx, -w[cand_idx]))[:surplus]]
-        gone = np.zeros(c, dtype=bool)
-        gone[cand_idx] = True
+        heaviest = np.zeros(c, dtype=bool)
+        heaviest[living[np.lexsort((living, w[living]))[-surplus:]]] = True
+        cand_idx = np.flatnonzero(top & heaviest)
         alive[cand_idx] = False
         left -= len(cand_idx)
-        # neighbours of the removed points lose their share of weight
-        hit_a, hit_b = gone[pa] & ~gone[pb], gone[pb] & ~gone[pa]
-        wl = wv[live]
-        w -= np.bincount(pb[hit_a], wl[hit_a], c) + np.bincount(pa[hit_b], wl[hit_b], c)
+        # the weights summed afresh over the living pairs: subtracting the removed points'
+        # shares leaves rounding residues that break exact ties (an isolated pair, a point
+        # left without neighbours), which go by index
+        still = np.flatnonzero(live)[alive[pa] & alive[pb]]
+        w = np.bincount(a[still], wv[still], c) + np.bincount(b[still], wv[still], c)
+    return np.flatnonzero(alive).astype(np.int64)
+
+
+def _pairwise(points: np.ndarray) -> np.ndarray:
+    """Euclidean distances ``(N, N)`` between the rows of ``points : (N, 3)``."""
+    return np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+
+
+def eliminate_naive(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
+    """One-at-a-time twin of :func:`eliminate` (O(C²) memory, small inputs only): the same
+    weights and radius, every weight summed afresh over the living points, and the heaviest
+    point (ties: the higher index) removed until m remain."""
+    cand = as_points(candidates, "candidates")
+    c = len(cand)
+    if not 0 < m <= c:
+        raise ValueError(f"m must be in [1, {c}], got {m}")
+    d = _pairwise(cand)
+    np.fill_diagonal(d, np.inf)
+    r = max(float(np.median(d.min(axis=1))) * np.sqrt(c / m), 1e-12)
+    contrib = np.where(d <= 2 * r, (1.0 - np.minimum(d, 2 * r) / (2 * r)) ** alpha, 0.0)
+    alive = np.ones(c, dtype=bool)
+    for _ in range(c - m):
+        living = np.flatnonzero(alive)
+        w = contrib[np.ix_(living, living)].sum(axis=1)
+        heaviest = np.flatnonzero(w == w.max())[-1]
+        alive[living[heaviest]] = False
     return np.flatnonzero(alive).astype(np.int64)
 
 
@@ -329,6 +353,34 @@ def scaled_trim(candidates: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray
         gone[rank == 0] = True  # exact duplicates can be each other's second neighbour
         alive = alive[~gone]
     return np.sort(alive).astype(np.int64)
+
+
+def scaled_trim_naive(candidates: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray:
+    """Brute-force twin of :func:`scaled_trim` (O(C²) memory, small inputs only): the same
+    rounds, each point's nearest other point found by a full scan (ties: the lower index),
+    the removal rule applied point by point."""
+    cand = as_points(candidates, "candidates")
+    w = np.asarray(scale, dtype=np.float64)
+    if w.shape != (len(cand),) or not np.all(w > 0):
+        raise ValueError(f"scale must be ({len(cand)},) positive, got {w.shape}")
+    if not 0 < m <= len(cand):
+        raise ValueError(f"m must be in [1, {len(cand)}], got {m}")
+    alive = list(range(len(cand)))
+    while len(alive) > m and len(alive) > 1:
+        d = _pairwise(cand[alive])
+        np.fill_diagonal(d, np.inf)
+        partner = d.argmin(axis=1)
+        score = [d[i, partner[i]] / w[alive[i]] for i in range(len(alive))]
+        order = sorted(range(len(alive)), key=lambda i: (score[i], i))
+        rank = {i: r for r, i in enumerate(order)}
+        budget = max(1, (len(alive) - m + 1) // 2)
+        gone = {
+            i
+            for i in range(len(alive))
+            if rank[i] == 0 or (rank[i] < budget and rank[i] < rank[int(partner[i])])
+        }
+        alive = [p for i, p in enumerate(alive) if i not in gone]
+    return np.asarray(sorted(alive), dtype=np.int64)
 
 
 def greedy_fill(kept: np.ndarray, pool: np.ndarray, count: int) -> np.ndarray:
