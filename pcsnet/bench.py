@@ -95,18 +95,22 @@ def quality(
     on_row=None,
     threads: int = 0,
     scans: list[float] = (),
+    only: list[str] | None = None,
 ) -> list[dict]:
     """One row per (mesh, input, noise, method) with the six metrics, health and seconds;
     ``noises`` are Gaussian noise levels on i.i.d. samples (``input = "iid"``), ``scans``
     the noise levels of :func:`pcsnet.scanner.scan` clouds of the same meshes (``input =
-    "scan"``, seeded by the mesh's index). ``on_row(rows)`` is called after each row (the
-    CLI saves partial results with it)."""
+    "scan"``, seeded by the mesh's index). ``only``: the mesh names (file stems) to run, of
+    the first ``limit``; each keeps its index, so its clouds do not change.
+    ``on_row(rows)`` is called after each row (the CLI saves partial results with it)."""
     from pcsnet.io import read_mesh
     from pcsnet.metrics import evaluate, point_to_face
 
     files = manifest_meshes(data, split)[: limit or None]
     rows = []
     for fi, f in enumerate(files):
+        if only is not None and f.stem not in only:
+            continue
         v, fc = read_mesh(f)
         v = unit_sphere_frame(v).forward(v)
         clean, _ = sample_surface(v, fc, n_input, seed=fi)
