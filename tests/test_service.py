@@ -29,6 +29,7 @@ STAGES = {
     "infer",
     "merge",
     "relax",
+    "project",
     "mesh",
     "write",
     "done",
