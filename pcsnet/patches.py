@@ -123,18 +123,32 @@ def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:
 def voronoi_assign_weighted(points: np.ndarray, seeds: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Multiplicatively weighted Voronoi cells: point → argmin_j |p - s_j| / r_j, using the
     ``radii : (K,)`` of the seeds (Poisson-disk radii in adaptive mode: small radius, small
-    cell). Candidates come from the 8 nearest seeds. Returns ``(N,) int64``."""
+    cell). Candidates come from the 8 nearest seeds, and from 4× as many for a point where a
+    seed beyond them could still win (the last one's distance over the largest radius is
+    below the best score), until none can. Returns ``(N,) int64``."""
     pts = as_points(points)
     sd = as_points(seeds, "seeds")
     r = np.asarray(radii, dtype=np.float64)
     if r.shape != (len(sd),) or not np.all(r > 0):
         raise ValueError(f"radii must be ({len(sd)},) positive, got {r.shape}")
+    tree = cKDTree(sd)
+    out = np.empty(len(pts), dtype=np.int64)
+    todo = np.arange(len(pts))
     kk = min(8, len(sd))
-    dist, idx = cKDTree(sd).query(pts, k=kk, workers=-1)
-    if kk == 1:
-        return idx.astype(np.int64)
-    best = np.argmin(dist / r[idx], axis=1)
-    return idx[np.arange(len(pts)), best].astype(np.int64)
+    while len(todo):
+        dist, idx = tree.query(pts[todo], k=kk, workers=-1)
+        if kk == 1:
+            out[todo] = idx
+            break
+        score = dist / r[idx]
+        best = np.argmin(score, axis=1)
+        rows = np.arange(len(todo))
+        out[todo] = idx[rows, best]
+        if kk == len(sd):
+            break
+        todo = todo[dist[:, -1] < score[rows, best] * r.max()]
+        kk = min(4 * kk, len(sd))
+    return out
 
 
 def cells(labels: np.ndarray, k: int) -> list[np.ndarray]:

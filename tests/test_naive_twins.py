@@ -93,6 +93,26 @@ def test_lloyd_seeds_on_a_subsample_equal_their_twin(monkeypatch):
     np.testing.assert_array_equal(fast, patches.lloyd_seeds_naive(pts, start, 4, 7))
 
 
+# --- weighted Voronoi cells (adaptive mode) --------------------------------------------------
+
+
+def voronoi_assign_weighted_naive(points, seeds, radii):
+    """argmin_j |p − s_j| / r_j over every seed."""
+    d = np.linalg.norm(points[:, None, :] - seeds[None, :, :], axis=2)
+    return (d / radii[None, :]).argmin(axis=1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_weighted_cells_are_the_argmin_over_every_seed(seed):
+    # radii spanning 4x, as adaptive mode's clip allows: a big disk well beyond the 8 nearest
+    # seeds can still win
+    pts = _surface(3000, seed)
+    seeds = pts[sampling.farthest_point_sampling(pts, 60, seed)]
+    radii = np.random.default_rng(seed).choice([0.5, 2.0], len(seeds))
+    fast = patches.voronoi_assign_weighted(pts, seeds, radii)
+    np.testing.assert_array_equal(fast, voronoi_assign_weighted_naive(pts, seeds, radii))
+
+
 # --- merge of the patch outputs -------------------------------------------------------------
 
 
@@ -165,9 +185,9 @@ def test_merge_equals_its_twin_in_uniform_mode(seed, trim, m_target):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_merge_equals_its_twin_in_adaptive_mode(seed):
-    # at most 8 seeds: the fast weighted cells look at the 8 nearest seeds, so here at all
-    unit, cand, owner, seeds = _patch_outputs(seed, k=8, m=30, jitter=0.1)
+@pytest.mark.parametrize("k", [8, 30])
+def test_merge_equals_its_twin_in_adaptive_mode(seed, k):
+    unit, cand, owner, seeds = _patch_outputs(seed, k=k, m=240 // k, jitter=0.1)
     radii = np.random.default_rng(seed).uniform(0.05, 0.2, len(seeds))
     params = SimplifyParams(points=120, mode="adaptive", seed=seed)
     fast, _ = merge_patches(unit, cand, owner, seeds, 120, params, radii)
