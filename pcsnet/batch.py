@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
+from pcsnet.options import ATTRIBUTES, MESH_FORMATS, MODES, POINT_FORMATS
 from pcsnet.pipeline import SimplifyParams
 from pcsnet.tiles import TILE_POINTS, count_points
 
@@ -363,9 +364,9 @@ def add_arguments(b) -> None:
     size = b.add_mutually_exclusive_group()
     size.add_argument("--points", type=int, help="output points M of every file")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
-    b.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
-    b.add_argument("--format", choices=["ply", "xyz", "pcd", "las", "laz"], default="ply")
-    b.add_argument("--mesh", choices=["ply", "obj"], help="also write <stem>-mesh.<ext>")
+    b.add_argument("--mode", choices=MODES, default="uniform")
+    b.add_argument("--format", choices=POINT_FORMATS, default="ply")
+    b.add_argument("--mesh", choices=MESH_FORMATS, help="also write <stem>-mesh.<ext>")
     b.add_argument("--model", help="ONNX model (default: the shipped uniform model)")
     b.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
     b.add_argument("--seed", type=int, default=0)
@@ -376,7 +377,7 @@ def add_arguments(b) -> None:
     )
     b.add_argument("--num-cpus", type=int, default=0, help="local Ray's cores (0: all)")
     b.add_argument("--max-points", type=int, default=50_000_000, help="refuse larger inputs")
-    b.add_argument("--attributes", choices=["keep", "drop"], default="keep")
+    b.add_argument("--attributes", choices=ATTRIBUTES, default="keep")
     b.add_argument(
         "--tile-threshold",
         type=int,

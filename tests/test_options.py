@@ -104,6 +104,9 @@ def test_cli_choices_come_from_options():
     assert got["attributes"] == options.ATTRIBUTES
     assert cli.POINT_OUTPUTS == tuple(f".{f}" for f in options.POINT_FORMATS)
     assert cli.MESH_OUTPUTS == tuple(f".{f}" for f in options.MESH_FORMATS)
+    batch = _subcommand_choices("batch")
+    assert batch["mode"] == options.MODES and batch["attributes"] == options.ATTRIBUTES
+    assert batch["format"] == options.POINT_FORMATS and batch["mesh"] == options.MESH_FORMATS
 
 
 def test_service_form_fields_come_from_options():
