@@ -18,6 +18,8 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
+import socket
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -27,7 +29,7 @@ from typing import Any
 from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
 from pcsnet.options import ATTRIBUTES, MESH_FORMATS, MODES, POINT_FORMATS
 from pcsnet.pipeline import SimplifyParams
-from pcsnet.tiles import TILE_POINTS, count_points
+from pcsnet.tiles import TILE_POINTS, count_points, peak_rss_mb
 
 REPORT_NAME = "batch-report.json"
 SIDECAR_SUFFIX = ".json"
@@ -166,6 +168,7 @@ def process_file(
         entry.update(status="failed", error=one_line(err))
     finally:
         entry["seconds"] = round(time.perf_counter() - t, 3)
+        entry["peak_rss_mb"] = round(peak_rss_mb(), 1)
     return entry
 
 
@@ -235,6 +238,8 @@ def connect(address: str | None = None, num_cpus: int | None = None):
     ray = require_ray()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        _probe(address)
     if ray.is_initialized():
         return ray
     common = {"log_to_driver": False, "configure_logging": False}
@@ -251,6 +256,18 @@ def connect(address: str | None = None, num_cpus: int | None = None):
     except ConnectionError as err:
         raise PcsnetError(f"cannot reach the Ray cluster at {address}: {one_line(err)}") from err
     return ray
+
+
+def _probe(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds, not minutes, when nothing listens at a ``host:port`` address (Ray's
+    own connection retries take minutes)."""
+    match = re.fullmatch(r"(?:ray://)?\[?([^\]/]+?)\]?:(\d+)", address.strip())
+    if match is None:
+        return  # "auto" and other forms: Ray resolves them itself
+    try:
+        socket.create_connection((match[1], int(match[2])), timeout=timeout).close()
+    except OSError as err:
+        raise PcsnetError(f"cannot reach the Ray cluster at {address}: {one_line(err)}") from err
 
 
 def cluster_cpus(ray) -> int:
@@ -275,13 +292,15 @@ def run_batch(
 
     ``progress`` is called with each finished entry, in finishing order. Returns the
     report: ``{"files": [entries in input order], "done", "skipped", "failed", "seconds",
-    "files_per_minute", "cluster_cpus", "address", "params"}``."""
+    "files_per_minute", "ray_start_seconds", "cluster_cpus", "address", "params"}``; the
+    seconds and the rate count from the moment Ray is up."""
     params.check()
     record = params_record(params)
     t = time.perf_counter()
     ray = require_ray()
     owned = not ray.is_initialized()  # a caller's Ray stays up; one started here stops here
     ray = connect(address, num_cpus)
+    started = time.perf_counter()
     try:
         # SPREAD: files go round the nodes rather than filling the first one
         task = ray.remote(num_cpus=1, max_retries=0, scheduling_strategy="SPREAD")(_ray_task)
@@ -310,8 +329,13 @@ def run_batch(
     finally:
         if owned:
             ray.shutdown()  # stops a local Ray; on a cluster only this driver disconnects
-    report = summarize([e for e in entries if e is not None], time.perf_counter() - t)
-    report.update(cluster_cpus=cpus, address="local" if not address else "cluster", params=record)
+    report = summarize([e for e in entries if e is not None], time.perf_counter() - started)
+    report.update(
+        ray_start_seconds=round(started - t, 3),
+        cluster_cpus=cpus,
+        address="cluster" if address or os.environ.get("RAY_ADDRESS") else "local",
+        params=record,
+    )
     if report_path is not None:
         path = Path(report_path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -350,6 +374,7 @@ def summary_line(report: dict[str, Any], report_path: str | os.PathLike[str]) ->
     return (
         f"batch: {n} files: {report['done']} done, {report['skipped']} skipped, "
         f"{report['failed']} failed in {report['seconds']:.1f} s "
+        f"(+{report.get('ray_start_seconds', 0):.1f} s to start Ray) "
         f"({report['files_per_minute']:.1f} files/min) → {report_path}"
     )
 

@@ -272,14 +272,22 @@ def _simplify_tile(
     """``share`` points ``(share, 3)`` float64 inside the core [lo, hi) of a tile whose
     core-plus-margin points are the concatenated ``pieces``, its core input points within
     SEAM_POOL·``spacing`` of the inner faces (at most ``pool_cap`` of them, for the seam
-    repair) and the median nearest-neighbour spacing of its outputs."""
+    repair), the median nearest-neighbour spacing of its outputs and the task's peak RSS
+    (MiB)."""
     kept, core_pts, seed = _tile_points(lo, hi, share, record, pieces)
     near = _face_distance(core_pts, lo, hi) < SEAM_POOL * spacing
     pool = core_pts[near]
     if len(pool) > pool_cap:
         pool = pool[np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))]
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
-    return kept, pool, float(gap)
+    return kept, pool, float(gap), peak_rss_mb()
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, MiB (Linux ru_maxrss is in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _face_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -474,6 +482,7 @@ def simplify_tiled(
         "tile_core_points": [int(c) for c in counts],
         "tile_shares": [int(s) for s in shares],
         "seam_points_replaced": replaced,
+        "tile_peak_rss_mb": [round(o[3], 1) for o in outs],
         "seed": params.seed,
     }
     return TiledResult(points, meta, timings, plan)

@@ -284,3 +284,48 @@ def test_simplify_on_ray_is_simplify(torus, local_ray) -> None:
     assert stages == ["infer", "done"]
     with pytest.raises(BadParameter, match="fewer than"):
         simplify_on_ray(points, SimplifyParams(points=5000), None)
+
+
+def test_unreachable_cluster_is_one_line_in_seconds(tmp_path: Path, torus, capsys) -> None:
+    pytest.importorskip("ray")
+    (source,) = _clouds(tmp_path / "in", torus, count=1)
+    port = _free_port()  # nothing listens there
+    args = ["batch", str(source), "-o", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}"]
+    t = time.monotonic()
+    assert main([*args, "--quiet"]) == 2
+    assert time.monotonic() - t < 30
+    err = capsys.readouterr().err.strip()
+    assert err == f"pcsnet: error: cannot reach the Ray cluster at 127.0.0.1:{port}: " + (
+        "Connection refused"
+    )
+
+
+@pytest.mark.slow
+def test_service_jobs_run_on_the_cluster(two_node_cluster, start_server, monkeypatch, torus):
+    """PCSNET_RAY_ADDRESS: the service's jobs are simplified on the cluster, same answer."""
+    import httpx
+
+    from pcsnet.io import points_to_bytes, read_points_bytes
+    from pcsnet.pipeline import simplify
+
+    address, env = two_node_cluster
+    for key in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_USAGE_STATS_ENABLED"):
+        monkeypatch.setenv(key, env[key])
+    server = start_server(ray_address=address)
+    points = torus(3000, seed=4)
+    upload = {"file": ("torus.ply", points_to_bytes(points, "ply"))}
+    with httpx.Client(base_url=server.url, timeout=60) as client:
+        job = client.post("/v1/jobs", files=upload, data={"points": "300"}).raise_for_status()
+        job_id = job.json()["id"]
+        deadline = time.monotonic() + 240
+        while (state := client.get(f"/v1/jobs/{job_id}").json())["status"] not in (
+            "done",
+            "failed",
+        ):
+            assert time.monotonic() < deadline, state
+            time.sleep(0.5)
+        assert state["status"] == "done", state
+        body = client.get(f"/v1/jobs/{job_id}/result").raise_for_status().content
+    got = read_points_bytes(body, "out.ply").points
+    want = simplify(points, SimplifyParams(points=300, threads=1)).points
+    np.testing.assert_allclose(got, want, atol=1e-9)
