@@ -211,8 +211,15 @@ def run_points(
     progress: Progress | None = None,
     timings: dict[str, float] | None = None,
 ) -> Outcome:
-    """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker)."""
-    result = simplify(points, req.params(settings), progress)
+    """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker), on the Ray
+    cluster at ``settings.ray_address`` when one is set."""
+    params = req.params(settings)
+    if settings.ray_address:  # the work runs on the cluster; the job store stays here
+        from pcsnet.distributed import simplify_on_ray
+
+        result = simplify_on_ray(points, params, settings.ray_address, progress)
+    else:
+        result = simplify(points, params, progress)
     return Outcome(result, {**(timings or {}), **result.timings}, source=points)
 
 

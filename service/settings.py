@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         512, ge=1, description="open connections at most; a new one beyond is answered 503"
     )
+    ray_address: str | None = Field(
+        None,
+        description="Ray cluster that runs the simplifications (the ray extra); none: here",
+    )
     api_key: SecretStr | None = None
     log_level: str = "info"
 
