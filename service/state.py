@@ -15,7 +15,6 @@ from fastapi import FastAPI, Request
 
 from pcsnet.errors import ModelError, PcsnetError
 from pcsnet.runtime import PatchModel, load_model
-from service.errors import ApiError
 from service.jobs import JobManager
 from service.lock import lock_data_dir
 from service.pool import WorkerPool
@@ -31,17 +30,12 @@ class ServiceState:
     store: JobStore
     pool: WorkerPool
     jobs: JobManager
+    # loaded by the lifespan before the app serves; a start-up without it fails
     model: PatchModel | None = None
-    model_error: str | None = None
 
     @property
     def uploads(self):
         return self.settings.data_dir / "uploads"
-
-    def require_model(self, method: str) -> None:
-        """503 when the request needs the network and it did not load."""
-        if method == "pcsnet" and self.model is None:
-            raise ApiError(503, "model_unavailable", f"model not loaded: {self.model_error}")
 
 
 def get_state(request: Request) -> ServiceState:

@@ -1,4 +1,5 @@
-"""GET /healthz: 200 only once the model is loaded (no API key needed)."""
+"""GET /healthz: 200 (no API key needed). The app serves only once the lifespan has loaded
+the model and recovered the jobs, so an answer means ready."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
 
-from service.errors import ApiError
 from service.state import ServiceState, get_state
 
 router = APIRouter(tags=["health"])
@@ -14,6 +14,4 @@ router = APIRouter(tags=["health"])
 
 @router.get("/healthz")
 def healthz(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
-    if state.model is None:
-        raise ApiError(503, "model_unavailable", f"model not loaded: {state.model_error}")
     return {"status": "ok", "model": state.model.path.name, "in_flight": state.pool.in_flight}

@@ -32,7 +32,6 @@ async def submit_job(
     state: Annotated[ServiceState, Depends(get_state)],
 ) -> JSONResponse:
     """Queue a simplification; poll GET /v1/jobs/{id}, then download its result."""
-    state.require_model(req.method)
     job = await state.jobs.create(file, req)
     return JSONResponse(job.public(), 202, headers={"Location": f"/v1/jobs/{job.id}"})
 

@@ -12,7 +12,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
 
-from service.errors import ApiError
 from service.redact import redact, redact_paths
 from service.state import ServiceState, get_state
 
@@ -69,8 +68,6 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
 @router.get("/model")
 def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
     model = state.model
-    if model is None:
-        raise ApiError(503, "model_unavailable", f"model not loaded: {state.model_error}")
     stat = model.path.stat()
     card_path = model.path.with_suffix(".md")
     card = {

@@ -34,7 +34,6 @@ async def simplify_file(
 ) -> Response:
     """Simplify the uploaded cloud and answer the points (or mesh) file itself."""
     ext = point_extension(file.filename)
-    state.require_model(req.method)
     state.pool.reserve()
     path = state.uploads / f"{secrets.token_hex(16)}{ext}"
     try:
