@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from pcsnet.errors import DependencyError, InputError, ParameterError
 from pcsnet.options import MESHERS
-from pcsnet.sampling import as_points, nearest_neighbor_spacing
+from pcsnet.sampling import as_points, nearest_neighbour_spacing
 
 METHODS = MESHERS
 
@@ -172,7 +172,7 @@ def reconstruct(
         raise ParameterError(f"density_quantile must be in [0, 1), got {density_quantile}")
 
     start = time.perf_counter()
-    spacing = float(nearest_neighbor_spacing(pts).mean())
+    spacing = float(nearest_neighbour_spacing(pts).mean())
     if not spacing > 0:
         raise InputError("all points coincide: the mean nearest-neighbour spacing is 0")
     params: dict[str, Any] = {"n_points": len(pts), "mean_spacing": spacing, "seed": int(seed)}

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pcsnet.errors import DependencyError
-from pcsnet.sampling import nearest_neighbor_spacing
+from pcsnet.sampling import nearest_neighbour_spacing
 
 MISSING = "pictures need matplotlib: pip install -e .[viz]"
 VIEW = {"elev": 28.0, "azim": -60.0}  # the same viewpoint in every panel
@@ -113,7 +113,7 @@ def render_preview(
     axes[0].scatter(*drawn.T, s=_marker_size(len(drawn)), c="#3d4350", linewidths=0)
     _frame(axes[0], centre, half, f"input: {shown} points")
 
-    spacing = nearest_neighbor_spacing(out) if len(out) > 1 else np.ones(1)
+    spacing = nearest_neighbour_spacing(out) if len(out) > 1 else np.ones(1)
     rel = spacing / max(float(spacing.mean()), 1e-300)
     dots = axes[1].scatter(
         *out.T, s=_marker_size(len(out)) * 1.6, c=rel, cmap="viridis", vmin=0.5, vmax=1.5

@@ -148,7 +148,7 @@ def knn_naive(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarr
     return np.sqrt(np.take_along_axis(d2, idx, axis=1)), idx.astype(np.int64)
 
 
-def nearest_neighbor_spacing(points: np.ndarray) -> np.ndarray:
+def nearest_neighbour_spacing(points: np.ndarray) -> np.ndarray:
     """Distance of each point of ``points : (N, 3)`` to its nearest other point, ``(N,)``."""
     dist, _ = knn(points, points, 2)
     return dist[:, 1]
@@ -157,7 +157,7 @@ def nearest_neighbor_spacing(points: np.ndarray) -> np.ndarray:
 def spacing_cv(points: np.ndarray) -> float:
     """Coefficient of variation (std / mean) of the nearest-neighbour spacing: 0 is perfectly
     regular; i.i.d. samples score about 0.5."""
-    s = nearest_neighbor_spacing(points)
+    s = nearest_neighbour_spacing(points)
     return float(s.std() / max(s.mean(), 1e-12))
 
 

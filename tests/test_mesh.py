@@ -14,7 +14,7 @@ import trimesh
 from pcsnet import mesh
 from pcsnet.errors import DependencyError, InputError, ParameterError
 from pcsnet.metrics import mesh_health
-from pcsnet.sampling import farthest_point_sampling, nearest_neighbor_spacing, sample_surface
+from pcsnet.sampling import farthest_point_sampling, nearest_neighbour_spacing, sample_surface
 
 HAS_CO3NE = mesh.co3ne_available()
 HAS_OPEN3D = importlib.util.find_spec("open3d") is not None
@@ -59,7 +59,7 @@ def test_co3ne_is_watertight_and_keeps_points(cloud, euler, request):
     health = mesh_health(result.vertices, result.faces, n_points=len(points))
     assert health["watertight"] and health["components"] == 1 and health["euler"] == euler
     assert health["points_used"] > 0.99
-    spacing = nearest_neighbor_spacing(points).mean()
+    spacing = nearest_neighbour_spacing(points).mean()
     p = result.params
     assert p["radius"] == pytest.approx(5 * spacing) and p["mean_spacing"] == pytest.approx(spacing)
     assert p["nb_neighbors"] == 30 and p["nb_iterations"] == 0 and p["repair"] is True
@@ -81,7 +81,7 @@ def test_extension_honours_nb_neighbors_without_smoothing(small_torus_points):
     # geogram reads co3ne:nb_neighbors when nb_iterations == 0: the argument must reach it
     from pcsnet import _co3ne
 
-    r = 5 * nearest_neighbor_spacing(small_torus_points).mean()
+    r = 5 * nearest_neighbour_spacing(small_torus_points).mean()
     _, f8 = _co3ne.reconstruct(small_torus_points, r, nb_neighbors=8)
     _, f30 = _co3ne.reconstruct(small_torus_points, r, nb_neighbors=30)
     assert f8.dtype == np.int32
@@ -108,7 +108,7 @@ def test_extension_rejects_bad_input(small_torus_points):
 def test_extension_threads_give_serial_results(small_torus_points):
     from pcsnet import _co3ne
 
-    r = 5 * nearest_neighbor_spacing(small_torus_points).mean()
+    r = 5 * nearest_neighbour_spacing(small_torus_points).mean()
     serial = _co3ne.reconstruct(small_torus_points, r)[1]
     out: list[np.ndarray] = []
     threads = [
