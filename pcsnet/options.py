@@ -17,6 +17,7 @@ TRIMS = ("elimination", "fps")  # how the merge removes the uniform-mode surplus
 REFINE = ("auto", "on", "off")  # the network's refinement steps
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
+OUTPUTS = ("points", "mesh")  # what the service answers
 # output file formats (names as the service takes them, suffixes without the dot)
 POINT_FORMATS = ("ply", "xyz", "pcd", "las", "laz")
 MESH_FORMATS = ("ply", "obj")

@@ -21,7 +21,16 @@ from pcsnet.io import (
     write_mesh,
     write_points,
 )
-from pcsnet.options import ATTRIBUTES, METHODS, MODES, OUTPUT_FORMATS
+from pcsnet.options import (
+    ATTRIBUTES,
+    MESH_FORMATS,
+    METHODS,
+    MODES,
+    OUTPUT_FORMATS,
+    OUTPUTS,
+    POINT_FORMATS,
+    choices,
+)
 from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
 from pcsnet.sampling import dedupe
 from service.settings import Settings
@@ -85,10 +94,13 @@ def simplify_form(
     points: Annotated[int | None, Form(ge=1, description="target point count M")] = None,
     ratio: Annotated[float | None, Form(gt=0, lt=1, description="M = round(ratio·N)")] = None,
     mode: Annotated[Literal[MODES], Form()] = "uniform",
-    output: Annotated[Literal["points", "mesh"], Form()] = "points",
+    output: Annotated[Literal[OUTPUTS], Form()] = "points",
     format: Annotated[
         Literal[OUTPUT_FORMATS] | None,
-        Form(description="ply (default), xyz pcd las laz for points, obj for meshes"),
+        Form(
+            description=f"ply (default); {' '.join(POINT_FORMATS)} for points, "
+            f"{' '.join(MESH_FORMATS)} for meshes"
+        ),
     ] = None,
     method: Annotated[Literal[METHODS], Form(description="pcsnet or a baseline")] = "pcsnet",
     seed: Annotated[int, Form(ge=0, le=2**32 - 1)] = 0,
@@ -101,12 +113,12 @@ def simplify_form(
     if (points is None) == (ratio is None):
         raise ParameterError("give exactly one of points and ratio")
     fmt = format or "ply"
-    if fmt == "obj" and output != "mesh":
-        raise ParameterError("format obj is for meshes: use output=mesh, or format ply or xyz")
-    if fmt == "xyz" and output != "points":
-        raise ParameterError("format xyz is for points: use output=points, or format ply or obj")
-    if fmt in ("pcd", "las", "laz") and output != "points":
-        raise ParameterError(f"format {fmt} is for points: use output=points, or format ply or obj")
+    allowed = MESH_FORMATS if output == "mesh" else POINT_FORMATS
+    if fmt not in allowed:
+        other, kind = ("points", "points") if output == "mesh" else ("mesh", "meshes")
+        raise ParameterError(
+            f"format {fmt} is for {kind}: use output={other}, or format {choices(allowed)}"
+        )
     return SimplifyRequest(points, ratio, mode, output, fmt, method, seed, attributes)
 
 

@@ -124,6 +124,7 @@ def test_service_form_fields_come_from_options():
     assert literal("mode") == options.MODES
     assert literal("method") == options.METHODS
     assert literal("attributes") == options.ATTRIBUTES
+    assert literal("output") == options.OUTPUTS
     assert set(literal("format")) == set(options.POINT_FORMATS) | set(options.MESH_FORMATS)
 
 
@@ -148,3 +149,16 @@ def test_pipeline_validates_against_options(service_model):
         with pytest.raises(ParameterError, match=field):
             SimplifyParams(points=10, **{field: "nonsense"}).check()
     assert options.choices(("a",)) == "a" and options.choices(("a", "b", "c")) == "a, b or c"
+
+
+def test_service_takes_each_format_for_its_outputs_only():
+    from pcsnet.errors import ParameterError
+    from service.compute import simplify_form
+
+    for output, allowed in (("points", options.POINT_FORMATS), ("mesh", options.MESH_FORMATS)):
+        for fmt in options.OUTPUT_FORMATS:
+            if fmt in allowed:
+                assert simplify_form(points=10, output=output, format=fmt).format == fmt
+            else:
+                with pytest.raises(ParameterError, match=f"format {fmt} is for .*: use output="):
+                    simplify_form(points=10, output=output, format=fmt)
