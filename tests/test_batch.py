@@ -94,6 +94,16 @@ def test_bad_file_is_an_entry_not_an_exception(tmp_path: Path) -> None:
     assert missing["status"] == "failed" and str(tmp_path) not in missing["error"]
 
 
+def test_tiled_file_refuses_a_mesh_and_a_size_over_the_limit(tmp_path: Path, torus) -> None:
+    (source,) = _clouds(tmp_path / "in", torus, count=1)
+    item = BatchItem(source, tmp_path / "out" / "torus0.ply", tmp_path / "out" / "m.ply")
+    meshed = params_record(SimplifyParams(points=150, mesh=True))
+    entry = process_file(item, meshed, tile_threshold=1000)
+    assert entry["status"] == "failed" and "makes no mesh" in entry["error"]
+    entry = process_file(item, params_record(PARAMS), tile_threshold=1000, max_points=1000)
+    assert entry["status"] == "failed" and "--max-points" in entry["error"]
+
+
 def test_one_line_drops_machine_paths() -> None:
     err = FileNotFoundError(2, "No such file or directory", "/some/secret/dir/scan.las")
     assert one_line(err) == "No such file or directory: scan.las"
