@@ -156,6 +156,73 @@ def quality(
     return rows
 
 
+def manifest_scans(data: Path) -> list[Path]:
+    """The real scans of the manifest (``kind = scan``), sorted by file name."""
+    with open(data / "manifest.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["kind"] == "scan"]
+    return sorted(data / r["file"] for r in rows)
+
+
+def fit_distance(points: np.ndarray, cloud: np.ndarray, k: int = 48) -> float:
+    """Mean distance of ``points : (M, 3)`` to the surface ``cloud : (N, 3)`` describes
+    without a GT: to the weighted quadratic fit (:func:`pcsnet.project.project`) of the ``k``
+    input points nearest each, in the input's unit-sphere frame. The projection stage
+    moves points onto fits of this kind (at its own, noise-sized support), so this measure
+    leans its way."""
+    from pcsnet.project import project
+
+    frame = unit_sphere_frame(cloud)
+    unit, pts = frame.forward(cloud), frame.forward(points)
+    return float(np.linalg.norm(project(pts, unit, k) - pts, axis=1).mean())
+
+
+def real_scans(
+    data: Path,
+    methods: list[str],
+    ratio: float = 0.1,
+    max_points: int = 200_000,
+    log=print,
+    threads: int = 0,
+) -> list[dict]:
+    """One row per (real scan of at most ``max_points`` points, method): what can be said
+    without a GT mesh: the Co3Ne mesh's components, holes, non-manifold edges, the points'
+    spacing CV and :func:`fit_distance` to the input, and seconds."""
+    from pcsnet.io import read_points
+    from pcsnet.metrics import mesh_health
+
+    rows = []
+    for f in manifest_scans(data):
+        cloud = read_points(f).points
+        if len(cloud) > max_points:
+            continue
+        m = max(4, int(round(ratio * len(cloud))))
+        for method in methods:
+            row: dict = {"scan": f.stem, "points": int(len(cloud)), "method": method}
+            try:
+                pts, mv, mf, timings = run_method(method, cloud, m, 0, threads=threads)
+                health = mesh_health(mv, mf)
+                row.update({k: health[k] for k in ("components", "holes", "non_manifold_edges")})
+                row.update(spacing_cv=spacing_cv(pts), fit_distance=fit_distance(pts, cloud))
+                row.update(seconds=timings.get("total", float("nan")), error="")
+            except Exception as err:  # a failing method is a result, not a crash
+                row.update(error=str(err)[:200])
+            rows.append(row)
+            log(f"{f.stem} {method}: {row}")
+    return rows
+
+
+def real_scan_table(rows: list[dict], methods: list[str]) -> str:
+    """Markdown: the mean of each real-scan measure per method, and failures."""
+    cols = ["components", "holes", "non_manifold_edges", "spacing_cv", "fit_distance", "seconds"]
+    out = ["| method | scans | " + " | ".join(cols) + " | failed |", "|" + "---|" * (len(cols) + 3)]
+    for method in methods:
+        mr = [r for r in rows if r["method"] == method]
+        ok = [r for r in mr if not r["error"]]
+        vals = [_fmt(float(np.mean([r[c] for r in ok]))) if ok else "–" for c in cols]
+        out.append(f"| {method} | {len(ok)} | " + " | ".join(vals) + f" | {len(mr) - len(ok)} |")
+    return "\n".join(out)
+
+
 def speed(
     sizes: list[int],
     methods: list[str],

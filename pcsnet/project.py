@@ -131,10 +131,12 @@ def project(
     (N, 3)``: for each point, the ``k`` surface points nearest it, Gaussian weights
     exp(−d²/h²) with h the distance to the k-th of them (so the nearest count most), a
     weighted quadratic height field in their PCA frame, and the point moved along the fit's
-    normal onto it (its tangential coordinates kept). ``weights : (N,)`` (> 0), when given,
-    multiply the Gaussian ones (the counts of :func:`aggregate`'s centroids). Repeated
-    ``iterations`` times, each from the moved points (a point far off the surface first
-    gets a support on the nearest side, then a centred one). Deterministic."""
+    normal onto it (its tangential coordinates kept); a move longer than h goes to the fit's
+    plane instead, and a point whose plane is farther than h stays. ``weights : (N,)``
+    (> 0), when given, multiply the Gaussian ones (the counts of :func:`aggregate`'s
+    centroids). Repeated ``iterations`` times, each from the moved points (a point far off
+    the surface first gets a support on the nearest side, then a centred one).
+    Deterministic."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     if weights is not None:
@@ -162,9 +164,17 @@ def project(
             v = (rel * tangents[:, 1]).sum(axis=1)
             basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
             height = (basis * coef).sum(axis=1)
-            out[lo : lo + _CHUNK] = (
-                centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1]
-            ) + height[:, None] * normal
+            foot = centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1]
+            moved = foot + height[:, None] * normal
+            # a quadratic extrapolated past its support (a point beside a thin part, all
+            # its neighbours on one side) can fly off: such a point goes to the fit's plane,
+            # or stays where it is if even that is farther than the support's radius
+            reach = dist[:, -1]
+            far = np.linalg.norm(moved - q, axis=1) > reach
+            moved[far] = foot[far]
+            stay = far & (np.linalg.norm(foot - q, axis=1) > reach)
+            moved[stay] = q[stay]
+            out[lo : lo + _CHUNK] = moved
     return out
 
 

@@ -190,3 +190,27 @@ def test_rows_only_rebuild_tables_and_measure_nothing(tmp_path, monkeypatch):
     bench.run_bench(args)
     assert "| fps |" in (out / "bench-test.md").read_text()
     assert not (out / "bench-speed.json").exists()
+
+
+def test_real_scans_rows_without_gt(tmp_path):
+    from pcsnet.io import write_points
+
+    (tmp_path / "scans").mkdir()
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(3000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    write_points(tmp_path / "scans" / "s__ball.ply", sphere + rng.normal(0, 0.01, sphere.shape))
+    write_points(tmp_path / "scans" / "s__big.ply", rng.normal(size=(5000, 3)))
+    (tmp_path / "manifest.csv").write_text(
+        "file,kind,split\nscans/s__ball.ply,scan,scan\nscans/s__big.ply,scan,scan\n"
+    )
+    rows = bench.real_scans(tmp_path, ["fps", "fps,project=jet"], max_points=4000, log=print)
+    assert [(r["scan"], r["method"]) for r in rows] == [
+        ("s__ball", "fps"),
+        ("s__ball", "fps,project=jet"),
+    ]
+    assert all(not r["error"] and r["components"] >= 1 for r in rows)
+    # FPS keeps the noisy input points; the projection moves them onto the fits
+    assert rows[1]["fit_distance"] < 0.7 * rows[0]["fit_distance"]
+    table = bench.real_scan_table(rows, ["fps", "fps,project=jet"])
+    assert "| fps | 1 |" in table and "fit_distance" in table

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from pcsnet import project as pj
 from pcsnet.sampling import sample_surface
@@ -124,3 +125,16 @@ def test_pipeline_stage_is_named_switchable_and_recorded():
     assert _radial(fitted.points).mean() < 0.5 * _radial(plain.points).mean()
     with pytest.raises(ParameterError, match="project"):
         SimplifyParams(points=10, project="mls").check()
+
+
+def test_no_point_flies_off_beside_a_thin_part():
+    # a thin plate (two sheets 0.02 apart): a point beside its rim has all its neighbours on
+    # one side; the fit may not carry it farther than its support reaches
+    rng = np.random.default_rng(16)
+    xy = rng.uniform(0, 1, (20000, 2))
+    side = rng.integers(0, 2, 20000)
+    plate = np.column_stack([xy, 0.02 * side])
+    q = np.column_stack([np.full(200, 1.05), rng.uniform(0, 1, 200), rng.uniform(-0.05, 0.07, 200)])
+    out = pj.project(q, plate, k=12)
+    reach = cKDTree(plate).query(q, k=12)[0][:, -1]
+    assert (np.linalg.norm(out - q, axis=1) <= reach + 1e-12).all()
