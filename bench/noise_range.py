@@ -3,9 +3,11 @@
 Runs :func:`pcsnet.bench.quality` on a split at i.i.d. noise levels and scan-like input,
 saves the rows, and prints the headline table: per level, the mean of each metric for the
 pipeline, the network alone (``project=none``) and the anchor (``jetwlop``), and the number
-of meshes where the pipeline beats the anchor. ``--torus`` adds the small-input case (a clean
-torus of 2,000 points → 150: median distance to the torus in tube radii); ``--speed`` the
-150K → 15K end-to-end times with the mesh; ``--rows`` rebuilds the tables from saved rows.
+of meshes where the pipeline beats the anchor. ``--real N`` adds the real scans of at most N
+points (no GT: mesh health, spacing, distance to a local fit of the input); ``--torus`` the
+small-input case (a clean torus of 2,000 points → 150: median distance to the torus in tube
+radii); ``--speed`` the 150K → 15K end-to-end times with the mesh; ``--rows`` rebuilds the
+tables from saved rows.
 
     .venv/bin/python bench/noise_range.py --split val --meshes a b --out /tmp/nr
 """
@@ -97,6 +99,7 @@ def main() -> None:
     ap.add_argument("--scan", nargs="*", type=float, default=[0.005, 0.01])
     ap.add_argument("--torus", action="store_true")
     ap.add_argument("--speed", type=int, default=0, help="repeats of the 150K speed run")
+    ap.add_argument("--real", type=int, default=0, help="real scans of at most this many points")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rows", nargs="*", default=None, help="saved rows to rebuild from")
     ap.add_argument("--out", default="/tmp/noise_range")
@@ -128,6 +131,18 @@ def main() -> None:
         text.append(f"### {args.split}: headline (means over meshes)\n")
         text.append(headline(rows, shown))
         text += bench.quality_sections(rows, methods, args.split)
+    if args.real:
+        real = bench.real_scans(
+            bench.DEFAULT_DATA,
+            args.methods,
+            max_points=args.real,
+            log=lambda msg: print(msg, file=sys.stderr, flush=True),
+            threads=args.threads,
+        )
+        (out / "real.json").write_text(json.dumps(real, indent=1, default=float))
+        n = len({r["scan"] for r in real})
+        text.append(f"\n### Real scans of at most {args.real} points ({n}), 10%, no GT\n")
+        text.append(bench.real_scan_table(real, args.methods))
     if args.torus:
         tr = small_torus(args.methods)
         (out / "torus.json").write_text(json.dumps(tr, indent=1))
