@@ -245,12 +245,12 @@ def test_job_runs_from_queued_to_done(make_manager, cloud_bytes, monkeypatch):
     path = manager.result_path(job)
     assert path.name == "result.obj" and path.is_file()
     assert len(read_points(path).points) >= 200
+    wait_idle(manager)  # the run has returned
     assert not (manager.job_dir(job_id) / INPUT).exists()  # the input goes once finished
     progress = [p for _, p in seen]
     assert progress == sorted(progress) and 0 <= progress[0] and progress[-1] <= 1
     stages = [s for s, _ in seen]
     assert stages[0] == "read" and "infer" in stages and stages[-1] == "write"
-    wait_idle(manager)
 
 
 def test_failures_are_recorded_with_their_code(make_manager, cloud_bytes, monkeypatch):
@@ -263,6 +263,7 @@ def test_failures_are_recorded_with_their_code(make_manager, cloud_bytes, monkey
     job = wait_status(manager, submit(manager, cloud_bytes), "done", "failed")
     assert (job.status, job.error_code) == ("failed", "bad_parameter")
     assert job.error_message == "the pipeline refused"
+    wait_idle(manager)
     assert not (manager.job_dir(job.id) / INPUT).exists()
 
     def crash(*args, **kwargs):
