@@ -24,24 +24,34 @@ MESH_FORMATS = ("ply", "obj")
 OUTPUT_FORMATS = tuple(dict.fromkeys(POINT_FORMATS + MESH_FORMATS))
 
 # The stages a run reports, in the order it reports them, each with its share of the work
-# (relative weights, summed per list). "read" is the caller's parse, "write" the caller's
-# encoding; the pipeline reports the rest through its ``progress(stage, fraction)`` callback
-# and "done" when its part is over (= the start of "write"). A stage that does not run (no
-# mesh, no relaxation) is skipped over.
-_TAIL = (("project", 5), ("mesh", 10), ("write", 5))
+# in percent (shares as measured on a 60K-point torus simplified to 6K and meshed). "read" is
+# the caller's parse, "write" the caller's encoding; the pipeline reports the rest through
+# its ``progress(stage, fraction)`` callback and "done" when its part is over (= the start of
+# "write"). A stage that does not run (no mesh, no relaxation) is skipped over.
 STAGES: dict[str, tuple[tuple[str, int], ...]] = {
-    "uniform": (("read", 5), ("patch", 5), ("infer", 55), ("merge", 5), ("relax", 10), *_TAIL),
+    "uniform": (
+        ("read", 5),
+        ("patch", 12),
+        ("infer", 43),
+        ("merge", 3),
+        ("relax", 15),
+        ("project", 10),
+        ("mesh", 7),
+        ("write", 5),
+    ),
     "adaptive": (
         ("read", 5),
-        ("saliency", 5),
-        ("patch", 5),
-        ("infer", 50),
+        ("saliency", 3),
+        ("patch", 30),
+        ("infer", 40),
         ("merge", 5),
-        ("relax", 10),
-        *_TAIL,
+        ("relax", 5),
+        ("project", 3),
+        ("mesh", 4),
+        ("write", 5),
     ),
     # a baseline (any method but pcsnet) runs as one "simplify" stage, in either mode
-    "baseline": (("read", 5), ("simplify", 70), *_TAIL),
+    "baseline": (("read", 5), ("simplify", 75), ("project", 5), ("mesh", 10), ("write", 5)),
 }
 
 

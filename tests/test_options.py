@@ -72,6 +72,7 @@ def test_pipeline_reports_its_stages_in_the_listed_order(torus, service_model, m
 
 
 def test_overall_progress_runs_from_zero_to_one_in_stage_order():
+    assert all(sum(w for _, w in order) == 100 for order in options.STAGES.values())
     for method, mode in [("pcsnet", "uniform"), ("pcsnet", "adaptive"), ("voxel", "adaptive")]:
         at = [
             options.overall_progress(method, mode, name, f)
