@@ -295,7 +295,10 @@ def run_batch(
     "files_per_minute", "ray_start_seconds", "cluster_cpus", "address", "params"}``; the
     seconds and the rate count from the moment Ray is up."""
     params.check()
-    record = params_record(params)
+    # what changes an output: a rerun with any of it changed recomputes the file
+    record = params_record(
+        params, attributes=attributes, tile_threshold=tile_threshold, tile_points=tile_points
+    )
     t = time.perf_counter()
     ray = require_ray()
     owned = not ray.is_initialized()  # a caller's Ray stays up; one started here stops here
