@@ -35,7 +35,7 @@ def load_saliency_checkpoint(path: str | Path) -> tuple[SaliencyNet, dict]:
     state = torch.load(path, map_location="cpu", weights_only=False)
     if "target" not in state:
         raise KeyError(f"{path} is not a saliency checkpoint (no 'target' entry)")
-    net = SaliencyNet(ModelConfig(**state["model_config"]))
+    net = SaliencyNet(ModelConfig(**state["model_config"]), **(state.get("head") or {}))
     net.load_state_dict(state["model"])
     net.eval()
     return net, state
@@ -99,6 +99,7 @@ def export_saliency(
         "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
         "opset": OPSET,
         "model_config": cfg.to_dict(),
+        "head": {"context": net.context, "widths": list(net.widths)},
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
         "training_steps": state.get("step"),
@@ -120,6 +121,17 @@ def _definition(target: dict) -> str:
         )
     h = target.get("saliency_h", 0.01)
     return f"Eq. 14-15, k = {k}, h = {h} in the unit-sphere frame, clean 150K cloud"
+
+
+def _head_words(head: dict) -> str:
+    """What the MLP sees besides each point's feature, in words (empty for the plain head)."""
+    extra = []
+    if head.get("context"):
+        extra.append("the whole patch (max and mean of f, log invariants of its covariance)")
+    if head.get("widths"):
+        widths = ", ".join(f"{w:g}" for w in head["widths"])
+        extra.append(f"log invariants of the local covariance at widths {widths} (patch frame)")
+    return "; the MLP also sees " + " and ".join(extra) if extra else ""
 
 
 def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
@@ -153,8 +165,9 @@ def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
         f"- output: y = {meta['target_normalization']} with s_ref = {meta['s_ref']:.6e} (the "
         "median ŝ of the train patch points, unit-sphere units); ŝ = s_ref · expm1(y)",
         f"- target: smoothed geometric saliency ŝ, {meta['saliency_definition']}",
-        "- architecture: f(·) of PCS-Net + shared MLP [128, 128, 64, 1] (paper Fig. 6); "
-        f"{meta['parameters']} parameters",
+        "- architecture: f(·) of PCS-Net + shared MLP [128, 128, 64, 1] (paper Fig. 6)"
+        + _head_words(meta.get("head", {}))
+        + f"; {meta['parameters']} parameters",
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
         f"- trained from commit `{summary['commit']}` with "
@@ -222,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         meta = export_saliency(args.checkpoint, args.out)
         if args.weights_out:
             net, state = load_saliency_checkpoint(args.checkpoint)
-            keep = ("config", "step", "target", "epochs", "kind")
+            keep = ("config", "step", "target", "epochs", "kind", "head")
             weights = {"model": net.state_dict(), "model_config": net.cfg.to_dict()}
             torch.save({**weights, **{k: state.get(k) for k in keep}}, args.weights_out)
         if args.card:

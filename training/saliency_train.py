@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from pcsnet.saliency import plane_distance, smooth_saliency
 from training.data import DataConfig, PatchSet, augment, build_patches
-from training.model import FeatureExtractor, ModelConfig, mlp
+from training.model import FeatureExtractor, ModelConfig, local_moments, mlp
 from training.train import (
     ROOT,
     RunConfig,
@@ -51,18 +51,72 @@ from training.train import (
 TARGET = "log1p(s_hat / s_ref)"
 
 
+def invariants(cov: torch.Tensor) -> torch.Tensor:
+    """Rotation invariants ``(..., 3)`` of covariances ``cov : (..., 3, 3)``: the logs of
+    tr C, E2 (the sum of its principal 2×2 minors) and det C, the coefficients of its
+    characteristic polynomial, so functions of its eigenvalues (thickness and extent), in
+    plain tensor ops that export to ONNX. Logs, so that their differences are the ratios
+    (λ_min / tr C is thickness relative to extent); clamped at 1e-12 against rounding."""
+    a, b, c = cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2]
+    d, e, f = cov[..., 0, 1], cov[..., 1, 2], cov[..., 0, 2]
+    trace = a + b + c
+    e2 = a * b + b * c + a * c - d * d - e * e - f * f
+    det = a * (b * c - e * e) - d * (d * c - e * f) + f * (d * e - b * f)
+    return torch.log(torch.clamp(torch.stack([trace, e2, det], dim=-1), min=1e-12))
+
+
+def patch_covariance(points: torch.Tensor) -> torch.Tensor:
+    """Covariance ``(B, 3, 3)`` of the coordinates of each patch ``points : (B, n, 3)``."""
+    c = points - points.mean(dim=1, keepdim=True)
+    return torch.bmm(c.transpose(1, 2), c) / points.shape[1]
+
+
 class SaliencyNet(nn.Module):
     """f(·) + shared MLP [128, 128, 64, 1]: ``points : (B, n, 3) → y : (B, n)`` (the
-    normalized saliency). Parameter names match PCSNet's ``f`` and ``saliency`` modules."""
+    normalized saliency). Parameter names match PCSNet's ``f`` and ``saliency`` modules.
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    ``context``: the MLP also sees the patch as a whole, the max and the mean of f over its
+    points and the :func:`invariants` of its coordinates' covariance, next to each point's
+    own feature (as PCS-Net's score head sees max F). ``widths``: it also sees the
+    :func:`invariants` of the Gaussian-weighted covariance of the patch points around each
+    point at each of these kernel widths (patch frame, radius 1), the local spread whose
+    smallest eigenvalue Eq. 14 measures. The coarse ŝ is mostly a property of the patch (its
+    20-neighbour plane fits on 5K points span about a patch), which the per-point features of
+    f (16 neighbours of 512, under noise of up to a fifth of the patch radius) do not carry.
+    """
+
+    def __init__(
+        self, cfg: ModelConfig, context: bool = False, widths: tuple[float, ...] = ()
+    ) -> None:
         super().__init__()
         self.cfg = cfg
+        self.context = context
+        self.widths = tuple(float(w) for w in widths)
         self.f = FeatureExtractor(cfg)
-        self.saliency = mlp([self.f.out_channels, 128, 128, 64, 1])
+        c = self.f.out_channels
+        extra = (2 * c + 3 if context else 0) + 3 * len(self.widths)
+        self.saliency = mlp([c + extra, 128, 128, 64, 1])
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.saliency(self.f(points)).squeeze(-1)
+        feat = self.f(points)
+        parts = [feat]
+        # the invariants in float64: det C of a thin patch cancels most float32 digits
+        pts = points.double()
+        if self.context:
+            shape = invariants(patch_covariance(pts)).to(feat.dtype)
+            glob = torch.cat([feat.amax(dim=1), feat.mean(dim=1), shape], dim=-1)
+            parts.append(glob.unsqueeze(1).expand(-1, feat.shape[1], -1))
+        for w in self.widths:
+            parts.append(invariants(local_moments(pts, pts, w)[1]).to(feat.dtype))
+        return self.saliency(torch.cat(parts, dim=-1) if len(parts) > 1 else feat).squeeze(-1)
+
+
+@dataclass
+class HeadConfig:
+    """The saliency head: ``context`` and ``widths`` as in :class:`SaliencyNet`."""
+
+    context: bool = False
+    widths: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -70,25 +124,30 @@ class SaliencyConfig:
     run: RunConfig = field(default_factory=lambda: RunConfig(name="saliency"))
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=lambda: DataConfig(with_saliency=True))
+    head: HeadConfig = field(default_factory=HeadConfig)
 
     def to_dict(self) -> dict:
         run = asdict(self.run)
         if not run["init_from"]:
             del run["init_from"]
-        return {"run": run, "model": asdict(self.model), "data": self.data.to_dict()}
+        out = {"run": run, "model": asdict(self.model), "data": self.data.to_dict()}
+        if self.head != HeadConfig():  # configs without [head] read as they always have
+            out["head"] = asdict(self.head)
+        return out
 
 
 def load_saliency_config(path: str | Path) -> SaliencyConfig:
-    """Parse a TOML config with sections [run], [model], [data]."""
+    """Parse a TOML config with sections [run], [model], [data] and [head]."""
     with open(path, "rb") as fh:
         raw = tomllib.load(fh)
-    unknown = set(raw) - {"run", "model", "data"}
+    unknown = set(raw) - {"run", "model", "data", "head"}
     if unknown:
         raise ValueError(f"unknown config sections: {sorted(unknown)}")
     cfg = SaliencyConfig(
         run=_fill(RunConfig, {"name": "saliency", **raw.get("run", {})}),
         model=_fill(ModelConfig, raw.get("model", {})),
         data=_fill(DataConfig, raw.get("data", {})),
+        head=_fill(HeadConfig, raw.get("head", {})),
     )
     if not cfg.data.with_saliency:
         raise ValueError("the saliency network needs [data] with_saliency = true")
@@ -196,7 +255,7 @@ def train_saliency(
     prep_seconds = time.time() - t_prep
 
     torch.manual_seed(rc.seed)
-    net = SaliencyNet(cfg.model).to(device)
+    net = SaliencyNet(cfg.model, **asdict(cfg.head)).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=rc.lr)
     step, elapsed, rows = 0, 0.0, []
     rng = np.random.default_rng(rc.seed)
@@ -230,6 +289,7 @@ def train_saliency(
             "torch_rng": torch.get_rng_state(),
             "config": cfg.to_dict(),
             "model_config": cfg.model.to_dict(),
+            "head": asdict(cfg.head),
             "target": target_info,
             "kind": "saliency",
         }
