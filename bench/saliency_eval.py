@@ -13,7 +13,7 @@ Reports Spearman ρ of each against the truth, per mesh and on average, and the 
 takes. Run by hand (a few minutes):
 
     .venv/bin/python bench/saliency_eval.py [--split val] [--model models/pcsnet-saliency.onnx]
-        [--json OUT.json]
+        [--predictors network,geometric-5k] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -42,7 +42,12 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def evaluate(split: str, model: Path | None, limit: int | None) -> list[dict]:
+PREDICTORS = ("network", "geometric-5k", "geometric-full")
+
+
+def evaluate(
+    split: str, model: Path | None, limit: int | None, predictors=PREDICTORS
+) -> list[dict]:
     from pcsnet.adaptive import predict_saliency
 
     rows = []
@@ -54,7 +59,7 @@ def evaluate(split: str, model: Path | None, limit: int | None) -> list[dict]:
         unit = unit_sphere_frame(noisy).forward(noisy)
         truth = coarse_saliency(clean, SUBSAMPLE, seed=i)
         row: dict = {"mesh": f.stem}
-        for name in ("network", "geometric-5k", "geometric-full"):
+        for name in predictors:
             t = time.perf_counter()
             if name == "network":
                 pred = predict_saliency(unit, model, seed=0, threads=1)
@@ -75,9 +80,15 @@ def main() -> int:
     p.add_argument("--model", type=Path, default=None, help="saliency ONNX model")
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--predictors", default=",".join(PREDICTORS), help="comma-separated subset to run"
+    )
     args = p.parse_args()
-    rows = evaluate(args.split, args.model, args.limit)
-    names = ["network", "geometric-5k", "geometric-full"]
+    names = args.predictors.split(",")
+    unknown = set(names) - set(PREDICTORS)
+    if unknown:
+        p.error(f"unknown predictors {sorted(unknown)}; choose from {', '.join(PREDICTORS)}")
+    rows = evaluate(args.split, args.model, args.limit, names)
     print(
         f"| predictor (split {args.split}, σ = {NOISE:g}, {len(rows)} meshes) | mean Spearman ρ "
         "vs clean coarse ŝ | min | max | seconds per 150K cloud |"
