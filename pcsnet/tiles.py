@@ -43,7 +43,7 @@ from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greed
 
 CHUNK_POINTS = 1_000_000  # points read by one range read
 SAMPLE_POINTS = 200_000  # sample of the whole cloud that places the tile boundaries
-TILE_POINTS = 2_000_000  # core points of a tile (about)
+TILE_POINTS = 1_000_000  # core points of a tile (about): a tile task peaks under 1 GB
 MARGIN_SPACINGS = 4.0  # margin around each tile's core, in output spacings
 # seams: outputs of two tiles closer than SEAM_CLOSE output spacings are a pair that two
 # independent samplings put on both sides of a face; one goes, and as many input points
