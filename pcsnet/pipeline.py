@@ -96,7 +96,8 @@ class SimplifyParams:
     refine: str = "auto"
     # projection of the output onto local quadratic fits of the input points, the support
     # sized from the input's measured noise (pcsnet.project): "jet" always, "none" never,
-    # "auto" for the network's output only (the baselines stay as their authors made them)
+    # "auto" for the network's output only (the baselines stay as their authors made them);
+    # on the network's path it runs between the merge and the relaxation
     project: str = "auto"
 
     def oversampling(self) -> float:
@@ -208,13 +209,9 @@ def simplify(
         report("simplify", 0.0)
         out = np.asarray(BASELINES[params.method](unit, m_target, params.seed), dtype=np.float64)
         timings["simplify"] = time.perf_counter() - t
-    if params.project == "jet" or (params.project == "auto" and params.method == "pcsnet"):
-        from pcsnet.project import project_auto
-
+    if params.method != "pcsnet" and params.project == "jet":  # the network's runs in _network
         report("project", 0.0)
-        t = time.perf_counter()
-        out, meta["project"] = project_auto(out, unit, seed=params.seed)
-        timings["project"] = time.perf_counter() - t
+        out = _project(out, unit, params, timings, meta)
     if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
         raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
     result = Result(points=frame.inverse(out), timings=timings, meta=meta)
@@ -249,6 +246,18 @@ def simplify(
     timings["total"] = time.perf_counter() - t0
     report("done", 1.0)
     return result
+
+
+def _project(
+    out: np.ndarray, unit: np.ndarray, params: SimplifyParams, timings: dict, meta: dict
+) -> np.ndarray:
+    """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame."""
+    from pcsnet.project import project_auto
+
+    t = time.perf_counter()
+    out, meta["project"] = project_auto(out, unit, seed=params.seed)
+    timings["project"] = time.perf_counter() - t
+    return out
 
 
 def _network(
@@ -328,6 +337,8 @@ def _network(
     report("merge", 0.0)
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     timings["merge"] = time.perf_counter() - t
+    if params.project in ("auto", "jet"):  # before the relaxation, which evens what it moved
+        merged = _project(merged, unit, params, timings, meta)
     if params.relax:
         from pcsnet.relax import relax
 

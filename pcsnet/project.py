@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from pcsnet.sampling import as_points
 
+GUARD_K = 24  # support of the fit a large one must agree with (project_auto)
 _CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay small
 
 
@@ -212,15 +213,25 @@ def project_auto(
     points: np.ndarray, surface: np.ndarray, seed: int = 0, workers: int = -1
 ) -> tuple[np.ndarray, dict]:
     """:func:`project_support` with ``k`` from :func:`support_size` of
-    :func:`estimate_noise` of the ``surface``. Returns the moved points and the parameters
-    used (the noise estimate, k, the median move)."""
+    :func:`estimate_noise` of the ``surface``, guarded: where the large fit lands farther
+    than the noise σ from a fit over ``GUARD_K`` points (a thin part, a crease: the large
+    support straddles it), the small fit's point is taken. Returns the moved points and the
+    parameters used (the noise estimate, k, the share guarded, the median move)."""
     noise = estimate_noise(surface, seed=seed)
     k = support_size(noise)
     out = project_support(points, surface, k, noise.radius, workers=workers)
+    guarded = 0.0
+    if k > GUARD_K:
+        small = project(points, surface, GUARD_K, workers=workers)
+        refused = np.linalg.norm(out - small, axis=1) > noise.sigma
+        out[refused] = small[refused]
+        guarded = float(refused.mean()) if len(refused) else 0.0
     shift = np.linalg.norm(out - as_points(points), axis=1)
     meta = {
         **noise.as_dict(),
         "k": k,
+        "guard_k": GUARD_K,
+        "guarded": guarded,
         "median_shift": float(np.median(shift)) if len(shift) else 0.0,
     }
     if not np.isfinite(out).all():

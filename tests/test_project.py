@@ -138,3 +138,34 @@ def test_no_point_flies_off_beside_a_thin_part():
     out = pj.project(q, plate, k=12)
     reach = cKDTree(plate).query(q, k=12)[0][:, -1]
     assert (np.linalg.norm(out - q, axis=1) <= reach + 1e-12).all()
+
+
+def test_large_support_is_refused_on_thin_parts():
+    # a thin noisy cylinder (radius 0.03): fits over hundreds of points straddle the tube,
+    # the small-support fit does not; the guard keeps the small one there
+    rng = np.random.default_rng(17)
+    t, z = rng.uniform(0, 2 * np.pi, 60000), rng.uniform(-1, 1, 60000)
+    tube = np.column_stack([0.03 * np.cos(t), 0.03 * np.sin(t), z])
+    flat = np.column_stack([rng.uniform(0.2, 1.2, 60000), rng.uniform(-1, 1, 60000), z * 0])
+    cloud = np.concatenate([tube, flat])
+    cloud += rng.normal(0, 0.004, cloud.shape)
+    q = cloud[::60]
+    out, meta = pj.project_auto(q, cloud)
+    assert meta["k"] > pj.GUARD_K and 0 < meta["guarded"] < 1
+    on_tube = np.abs(q[:, 0]) < 0.1
+    r = np.hypot(out[on_tube, 0], out[on_tube, 1])
+    assert (
+        np.abs(r - 0.03).mean() < 0.5 * np.abs(np.hypot(q[on_tube, 0], q[on_tube, 1]) - 0.03).mean()
+    )
+    assert np.abs(out[~on_tube, 2]).mean() < 0.3 * np.abs(q[~on_tube, 2]).mean()
+
+
+def test_network_path_projects_before_the_relaxation():
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    pts = _sphere(6000, 18) + np.random.default_rng(19).normal(0, 0.01, (6000, 3))
+    on = simplify(pts, SimplifyParams(points=600, threads=1))
+    off = simplify(pts, SimplifyParams(points=600, threads=1, project="none"))
+    assert "project" in on.meta and "project" not in off.meta
+    assert list(on.timings).index("project") < list(on.timings).index("relax")
+    assert _radial(on.points).mean() < _radial(off.points).mean()
