@@ -271,14 +271,18 @@ def test_batch_on_two_node_cluster(tmp_path: Path, torus, two_node_cluster) -> N
     assert report["nodes"] == 2  # both nodes ran files
     for source in sources:
         assert len(read_points(out / source.name).points) == 300
-    # one large cloud by tiles on both nodes: the same points as in this process
+    # one large cloud by tiles on both nodes, the cluster named by RAY_ADDRESS this time:
+    # the same points as in this process
     big = _sheet(tmp_path / "in" / "sheet.npy")
     cmd = [sys.executable, "-m", "pcsnet.cli", "batch", str(big), "-o", str(out), *TILE_FLAGS]
-    cmd += ["--points", "2400", "--relax", "5", "--quiet", "--address", address]
-    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    cmd += ["--points", "2400", "--relax", "5", "--quiet"]
+    run = subprocess.run(
+        cmd, env={**env, "RAY_ADDRESS": address}, capture_output=True, text=True, timeout=300
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     side = json.loads((out / "sheet.ply.json").read_text())
     assert side["meta"]["tiles"] == 3
+    assert json.loads((out / REPORT_NAME).read_text())["address"] == "cluster"
     np.testing.assert_array_equal(read_points(out / "sheet.ply").points, _tiled_here(big, 2400))
 
 
