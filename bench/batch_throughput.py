@@ -6,7 +6,8 @@
   process's peak RSS (the driver's from ``os.wait4``, the workers' from the report).
 - Tiled: one synthetic cloud (a waved 100 m × 100 m sheet, as a terrain scan would be) of N
   points written as LAZ, simplified through ``pcsnet batch --tile-threshold 1``: time per
-  stage, tiles, every process's peak RSS; optionally the single-process ``pcsnet simplify``
+  stage, tiles, every process's peak RSS, the spacing at tile faces over that inside the
+  tiles (``pcsnet.tiles.seam_spacing_ratio``); optionally the single-process ``pcsnet simplify``
   of the same file for comparison (``--single``).
 
 Run it by hand (minutes):
@@ -31,7 +32,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pcsnet.io import write_points  # noqa: E402
+from pcsnet.io import read_points, write_points  # noqa: E402
+from pcsnet.tiles import TilePlan, seam_spacing_ratio  # noqa: E402
 
 
 def torus(n: int, seed: int) -> np.ndarray:
@@ -130,6 +132,12 @@ def bench_tiled(
         "driver_peak_rss_mb": round(rss, 1),
         "file_task_peak_rss_mb": entry["peak_rss_mb"],
         "tile_peak_rss_mb": meta["tile_peak_rss_mb"],
+        "seam_spacing_ratio": round(
+            seam_spacing_ratio(
+                read_points(out / "sheet.ply").points, TilePlan.from_json(meta["tile_plan"])
+            ),
+            4,
+        ),
     }
     print(json.dumps(row), flush=True)
     if single:

@@ -176,6 +176,21 @@ class TilePlan:
     def __len__(self) -> int:
         return len(self.lo)
 
+    def to_json(self) -> dict[str, Any]:
+        """The plan as JSON values (an infinite face as None)."""
+
+        def faces(a: np.ndarray) -> list[list[float | None]]:
+            return [[float(v) if np.isfinite(v) else None for v in row] for row in a]
+
+        return {"lo": faces(self.lo), "hi": faces(self.hi), "margin": self.margin}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> TilePlan:
+        def faces(rows, inf: float) -> np.ndarray:
+            return np.array([[inf if v is None else v for v in row] for row in rows], float)
+
+        return cls(faces(data["lo"], -np.inf), faces(data["hi"], np.inf), float(data["margin"]))
+
 
 def plan_tiles(sample: np.ndarray, n_tiles: int, spacing: float) -> TilePlan:
     """Cut space into ``n_tiles`` boxes holding equal shares of ``sample : (S, 3)``: a box
@@ -224,6 +239,19 @@ def distance_to_seams(points: np.ndarray, plan: TilePlan) -> np.ndarray:
         gaps = np.concatenate([p - plan.lo[t], plan.hi[t] - p], axis=1)  # inf at outer faces
         dist[own] = gaps.min(axis=1) if len(p) else dist[own]
     return dist
+
+
+def seam_spacing_ratio(points: np.ndarray, plan: TilePlan) -> float:
+    """Mean nearest-neighbour spacing of the ``points : (M, 3)`` within one median spacing of
+    an inner tile face over that of the points farther than three median spacings from every
+    face (1 when a seam is as even as a tile's inside; NaN when either set is empty)."""
+    d = cKDTree(points).query(points, k=2, workers=-1)[0][:, 1]
+    s = float(np.median(d))
+    dist = distance_to_seams(points, plan)
+    border, interior = d[dist < s], d[dist > 3 * s]
+    if len(border) == 0 or len(interior) == 0:
+        return float("nan")
+    return float(border.mean() / interior.mean())
 
 
 def apportion(counts: np.ndarray, m: int) -> np.ndarray:
@@ -483,6 +511,7 @@ def simplify_tiled(
         "tile_shares": [int(s) for s in shares],
         "seam_points_replaced": replaced,
         "tile_peak_rss_mb": [round(o[3], 1) for o in outs],
+        "tile_plan": plan.to_json(),
         "seed": params.seed,
     }
     return TiledResult(points, meta, timings, plan)

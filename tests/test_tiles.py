@@ -3,6 +3,7 @@ the stitched result (exactly M, no duplicates, even spacing across tile faces)."
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,13 +13,14 @@ from scipy.spatial import cKDTree
 from pcsnet.io import read_points, write_points
 from pcsnet.pipeline import SimplifyParams
 from pcsnet.tiles import (
+    TilePlan,
     apportion,
     count_points,
-    distance_to_seams,
     inside,
     mend_seams,
     open_source,
     plan_tiles,
+    seam_spacing_ratio,
     simplify_tiled,
 )
 
@@ -90,17 +92,6 @@ def test_mend_seams_keeps_the_count_and_lifts_close_pairs() -> None:
     assert len(np.unique(mended, axis=0)) == len(mended)
 
 
-def _seam_ratio(points: np.ndarray, plan) -> float:
-    """Mean nearest-neighbour spacing of the outputs within one median spacing of a tile
-    face over that of the outputs farther than three spacings from every face."""
-    d = cKDTree(points).query(points, k=2)[0][:, 1]
-    s = float(np.median(d))
-    dist = distance_to_seams(points, plan)
-    border, interior = d[dist < s], d[dist > 3 * s]
-    assert len(border) > 50 and len(interior) > 50
-    return float(border.mean() / interior.mean())
-
-
 def test_tiled_result_is_exact_without_duplicates_or_seams(tmp_path: Path) -> None:
     path = tmp_path / "sheet.npy"
     np.save(path, wavy_sheet(40000))
@@ -110,7 +101,11 @@ def test_tiled_result_is_exact_without_duplicates_or_seams(tmp_path: Path) -> No
     assert result.points.shape == (4000, 3)
     assert len(np.unique(result.points, axis=0)) == 4000
     assert sum(result.meta["tile_shares"]) == 4000
-    assert abs(_seam_ratio(result.points, result.plan) - 1.0) < 0.10
+    # spacing at tile faces within 10% of tile insides
+    assert abs(seam_spacing_ratio(result.points, result.plan) - 1.0) < 0.10
+    plan = TilePlan.from_json(json.loads(json.dumps(result.meta["tile_plan"])))
+    np.testing.assert_array_equal(plan.lo, result.plan.lo)
+    np.testing.assert_array_equal(plan.hi, result.plan.hi)
     # no gap: every input point has an output within a few output spacings
     d_out = float(np.median(cKDTree(result.points).query(result.points, k=2)[0][:, 1]))
     gap = cKDTree(result.points).query(wavy_sheet(40000), k=1)[0].max()
