@@ -99,7 +99,7 @@ def export_saliency(
         "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
         "opset": OPSET,
         "model_config": cfg.to_dict(),
-        "head": {"context": net.context, "widths": list(net.widths)},
+        "head": {"context": net.context, "widths": list(net.widths), "features": net.features},
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
         "training_steps": state.get("step"),
@@ -126,6 +126,12 @@ def _definition(target: dict) -> str:
 def _head_words(head: dict) -> str:
     """What the MLP sees besides each point's feature, in words (empty for the plain head)."""
     extra = []
+    if head.get("features") is False:
+        return (
+            ": the MLP sees no f, only the log covariance invariants"
+            + (" of the whole patch and" if head.get("context") else "")
+            + f" of the local covariance at widths {', '.join(f'{w:g}' for w in head['widths'])}"
+        )
     if head.get("context"):
         extra.append("the whole patch (max and mean of f, log invariants of its covariance)")
     if head.get("widths"):

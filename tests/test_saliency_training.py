@@ -53,6 +53,10 @@ def test_context_head_sees_the_whole_patch():
     c = plain.f.out_channels
     assert plain.saliency[0].in_features == c
     assert wide.saliency[0].in_features == c + 2 * c + 3 + 6
+    bare = SaliencyNet(TINY, context=True, widths=(0.25, 0.5), features=False)
+    assert bare.f is None and bare.saliency[0].in_features == 3 + 6
+    with pytest.raises(ValueError, match="without f"):
+        SaliencyNet(TINY, features=False)
 
 
 def test_head_section_of_the_config(tmp_path):
@@ -64,6 +68,9 @@ def test_head_section_of_the_config(tmp_path):
     cfg = load_saliency_config(cfg_file)
     assert cfg.head.context and cfg.head.widths == [0.25, 0.5]
     assert cfg.to_dict()["head"] == {"context": True, "widths": [0.25, 0.5]}
+    cfg_file.write_text(base + "\n[head]\nwidths = [0.5]\nfeatures = false\n")
+    bare = load_saliency_config(cfg_file)
+    assert bare.to_dict()["head"] == {"context": False, "widths": [0.5], "features": False}
     cfg_file.write_text(base + "\n[head]\nwide = true\n")
     with pytest.raises(ValueError, match="HeadConfig"):
         load_saliency_config(cfg_file)
@@ -89,17 +96,18 @@ def test_context_head_learns_a_patch_level_target():
     rng = np.random.default_rng(0)
     val_x, val_y = bent_patches(32, TINY.n, np.random.default_rng(99), 0.05)
     torch.manual_seed(0)
-    net = SaliencyNet(TINY, context=True, widths=(0.5,))
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(150):
-        x, y = bent_patches(16, TINY.n, rng, 0.05)
-        loss = ((net(x) - y) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        pred = net(val_x).mean(dim=1).numpy()
-    assert spearmanr(pred, val_y[:, 0].numpy()).statistic > 0.8
+    for features in (True, False):
+        net = SaliencyNet(TINY, context=True, widths=(0.5,), features=features)
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        for _ in range(150):
+            x, y = bent_patches(16, TINY.n, rng, 0.05)
+            loss = ((net(x) - y) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            pred = net(val_x).mean(dim=1).numpy()
+        assert spearmanr(pred, val_y[:, 0].numpy()).statistic > 0.8
 
 
 def test_saliency_training_resumes_where_it_stopped(tmp_path, monkeypatch):
@@ -152,7 +160,7 @@ def test_export_of_a_context_head_keeps_parity_and_records_it(tmp_path):
 
     torch.manual_seed(0)
     net = SaliencyNet(TINY, context=True, widths=(0.25, 0.5))
-    head = {"context": True, "widths": [0.25, 0.5]}
+    head = {"context": True, "widths": [0.25, 0.5], "features": True}
     ckpt = tmp_path / "sal.pt"
     target = {"normalization": "log1p(s_hat / s_ref)", "s_ref": 1e-3, "saliency_k": 20}
     torch.save(

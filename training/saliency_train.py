@@ -80,43 +80,63 @@ class SaliencyNet(nn.Module):
     own feature (as PCS-Net's score head sees max F). ``widths``: it also sees the
     :func:`invariants` of the Gaussian-weighted covariance of the patch points around each
     point at each of these kernel widths (patch frame, radius 1), the local spread whose
-    smallest eigenvalue Eq. 14 measures. The coarse ŝ is mostly a property of the patch (its
-    20-neighbour plane fits on 5K points span about a patch), which the per-point features of
-    f (16 neighbours of 512, under noise of up to a fifth of the patch radius) do not carry.
+    smallest eigenvalue Eq. 14 measures. ``features`` False: no f, the MLP sees only those
+    invariants (context then adds the patch's invariants alone). The coarse ŝ is mostly a
+    property of the patch (its 20-neighbour plane fits on 5K points span about a patch),
+    which the per-point features of f (16 neighbours of 512, under noise of up to a fifth of
+    the patch radius) do not carry.
     """
 
     def __init__(
-        self, cfg: ModelConfig, context: bool = False, widths: tuple[float, ...] = ()
+        self,
+        cfg: ModelConfig,
+        context: bool = False,
+        widths: tuple[float, ...] = (),
+        features: bool = True,
     ) -> None:
         super().__init__()
+        if not features and not (context or widths):
+            raise ValueError("a saliency head without f needs context or widths")
         self.cfg = cfg
         self.context = context
         self.widths = tuple(float(w) for w in widths)
-        self.f = FeatureExtractor(cfg)
-        c = self.f.out_channels
+        self.features = features
+        self.f = FeatureExtractor(cfg) if features else None
+        c = self.f.out_channels if features else 0
         extra = (2 * c + 3 if context else 0) + 3 * len(self.widths)
         self.saliency = mlp([c + extra, 128, 128, 64, 1])
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        feat = self.f(points)
-        parts = [feat]
+        n, dtype = points.shape[1], points.dtype
+        parts = []
         # the invariants in float64: det C of a thin patch cancels most float32 digits
         pts = points.double()
+        if self.f is not None:
+            feat = self.f(points)
+            parts.append(feat)
         if self.context:
-            shape = invariants(patch_covariance(pts)).to(feat.dtype)
-            glob = torch.cat([feat.amax(dim=1), feat.mean(dim=1), shape], dim=-1)
-            parts.append(glob.unsqueeze(1).expand(-1, feat.shape[1], -1))
+            glob = [invariants(patch_covariance(pts)).to(dtype)]
+            if self.f is not None:
+                glob = [feat.amax(dim=1), feat.mean(dim=1), *glob]
+            parts.append(torch.cat(glob, dim=-1).unsqueeze(1).expand(-1, n, -1))
         for w in self.widths:
-            parts.append(invariants(local_moments(pts, pts, w)[1]).to(feat.dtype))
-        return self.saliency(torch.cat(parts, dim=-1) if len(parts) > 1 else feat).squeeze(-1)
+            parts.append(invariants(local_moments(pts, pts, w)[1]).to(dtype))
+        return self.saliency(torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]).squeeze(-1)
 
 
 @dataclass
 class HeadConfig:
-    """The saliency head: ``context`` and ``widths`` as in :class:`SaliencyNet`."""
+    """The saliency head: ``context``, ``widths`` and ``features`` as in :class:`SaliencyNet`."""
 
     context: bool = False
     widths: list[float] = field(default_factory=list)
+    features: bool = True
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        if out["features"]:  # heads with f read as they did before the field
+            del out["features"]
+        return out
 
 
 @dataclass
@@ -132,7 +152,7 @@ class SaliencyConfig:
             del run["init_from"]
         out = {"run": run, "model": asdict(self.model), "data": self.data.to_dict()}
         if self.head != HeadConfig():  # configs without [head] read as they always have
-            out["head"] = asdict(self.head)
+            out["head"] = self.head.to_dict()
         return out
 
 
@@ -289,7 +309,7 @@ def train_saliency(
             "torch_rng": torch.get_rng_state(),
             "config": cfg.to_dict(),
             "model_config": cfg.model.to_dict(),
-            "head": asdict(cfg.head),
+            "head": cfg.head.to_dict(),
             "target": target_info,
             "kind": "saliency",
         }
