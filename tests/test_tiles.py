@@ -120,3 +120,15 @@ def test_one_tile_is_plain_simplify_of_the_core(tmp_path: Path) -> None:
     result = simplify_tiled(path, SimplifyParams(points=300, relax=5, threads=1))
     assert result.meta["tiles"] == 1 and result.meta["seam_points_replaced"] == 0
     assert result.points.shape == (300, 3)
+
+
+def test_laz_by_tiles_reads_chunks_by_seek(tmp_path: Path) -> None:
+    pytest.importorskip("laspy")
+    pytest.importorskip("lazrs")
+    path = tmp_path / "sheet.laz"
+    write_points(path, wavy_sheet(12000, seed=4) * 100.0)
+    params = SimplifyParams(points=1200, relax=5, threads=1)
+    result = simplify_tiled(path, params, tile_points=6000, chunk_points=5000)
+    assert result.meta["tiles"] == 2 and result.meta["chunks"] == 3
+    assert result.points.shape == (1200, 3)
+    assert len(np.unique(result.points, axis=0)) == 1200
