@@ -22,6 +22,7 @@ from pcsnet.options import (
     METHODS,
     MODES,
     POINT_FORMATS,
+    PROJECT,
     SALIENCY_SOURCES,
     overall_progress,
 )
@@ -70,6 +71,13 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=30,
         help="iterations of tangential relaxation after the network (0: its raw output)",
+    )
+    s.add_argument(
+        "--project",
+        choices=PROJECT,
+        default="auto",
+        help="projection of the output onto local fits of the input: auto = after the "
+        "network, jet = after any method, none = never",
     )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument(
@@ -223,6 +231,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         mode=args.mode,
         saliency=args.saliency,
         relax=args.relax,
+        project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,
         model=args.model,

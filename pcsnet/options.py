@@ -15,6 +15,9 @@ MESHERS = ("co3ne", "bpa", "poisson")
 SALIENCY_SOURCES = ("geometric", "network")  # adaptive mode's ŝ
 TRIMS = ("elimination", "fps")  # how the merge removes the uniform-mode surplus
 REFINE = ("auto", "on", "off")  # the network's refinement steps
+# the projection stage (pcsnet.project): auto = after the network only, jet = after any
+# method, none = never
+PROJECT = ("auto", "jet", "none")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -34,8 +37,8 @@ STAGES: dict[str, tuple[tuple[str, int], ...]] = {
         ("patch", 12),
         ("infer", 43),
         ("merge", 3),
-        ("relax", 15),
         ("project", 10),
+        ("relax", 15),
         ("mesh", 7),
         ("write", 5),
     ),
@@ -45,8 +48,8 @@ STAGES: dict[str, tuple[tuple[str, int], ...]] = {
         ("patch", 30),
         ("infer", 40),
         ("merge", 5),
-        ("relax", 5),
         ("project", 3),
+        ("relax", 5),
         ("mesh", 4),
         ("write", 5),
     ),

@@ -21,7 +21,16 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
-from pcsnet.options import MESHERS, METHODS, MODES, REFINE, SALIENCY_SOURCES, TRIMS, choices
+from pcsnet.options import (
+    MESHERS,
+    METHODS,
+    MODES,
+    PROJECT,
+    REFINE,
+    SALIENCY_SOURCES,
+    TRIMS,
+    choices,
+)
 from pcsnet.patches import (
     extract_patches,
     fps_seeds,
@@ -137,8 +146,8 @@ class SimplifyParams:
             )
         if not 0 <= self.lloyd <= 20:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
-        if self.project not in ("auto", "jet", "none"):
-            raise ParameterError(f"project must be auto, jet or none, got {self.project!r}")
+        if self.project not in PROJECT:
+            raise ParameterError(f"project must be {choices(PROJECT)}, got {self.project!r}")
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -338,6 +347,7 @@ def _network(
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     timings["merge"] = time.perf_counter() - t
     if params.project in ("auto", "jet"):  # before the relaxation, which evens what it moved
+        report("project", 0.0)
         merged = _project(merged, unit, params, timings, meta)
     if params.relax:
         from pcsnet.relax import relax

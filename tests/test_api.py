@@ -175,3 +175,36 @@ def test_the_product_has_no_import_circles():
         if m not in state and visit(m, []):
             break
     assert not cycle, " -> ".join(cycle)
+
+
+def test_cli_projection_switch_reaches_the_pipeline(tmp_path, torus):
+    """``--project none`` gives the network's points without the projection stage; the
+    default (auto) runs it, so the two outputs differ."""
+    from pcsnet.cli import main
+
+    src = tmp_path / "in.ply"
+    pcsnet.write(src, torus(4000, seed=5))
+    outs = {}
+    for mode in ("auto", "none"):
+        out = tmp_path / f"{mode}.ply"
+        assert (
+            main(
+                [
+                    "simplify",
+                    str(src),
+                    "-o",
+                    str(out),
+                    "--points",
+                    "400",
+                    "--project",
+                    mode,
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
+        outs[mode] = pcsnet.read(out).points
+    assert outs["auto"].shape == outs["none"].shape == (400, 3)
+    assert not np.array_equal(outs["auto"], outs["none"])
+    want = pcsnet.simplify(torus(4000, seed=5), points=400)
+    np.testing.assert_allclose(outs["auto"], want.points, atol=1e-9)
