@@ -123,21 +123,27 @@ def _definition(target: dict) -> str:
     return f"Eq. 14-15, k = {k}, h = {h} in the unit-sphere frame, clean 150K cloud"
 
 
-def _head_words(head: dict) -> str:
-    """What the MLP sees besides each point's feature, in words (empty for the plain head)."""
-    extra = []
+def _architecture(head: dict, parameters: int) -> str:
+    """The card's architecture line, from the export metadata's ``head``."""
+    widths = ", ".join(f"{w:g}" for w in head.get("widths", []))
+    local = f"the local covariance at widths {widths} (patch frame)" if widths else ""
     if head.get("features") is False:
+        seen = [s for s in ("the whole patch" if head.get("context") else "", local) if s]
         return (
-            ": the MLP sees no f, only the log covariance invariants"
-            + (" of the whole patch and" if head.get("context") else "")
-            + f" of the local covariance at widths {', '.join(f'{w:g}' for w in head['widths'])}"
+            "- architecture: shared MLP [128, 128, 64, 1] on the log invariants (tr, E2, det) "
+            f"of the covariance of {' and of '.join(seen)}; no f(·) (the paper's Fig. 6 has "
+            f"f(·) + MLP); {parameters} parameters"
         )
+    extra = []
     if head.get("context"):
         extra.append("the whole patch (max and mean of f, log invariants of its covariance)")
-    if head.get("widths"):
-        widths = ", ".join(f"{w:g}" for w in head["widths"])
-        extra.append(f"log invariants of the local covariance at widths {widths} (patch frame)")
-    return "; the MLP also sees " + " and ".join(extra) if extra else ""
+    if local:
+        extra.append("the log invariants of " + local)
+    seen = "; the MLP also sees " + " and ".join(extra) if extra else ""
+    return (
+        f"- architecture: f(·) of PCS-Net + shared MLP [128, 128, 64, 1] (paper Fig. 6){seen}; "
+        f"{parameters} parameters"
+    )
 
 
 def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
@@ -171,9 +177,7 @@ def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
         f"- output: y = {meta['target_normalization']} with s_ref = {meta['s_ref']:.6e} (the "
         "median ŝ of the train patch points, unit-sphere units); ŝ = s_ref · expm1(y)",
         f"- target: smoothed geometric saliency ŝ, {meta['saliency_definition']}",
-        "- architecture: f(·) of PCS-Net + shared MLP [128, 128, 64, 1] (paper Fig. 6)"
-        + _head_words(meta.get("head", {}))
-        + f"; {meta['parameters']} parameters",
+        _architecture(meta.get("head", {}), meta["parameters"]),
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
         f"- trained from commit `{summary['commit']}` with "
