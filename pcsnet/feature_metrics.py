@@ -3,8 +3,9 @@
 Every measure works in the GT mesh's unit-sphere frame (:func:`pcsnet.sampling.unit_sphere_frame`
 of the GT vertices, applied to every other input), and every distance is Euclidean and
 *unsquared* (like p2f; Chamfer and Hausdorff in :mod:`pcsnet.metrics` are squared). The scale
-of "detail" and "thin" is the output's own: ``h``, the mean nearest-neighbour distance of the
-output points (:func:`output_spacing`).
+of "detail" and "thin" is the output's: ``h = sqrt(A / M)``, the nominal spacing of M points
+on the GT's area A (:func:`nominal_spacing`), the same for every method at equal M, so that
+all of them are measured on the same regions.
 
 - (a) :func:`detail_error`: error where the GT has detail. The detail region H is the top
   10% of ŝ (Eq. 14-15 at the output's scale, :func:`pcsnet.saliency.coarse_saliency` with
@@ -56,6 +57,18 @@ def output_spacing(points: np.ndarray) -> float:
     if len(pts) < 2:
         raise ValueError(f"need at least 2 points for a spacing, got {len(pts)}")
     return float(cKDTree(pts).query(pts, k=2)[0][:, 1].mean())
+
+
+def nominal_spacing(gt_vertices: np.ndarray, gt_faces: np.ndarray, m: int) -> float:
+    """h = sqrt(A / m): the spacing of m points spread evenly over the mesh's area A
+    (vertices : (V, 3), faces : (F, 3) int, in their own units; an even hexagonal packing has
+    nearest neighbours 1.07 h apart)."""
+    v = as_points(gt_vertices, "gt_vertices")
+    tri = v[_faces(gt_faces, len(v), "gt_faces")]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if m <= 0 or not area.sum() > 0:
+        raise ValueError(f"need m > 0 and a mesh with area, got m = {m}")
+    return float(np.sqrt(area.sum() / m))
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -463,8 +476,9 @@ def feature_measures(
     points : (M, 3) the output (M > 20), mesh_vertices : (V, 3), mesh_faces : (F, 3) int its
     reconstruction, gt_vertices : (V', 3), gt_faces : (F', 3) int the GT, input_points :
     (N, 3) the cloud that was simplified (for the input's thin share), all in one frame.
-    Returns ``spacing`` (h of the output, GT unit-sphere frame), the keys of
-    :func:`detail_error` and :func:`edge_normal_error`, and ``thin_share`` /
+    Returns ``spacing`` (h = :func:`nominal_spacing` of M points on the GT, in its
+    unit-sphere frame) and ``measured_spacing`` (:func:`output_spacing`), the keys of
+    :func:`detail_error` and :func:`edge_normal_error` (band 2h), and ``thin_share`` /
     ``thin_share_input`` (:func:`thin_share` on :func:`thin_region` with thickness 3h; NaN
     for the input when it is not given) and ``thin_non_manifold_edges`` (reach h)."""
     frame = unit_sphere_frame(as_points(gt_vertices, "gt_vertices"))
@@ -473,8 +487,8 @@ def feature_measures(
     pts = frame.forward(as_points(points))
     mv = frame.forward(as_points(mesh_vertices, "mesh_vertices"))
     mf = _faces(mesh_faces, len(mv), "mesh_faces")
-    h = output_spacing(pts)
-    out: dict[str, Any] = {"spacing": h}
+    h = nominal_spacing(gv, gf, len(pts))
+    out: dict[str, Any] = {"spacing": h, "measured_spacing": output_spacing(pts)}
     out.update(detail_error(pts, mv, mf, gv, gf, n_dense, seed=seed))
     out.update(edge_normal_error(mv, mf, gv, gf, h, n_samples=n_dense, seed=seed))
     dense, thin = thin_region(gv, gf, THIN_SPACINGS * h, n_dense, seed)

@@ -187,6 +187,12 @@ def test_feature_measures_keys_frame_and_seed():
         assert key in a
     assert a["edge_normal_deg"] == pytest.approx(0.0, abs=1e-6)
     assert a["thin_share"] == pytest.approx(a["thin_share_input"], abs=0.05)
+    # the regions depend on M only: another output of M points sees the same input share
+    other = fm.feature_measures(cloud[1::8], v, f, v, f, input_points=cloud, n_dense=20_000, seed=0)
+    assert other["spacing"] == a["spacing"]
+    assert other["thin_share_input"] == a["thin_share_input"]
+    area = 2 * 1.0 + 4 * 0.02 + 6.0
+    assert a["spacing"] == pytest.approx(np.sqrt(area / len(out)) / unit_sphere_frame(v).scale)
     # the same numbers in another frame (measured in the GT's unit sphere)
     s, t = 7.0, np.array([3.0, -2.0, 1.0])
     b = fm.feature_measures(
