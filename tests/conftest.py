@@ -17,6 +17,32 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def finished_job(client: httpx.Client, job_id: str, timeout: float = 60.0) -> dict:
+    """Poll GET /v1/jobs/{id} until the job is done or failed; its last record."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}").raise_for_status().json()
+        if job["status"] in ("done", "failed"):
+            return job
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s")
+
+
+def bench_script(name: str):
+    """Import ``bench/<name>.py`` (a script folder, not a package) once per session."""
+    import importlib.util
+
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 SHIPPED_MODEL = ROOT / "models" / "pcsnet-uniform.onnx"
 SMOKE_MODEL = Path("/tmp/smoke.onnx")
 

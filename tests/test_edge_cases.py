@@ -12,13 +12,13 @@ import json
 import subprocess
 import sys
 import textwrap
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from conftest import finished_job
 
 from pcsnet.errors import PcsnetError
 from pcsnet.io import read_mesh_bytes, read_points_bytes
@@ -228,11 +228,7 @@ def test_server_job_with_an_overflowing_outlier(client):
     r = client.post("/v1/jobs", files={"file": ("o.npy", body)}, data={"points": "100"})
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
-    for _ in range(600):
-        job = client.get(f"/v1/jobs/{job_id}").json()
-        if job["status"] in ("done", "failed"):
-            break
-        time.sleep(0.1)
+    job = finished_job(client, job_id)
     assert job["status"] == "done" and job["result"]["points"] == 100, job
     pts = read_points_bytes(client.get(f"/v1/jobs/{job_id}/result").content, "r.ply").points
     assert pts.shape == (100, 3) and np.isfinite(pts).all()

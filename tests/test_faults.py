@@ -5,28 +5,11 @@ corrupt model at start-up. Each scenario starts its own server processes on 127.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
+from conftest import bench_script
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _bench(name: str):
-    """Import bench/<name>.py (a script folder, not a package)."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-load = _bench("load")
-faults = _bench("faults")
+load = bench_script("load")
+faults = bench_script("faults")
 
 
 def test_small_load_run(live_server):

@@ -9,12 +9,12 @@ import re
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from conftest import finished_job
 
 from pcsnet import cli
 from pcsnet import io as pio
@@ -247,11 +247,7 @@ def test_service_job_keeps_las_header(live_server):
         )
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
-        for _ in range(600):
-            job = client.get(f"/v1/jobs/{job_id}").json()
-            if job["status"] in ("done", "failed"):
-                break
-            time.sleep(0.1)
+        job = finished_job(client, job_id)
         assert job["status"] == "done", job
         res = client.get(f"/v1/jobs/{job_id}/result")
         las = _las(res.content)

@@ -9,7 +9,6 @@ they skip when this process may not mount a tmpfs."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -22,26 +21,16 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from conftest import bench_script
 
 from pcsnet.io import points_to_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "bench"
 # an absolute POSIX path of at least two components, as it would appear in a message
 MACHINE_PATH = re.compile(r"(?<![\w.])/(?:[\w.-]+/)+[\w.-]*")
 
 
-def _bench(name: str):
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-faults = _bench("faults")
+faults = bench_script("faults")
 
 
 def npy_bytes(points: np.ndarray) -> bytes:
