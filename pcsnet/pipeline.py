@@ -52,14 +52,14 @@ MIN_POINTS = 32
 SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
 
 
-# Default oversampling per mode, chosen on the val split. Uniform: 1.2 with the Lloyd seeds
-# and the elimination trim (the evenest network output of 1.1, 1.2 and 1.35); adaptive: 1.5
-# (it halved the share of thin triangles for a 10% rise in p2f).
+# Default oversampling per mode (val-split figures: experiments/results-history.md). Uniform:
+# 1.2 with the Lloyd seeds and the elimination trim gives the evenest network output of 1.1,
+# 1.2 and 1.35; adaptive: 1.5 halves the share of thin triangles for a 10% rise in p2f.
 OVERSAMPLE = {"uniform": 1.2, "adaptive": 1.5}
 # Fewest patches at which the network's refinement steps are used (``refine="auto"``): with
 # fewer, each patch covers over an eighth of the shape (training patches: about 1/235), and
-# the steps, trained on such small patches, moved points off a torus cut into two
-# (docs/results.md); Q' before the steps is used then
+# the steps, trained on such small patches, move points off a torus cut into two
+# (experiments/results-history.md); Q' before the steps is used then
 REFINE_MIN_PATCHES = 8
 
 
@@ -88,10 +88,11 @@ class SimplifyParams:
     resample: bool = True
     # tangential relaxation of the network's merged output (pcsnet.relax): iterations of a
     # push along the surface the output describes; 0 returns the network's points as merged.
-    # 30 was chosen on the val split: triangle quality at WLOP's level, p2f lower (docs/results.md)
+    # 30: triangle quality at WLOP's level with p2f lower, on the val split
+    # (experiments/results-history.md)
     relax: int = 30
     # patches = ceil(oversample·M / m); the merge removes the surplus. 0 picks the mode's
-    # default (OVERSAMPLE): chosen on the val split (docs/results.md)
+    # default (OVERSAMPLE)
     oversample: float = 0.0
     # uniform mode: Lloyd steps on the FPS seeds (pcsnet.patches.lloyd_seeds), so that every
     # cell, and with it the spacing of its m outputs, has about the same area

@@ -47,9 +47,8 @@ class ModelConfig:
     # Eq. 8); see :class:`RefineStep`
     refine: int = 0
     refine_width: int = 128
-    # the refinement moves points only in the patch's plane (x, y of the principal frame);
-    # tried against moves off surfaces that curve at the patch's scale, which it did not
-    # prevent (docs/results.md, "Validation split")
+    # the refinement moves points only in the patch's plane (x, y of the principal frame;
+    # a lab option: experiments/results-history.md)
     refine_tangent: bool = False
     # each refinement step also sees the input points around its output point (their
     # Gaussian-weighted count and mean shift at widths REFINE_INPUT_SCALES): where the surface is
