@@ -96,12 +96,17 @@ def quality(
     threads: int = 0,
     scans: list[float] = (),
     only: list[str] | None = None,
+    features: bool = False,
+    feature_samples: int = 100_000,
 ) -> list[dict]:
     """One row per (mesh, input, noise, method) with the six metrics, health and seconds;
     ``noises`` are Gaussian noise levels on i.i.d. samples (``input = "iid"``), ``scans``
     the noise levels of :func:`pcsnet.scanner.scan` clouds of the same meshes (``input =
     "scan"``, seeded by the mesh's index). ``only``: the mesh names (file stems) to run, of
-    the first ``limit``; each keeps its index, so its clouds do not change.
+    the first ``limit``; each keeps its index, so its clouds do not change. ``features``
+    adds the feature measures of :func:`pcsnet.feature_metrics.feature_measures` (error on
+    the GT's detail region, normals along sharp edges, thin-part share; on
+    ``feature_samples`` dense GT samples) to each row.
     ``on_row(rows)`` is called after each row (the CLI saves partial results with it)."""
     from pcsnet.io import read_mesh
     from pcsnet.metrics import evaluate, point_to_face
@@ -135,6 +140,11 @@ def quality(
                     row["spacing_cv"] = spacing_cv(pts)
                     near = clean_tree.query(pts, k=1, workers=-1)[1]
                     row["saliency_ratio"] = float(truth_sal[near].mean() / truth_sal.mean())
+                    if features:
+                        from pcsnet.feature_metrics import feature_measures
+
+                        dense = feature_samples
+                        row.update(feature_measures(pts, mv, mf, v, fc, cloud, n_dense=dense))
                     row["seconds"] = timings.get("total", float("nan"))
                     row["timings"] = {k: round(v, 4) for k, v in timings.items()}
                     row["error"] = ""
@@ -600,6 +610,7 @@ def run_bench(args) -> None:
             log=log,
             on_row=save,
             threads=args.threads,
+            features=getattr(args, "features", False),
         )
         sections.extend(quality_sections(rows, methods, args.split))
     # --rows only rebuilds tables from saved rows: it measures nothing

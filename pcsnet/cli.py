@@ -130,6 +130,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--skip-quality", action="store_true")
     b.add_argument(
+        "--features",
+        action="store_true",
+        help="also measure the error on the GT's detail region, normals along sharp edges and "
+        "the thin-part share (pcsnet.feature_metrics; about 20 s per row)",
+    )
+    b.add_argument(
         "--rows",
         nargs="+",
         default=None,

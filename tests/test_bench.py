@@ -214,3 +214,17 @@ def test_real_scans_rows_without_gt(tmp_path):
     assert rows[1]["fit_distance"] < 0.7 * rows[0]["fit_distance"]
     table = bench.real_scan_table(rows, ["fps", "fps,project=jet"])
     assert "| fps | 1 |" in table and "fit_distance" in table
+
+
+def test_quality_rows_carry_the_feature_measures_when_asked(tmp_path):
+    """``features=True`` adds the measures of pcsnet.feature_metrics to each row, the input's
+    thin share beside the output's; without it the rows are as before."""
+    data = fake_data(tmp_path)
+    kw = dict(n_input=3000, log=lambda m: None, limit=1)
+    plain = bench.quality(data, "test", ["fps"], [0.0], **kw)
+    rows = bench.quality(data, "test", ["fps"], [0.0], features=True, feature_samples=5000, **kw)
+    assert "thin_share" not in plain[0]
+    assert not rows[0]["error"]
+    for key in ("spacing", "thin_share", "thin_share_input", "thin_non_manifold_edges"):
+        assert key in rows[0], key
+    assert 0.0 <= rows[0]["thin_share"] <= 1.0 and rows[0]["spacing"] > 0
