@@ -1,4 +1,4 @@
-"""Feature measures: what feature-aware simplification should improve (issue 19, item 1).
+"""Feature measures: what feature-aware simplification should improve.
 
 Every measure works in the GT mesh's unit-sphere frame (:func:`pcsnet.sampling.unit_sphere_frame`
 of the GT vertices, applied to every other input), and every distance is Euclidean and
