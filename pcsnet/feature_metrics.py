@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcsnet.metrics import closest_points_on_triangles, point_to_surface_distances
+from pcsnet.metrics import _as_faces, closest_points_on_triangles, point_to_surface_distances
 from pcsnet.saliency import coarse_saliency
 from pcsnet.sampling import as_points, sample_surface, unit_sphere_frame
 
@@ -39,15 +39,16 @@ DENSE_SAMPLES = 100_000
 _CHUNK = 4096
 
 
-def _faces(faces: np.ndarray, n_vertices: int, name: str = "faces") -> np.ndarray:
-    f = np.asarray(faces)
-    if f.size == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"{name} must be an (F, 3) integer array, got {f.shape} {f.dtype}")
-    if f.min() < 0 or f.max() >= n_vertices:
-        raise ValueError(f"{name} index out of range [0, {n_vertices})")
-    return f.astype(np.int64, copy=False)
+def _in_gt_frame(points, mesh_vertices, mesh_faces, gt_vertices, gt_faces):
+    """The output points, its mesh and the GT mesh, checked and moved into the GT mesh's
+    unit sphere, and that frame: ``(frame, pts, mv, mf, gv, gf)``."""
+    frame = unit_sphere_frame(as_points(gt_vertices, "gt_vertices"))
+    gv = frame.forward(gt_vertices)
+    gf = _as_faces(gt_faces, len(gv), "gt_faces")
+    pts = frame.forward(as_points(points))
+    mv = frame.forward(as_points(mesh_vertices, "mesh_vertices"))
+    mf = _as_faces(mesh_faces, len(mv), "mesh_faces")
+    return frame, pts, mv, mf, gv, gf
 
 
 def output_spacing(points: np.ndarray) -> float:
@@ -64,7 +65,7 @@ def nominal_spacing(gt_vertices: np.ndarray, gt_faces: np.ndarray, m: int) -> fl
     (vertices : (V, 3), faces : (F, 3) int, in their own units; an even hexagonal packing has
     nearest neighbours 1.07 h apart)."""
     v = as_points(gt_vertices, "gt_vertices")
-    tri = v[_faces(gt_faces, len(v), "gt_faces")]
+    tri = v[_as_faces(gt_faces, len(v), "gt_faces")]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     if m <= 0 or not area.sum() > 0:
         raise ValueError(f"need m > 0 and a mesh with area, got m = {m}")
@@ -74,7 +75,7 @@ def nominal_spacing(gt_vertices: np.ndarray, gt_faces: np.ndarray, m: int) -> fl
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unit normals ``(F, 3) float64`` of the triangles (right-hand rule on the vertex order;
     a degenerate triangle gets the zero vector)."""
-    tri = as_points(vertices, "vertices")[_faces(faces, len(vertices))]
+    tri = as_points(vertices, "vertices")[_as_faces(faces, len(vertices))]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
@@ -85,7 +86,7 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tol: float) -> tuple[np.ndarra
     side ``tol``), so that triangles split at duplicated vertices share edges. Returns the
     welded ``(V', 3)`` vertices and the re-indexed ``(F, 3)`` faces."""
     v = as_points(vertices, "vertices")
-    f = _faces(faces, len(v))
+    f = _as_faces(faces, len(v))
     key = np.floor(v / tol).astype(np.int64)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     return v[first], inverse.reshape(-1)[f]
@@ -103,7 +104,7 @@ def sharp_edges(
     Where the two faces list the edge in the same direction their orientations disagree, and
     one normal is flipped first; boundary and non-manifold edges are never sharp."""
     v = as_points(vertices, "vertices")
-    f = _faces(faces, len(v))
+    f = _as_faces(faces, len(v))
     if len(f) == 0:
         return np.zeros((0, 2, 3)), np.zeros(0)
     v, f = weld(v, f, 1e-9 * unit_sphere_frame(v).scale)
@@ -166,7 +167,7 @@ def nearest_faces_naive(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
     """Index ``(N,) int64`` of the triangle nearest to each point, by checking every
     triangle (the obviously-correct twin of :func:`nearest_faces`)."""
     pts = as_points(points)
-    tri = as_points(vertices, "vertices")[_faces(faces, len(vertices))]
+    tri = as_points(vertices, "vertices")[_as_faces(faces, len(vertices))]
     out = np.empty(len(pts), dtype=np.int64)
     for i, p in enumerate(pts):
         rep = np.repeat(p[None], len(tri), axis=0)
@@ -186,7 +187,7 @@ def nearest_faces(
     "auto" (open3d when importable). Ties may resolve differently between backends."""
     pts = as_points(points)
     v = as_points(vertices, "vertices")
-    f = _faces(faces, len(v))
+    f = _as_faces(faces, len(v))
     if len(f) == 0:
         raise ValueError("faces must not be empty")
     if len(pts) == 0:
@@ -283,12 +284,9 @@ def detail_error(
       max_x∈H min_p |x − p|; ``detail_mean_points`` the mean of the same distances;
     - ``detail_hausdorff_mesh`` and ``detail_mean_mesh``: the same from H to the
       reconstructed surface (exact point-to-triangle; inf without faces)."""
-    frame = unit_sphere_frame(as_points(gt_vertices, "gt_vertices"))
-    gv = frame.forward(gt_vertices)
-    gf = _faces(gt_faces, len(gv), "gt_faces")
-    pts = frame.forward(as_points(points))
-    mv = frame.forward(as_points(mesh_vertices, "mesh_vertices"))
-    mf = _faces(mesh_faces, len(mv), "mesh_faces")
+    frame, pts, mv, mf, gv, gf = _in_gt_frame(
+        points, mesh_vertices, mesh_faces, gt_vertices, gt_faces
+    )
     if len(pts) <= 20:
         raise ValueError(f"need more than 20 output points, got {len(pts)}")
     dense, in_detail = detail_region(gv, gf, len(pts), n_dense, top, seed)
@@ -344,9 +342,9 @@ def edge_normal_error(
     length of the GT's sharp edges."""
     frame = unit_sphere_frame(as_points(gt_vertices, "gt_vertices"))
     gv = frame.forward(gt_vertices)
-    gf = _faces(gt_faces, len(gv), "gt_faces")
+    gf = _as_faces(gt_faces, len(gv), "gt_faces")
     mv = frame.forward(as_points(mesh_vertices, "mesh_vertices"))
-    mf = _faces(mesh_faces, len(mv), "mesh_faces")
+    mf = _as_faces(mesh_faces, len(mv), "mesh_faces")
     if not spacing > 0:
         raise ValueError(f"spacing must be positive, got {spacing}")
     segments, _ = sharp_edges(gv, gf, angle)
@@ -399,7 +397,7 @@ def thin_region(
     The other sides are looked up among a second, independent sample of the same size.
     Returns ``dense : (n_dense, 3)`` and ``thin : (n_dense,) bool``."""
     v = as_points(gt_vertices, "gt_vertices")
-    f = _faces(gt_faces, len(v), "gt_faces")
+    f = _as_faces(gt_faces, len(v), "gt_faces")
     if not thickness > 0:
         raise ValueError(f"thickness must be positive, got {thickness}")
     tri = v[f]
@@ -445,7 +443,7 @@ def thin_non_manifold_edges(
     int) have more than two faces and a midpoint whose nearest dense GT sample is thin and
     within ``reach`` of it (the same frame as ``dense``)."""
     v = as_points(mesh_vertices, "mesh_vertices")
-    f = _faces(mesh_faces, len(v), "mesh_faces")
+    f = _as_faces(mesh_faces, len(v), "mesh_faces")
     if len(f) == 0:
         return 0
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
@@ -481,12 +479,9 @@ def feature_measures(
     :func:`detail_error` and :func:`edge_normal_error` (band 2h), and ``thin_share`` /
     ``thin_share_input`` (:func:`thin_share` on :func:`thin_region` with thickness 3h; NaN
     for the input when it is not given) and ``thin_non_manifold_edges`` (reach h)."""
-    frame = unit_sphere_frame(as_points(gt_vertices, "gt_vertices"))
-    gv = frame.forward(gt_vertices)
-    gf = _faces(gt_faces, len(gv), "gt_faces")
-    pts = frame.forward(as_points(points))
-    mv = frame.forward(as_points(mesh_vertices, "mesh_vertices"))
-    mf = _faces(mesh_faces, len(mv), "mesh_faces")
+    frame, pts, mv, mf, gv, gf = _in_gt_frame(
+        points, mesh_vertices, mesh_faces, gt_vertices, gt_faces
+    )
     h = nominal_spacing(gv, gf, len(pts))
     out: dict[str, Any] = {"spacing": h, "measured_spacing": output_spacing(pts)}
     out.update(detail_error(pts, mv, mf, gv, gf, n_dense, seed=seed))
