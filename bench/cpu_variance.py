@@ -79,11 +79,10 @@ def pipeline_run(model: str, level: str, threads: int) -> np.ndarray:
     """The example scan through the pipeline with onnxruntime at one optimization level."""
     import onnxruntime as ort
 
-    from pcsnet import runtime
     from pcsnet.io import read_points
-    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.pipeline import SimplifyParams
+    from pcsnet.simplifier import Simplifier
 
-    runtime._CACHE.clear()
     original = ort.InferenceSession
 
     def session(path, sess_options=None, **kwargs):
@@ -93,10 +92,11 @@ def pipeline_run(model: str, level: str, threads: int) -> np.ndarray:
     ort.InferenceSession = session
     try:
         cloud = read_points(ROOT / "examples" / "torus_scan.ply").points
-        out = simplify(cloud, SimplifyParams(ratio=0.1, model=model, threads=threads))
+        # a new Simplifier: its sessions are opened now, at this level
+        params = SimplifyParams(ratio=0.1, model=model, threads=threads)
+        out = Simplifier().simplify(cloud, params)
     finally:
         ort.InferenceSession = original
-        runtime._CACHE.clear()
     return np.asarray(out.points)
 
 

@@ -12,10 +12,11 @@ from importlib.metadata import PackageNotFoundError, version
 
 from pcsnet.api import read, simplify, write
 from pcsnet.pipeline import Result, SimplifyParams
+from pcsnet.simplifier import Simplifier
 
 try:
     __version__ = version("pcsnet")
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
 
-__all__ = ["Result", "SimplifyParams", "__version__", "read", "simplify", "write"]
+__all__ = ["Result", "Simplifier", "SimplifyParams", "__version__", "read", "simplify", "write"]

@@ -17,7 +17,7 @@ NumPy, SciPy and onnxruntime only (no torch): the service and the CLI call this.
 
 from __future__ import annotations
 
-import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -160,60 +160,68 @@ def adaptive_cells(
 
 # --- saliency network (paper Fig. 6) -------------------------------------------------------
 
-_CACHE: dict[tuple[str, int], tuple[object, dict]] = {}
-_LOCK = threading.Lock()
+
+@dataclass
+class SaliencyModel:
+    """A loaded saliency network (onnxruntime session) and its metadata (n, s_ref, ...)."""
+
+    path: Path
+    session: object
+    meta: dict
+
+    def predict(self, unit_points: np.ndarray, seed: int) -> np.ndarray:
+        """Predicted smoothed saliency ``ŝ : (N,) float64 ≥ 0`` of ``unit_points : (N, 3)``
+        (the cloud in its unit-sphere frame), from the coordinates alone.
+
+        The cloud is cut like the saliency network's training data: K = min(K_train, max(1,
+        N // n)) FPS seeds (K_train: the model's training patches per mesh, so the patch
+        scale matches training) and Voronoi cells, n points drawn per cell
+        (:func:`pcsnet.patches.extract_patches`). The network returns the normalized target
+        y per patch point; ŝ = s_ref · expm1(max(y, 0)) undoes the ``log1p(ŝ / s_ref)``
+        normalization (s_ref from the model metadata). Points drawn more than once get the
+        mean of their predictions; every other point gets the value of its nearest predicted
+        point. Deterministic for a ``seed``.
+        """
+        pts = as_points(unit_points, "unit_points")
+        if not np.isfinite(pts).all():
+            raise ValueError("unit_points contain NaN or Inf coordinates")
+        sess, meta = self.session, self.meta
+        n = int(meta["n"])
+        k_train = int(meta.get("patches_per_mesh", DEFAULT_SALIENCY_PATCHES))
+        k = max(1, min(k_train, len(pts) // n, len(pts)))
+        seeds = fps_seeds(pts, k, seed)
+        labels = voronoi_assign(pts, pts[seeds])
+        batch, _, index = extract_patches(pts, pts[seeds], labels, n, seed)
+        ys = []
+        for lo in range(0, k, SALIENCY_BATCH):
+            ys.append(sess.run(None, {"points": batch[lo : lo + SALIENCY_BATCH]})[0])
+        y = np.concatenate(ys).astype(np.float64).reshape(-1)
+        flat = index.reshape(-1)
+        total = np.bincount(flat, weights=y, minlength=len(pts))
+        count = np.bincount(flat, minlength=len(pts))
+        known = np.flatnonzero(count)
+        value = total[known] / count[known]
+        nearest = cKDTree(pts[known]).query(pts, k=1, workers=-1)[1]
+        s_ref = float(meta["s_ref"])
+        return s_ref * np.expm1(np.maximum(value[nearest], 0.0))
 
 
-def load_saliency_model(path: str | Path | None = None, threads: int = 0) -> tuple[object, dict]:
-    """(onnxruntime session, metadata) of the saliency network, loaded once per process and
-    path. ``threads``: intra-op threads (0: onnxruntime's default). Raises ModelError with one
+def load_saliency_model(path: str | Path | None = None, threads: int = 0) -> SaliencyModel:
+    """Open the saliency network at ``path`` (None: ``models/pcsnet-saliency.onnx``) with
+    ``threads`` intra-op threads (0: onnxruntime's default). Each call opens a new session:
+    :class:`pcsnet.simplifier.Simplifier` holds the loaded ones. Raises ModelError with one
     readable line when the file is missing, corrupt or not a saliency model."""
     p = Path(path) if path else DEFAULT_SALIENCY_MODEL
-    key = (str(p.resolve()), threads)
-    with _LOCK:
-        if key in _CACHE:
-            return _CACHE[key]
-        sess, meta = open_session(p, threads, what="saliency model")
-        if meta.get("kind") != "saliency" or "n" not in meta or "s_ref" not in meta:
-            raise ModelError(f"model {p.name} is not a PCS-Net saliency model (kind, n, s_ref)")
-        _CACHE[key] = (sess, meta)
-        return sess, meta
+    sess, meta = open_session(p, threads, what="saliency model")
+    if meta.get("kind") != "saliency" or "n" not in meta or "s_ref" not in meta:
+        raise ModelError(f"model {p.name} is not a PCS-Net saliency model (kind, n, s_ref)")
+    return SaliencyModel(path=p, session=sess, meta=meta)
 
 
 def predict_saliency(
     unit_points: np.ndarray, model_path: str | Path | None, seed: int, threads: int = 0
 ) -> np.ndarray:
-    """Predicted smoothed saliency ``ŝ : (N,) float64 ≥ 0`` of ``unit_points : (N, 3)`` (the
-    cloud in its unit-sphere frame), from the coordinates alone.
-
-    The cloud is cut like the saliency network's training data: K = min(K_train, max(1,
-    N // n)) FPS seeds (K_train: the model's training patches per mesh, so the patch scale
-    matches training) and Voronoi cells, n points drawn per cell
-    (:func:`pcsnet.patches.extract_patches`). The network returns the normalized target y per
-    patch point; ŝ = s_ref · expm1(max(y, 0)) undoes the ``log1p(ŝ / s_ref)`` normalization
-    (s_ref from the model metadata). Points drawn more than once get the mean of their
-    predictions; every other point gets the value of its nearest predicted point.
-    ``model_path`` None means ``models/pcsnet-saliency.onnx``. Deterministic for a ``seed``.
-    """
-    pts = as_points(unit_points, "unit_points")
-    if not np.isfinite(pts).all():
-        raise ValueError("unit_points contain NaN or Inf coordinates")
-    sess, meta = load_saliency_model(model_path, threads)
-    n = int(meta["n"])
-    k_train = int(meta.get("patches_per_mesh", DEFAULT_SALIENCY_PATCHES))
-    k = max(1, min(k_train, len(pts) // n, len(pts)))
-    seeds = fps_seeds(pts, k, seed)
-    labels = voronoi_assign(pts, pts[seeds])
-    batch, _, index = extract_patches(pts, pts[seeds], labels, n, seed)
-    ys = []
-    for lo in range(0, k, SALIENCY_BATCH):
-        ys.append(sess.run(None, {"points": batch[lo : lo + SALIENCY_BATCH]})[0])
-    y = np.concatenate(ys).astype(np.float64).reshape(-1)
-    flat = index.reshape(-1)
-    total = np.bincount(flat, weights=y, minlength=len(pts))
-    count = np.bincount(flat, minlength=len(pts))
-    known = np.flatnonzero(count)
-    value = total[known] / count[known]
-    nearest = cKDTree(pts[known]).query(pts, k=1, workers=-1)[1]
-    s_ref = float(meta["s_ref"])
-    return s_ref * np.expm1(np.maximum(value[nearest], 0.0))
+    """:meth:`SaliencyModel.predict` with the network at ``model_path`` (None:
+    ``models/pcsnet-saliency.onnx``), opened for this call with ``threads`` intra-op
+    threads."""
+    return load_saliency_model(model_path, threads).predict(unit_points, seed)

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -46,6 +46,9 @@ from pcsnet.sampling import (
     scaled_trim,
     unit_sphere_frame,
 )
+
+if TYPE_CHECKING:
+    from pcsnet.simplifier import Simplifier
 
 Progress = Callable[[str, float], None]
 MIN_POINTS = 32
@@ -178,13 +181,22 @@ def _noop(stage: str, fraction: float) -> None:
 
 
 def simplify(
-    points: np.ndarray, params: SimplifyParams, progress: Progress | None = None
+    points: np.ndarray,
+    params: SimplifyParams,
+    progress: Progress | None = None,
+    *,
+    simplifier: Simplifier | None = None,
 ) -> Result:
     """Simplify ``points : (N, 3)`` (finite) to exactly M points, optionally meshed.
 
     Exact duplicates are removed first (and counted in ``meta``). The result is deterministic
-    for a given ``params.seed``.
+    for a given ``params.seed``. The networks run on ``simplifier``'s sessions (None: the
+    process's :data:`pcsnet.simplifier.DEFAULT`, which loads each model once).
     """
+    if simplifier is None:
+        from pcsnet.simplifier import DEFAULT
+
+        simplifier = DEFAULT
     report = progress or _noop
     params.check()
     timings: dict[str, float] = {}
@@ -211,7 +223,7 @@ def simplify(
     }
     # stages are reported in the order of pcsnet.options.STAGES
     if params.method == "pcsnet":
-        out = _network(unit, m_target, params, report, timings, meta)
+        out = _network(unit, m_target, params, report, timings, meta, simplifier)
     else:
         from pcsnet.baselines import BASELINES
 
@@ -277,33 +289,25 @@ def _network(
     report: Progress,
     timings: dict[str, float],
     meta: dict[str, Any],
+    simplifier: Simplifier,
 ) -> np.ndarray:
     """PCS-Net path in the unit-sphere frame; returns exactly ``m_target`` points."""
-    from pcsnet.runtime import DEFAULT_MODEL, load_model, run_lanes
+    from pcsnet.runtime import run_lanes
 
-    model_path = params.model
-    if model_path is None and params.mode == "adaptive":
-        model_path = DEFAULT_MODEL.with_name("pcsnet-adaptive.onnx")
-        if not model_path.is_file():
-            raise ParameterError("adaptive mode is not available: no adaptive model is installed")
     # inference lanes: one single-threaded onnxruntime run per core at a time
     lanes = params.threads or os.cpu_count() or 1
-    model = load_model(model_path, 1)
-    if (model.meta.get("mode") or "uniform") != params.mode:
-        raise ParameterError(
-            f"model {model.path.name} is a {model.meta.get('mode') or 'uniform'} model; "
-            f"mode={params.mode} needs a {params.mode} model"
-        )
+    model = simplifier.model_for(params.mode, params.model)
     n, m = model.n, model.m
     k = min(math.ceil(params.oversampling() * m_target / m), len(unit))
     radii = None
     if params.mode == "adaptive":
-        from pcsnet.adaptive import adaptive_cells, adaptive_seeds, predict_saliency
+        from pcsnet.adaptive import adaptive_cells, adaptive_seeds
 
         t = time.perf_counter()
         report("saliency", 0.0)
         if params.saliency == "network":
-            sal = predict_saliency(unit, params.saliency_model, params.seed, params.threads)
+            net = simplifier.saliency_model(params.saliency_model, params.threads)
+            sal = net.predict(unit, params.seed)
         else:
             from pcsnet.saliency import coarse_saliency
 

@@ -1,11 +1,11 @@
-"""onnxruntime session for the per-patch network: one per process, shared (``run`` is
-thread-safe), CUDA provider when onnxruntime-gpu provides it, CPU otherwise."""
+"""onnxruntime session of the per-patch network (``run`` is thread-safe, so one session
+serves every thread; :class:`pcsnet.simplifier.Simplifier` holds the loaded ones), CUDA
+provider when onnxruntime-gpu provides it, CPU otherwise."""
 
 from __future__ import annotations
 
 import json
 import os
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,10 +94,6 @@ class PatchModel:
         return y if rot is None else from_canonical(y, rot).astype(np.float32)
 
 
-_CACHE: dict[tuple[str, int], PatchModel] = {}
-_LOCK = threading.Lock()
-
-
 # Patches per run call when several lanes share the cores: on this network a one-thread run
 # of a few patches is faster per patch than a large batch split over threads
 LANE_BATCH = 4
@@ -169,21 +165,16 @@ def open_session(path: Path, threads: int = 0, what: str = "model") -> tuple[obj
 
 
 def load_model(path: str | Path | None = None, threads: int = 0) -> PatchModel:
-    """Load (once per process and path) the PCS-Net ONNX model; see :func:`open_session`.
-    Raises ModelError when the file lacks the PCS-Net metadata."""
+    """Open the PCS-Net ONNX model at ``path`` (None: :data:`DEFAULT_MODEL`); see
+    :func:`open_session`. Each call opens a new session: :class:`pcsnet.simplifier.Simplifier`
+    holds the loaded ones. Raises ModelError when the file lacks the PCS-Net metadata."""
     p = Path(path) if path else DEFAULT_MODEL
-    key = (str(p.resolve()), threads)
-    with _LOCK:
-        if key in _CACHE:
-            return _CACHE[key]
-        sess, meta = open_session(p, threads)
-        try:
-            int(meta["n"]), int(meta["m"])
-        except (KeyError, ValueError, TypeError) as err:
-            raise ModelError(f"model {p.name} lacks PCS-Net metadata (n, m)") from err
-        model = PatchModel(path=p, session=sess, meta=meta)
-        _CACHE[key] = model
-        return model
+    sess, meta = open_session(p, threads)
+    try:
+        int(meta["n"]), int(meta["m"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise ModelError(f"model {p.name} lacks PCS-Net metadata (n, m)") from err
+    return PatchModel(path=p, session=sess, meta=meta)
 
 
 def _decode(value: str):

@@ -33,6 +33,7 @@ from pcsnet.options import (
 )
 from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
 from pcsnet.sampling import dedupe
+from pcsnet.simplifier import Simplifier
 from service.settings import Settings
 
 MEDIA_TYPES = {"ply": "application/x-ply", "obj": "model/obj", "xyz": "text/plain"}
@@ -222,26 +223,30 @@ def run_points(
     settings: Settings,
     progress: Progress | None = None,
     timings: dict[str, float] | None = None,
+    simplifier: Simplifier | None = None,
 ) -> Outcome:
-    """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker), on the Ray
-    cluster at ``settings.ray_address`` when one is set."""
+    """``pipeline.simplify`` of ``points : (N, 3)`` (blocking; run in a worker) on
+    ``simplifier``'s sessions (None: the process's), or on the Ray cluster at
+    ``settings.ray_address`` when one is set."""
     params = req.params(settings)
     if settings.ray_address:  # the work runs on the cluster; the job store stays here
         from pcsnet.distributed import simplify_on_ray
 
         result = simplify_on_ray(points, params, settings.ray_address, progress)
     else:
-        result = simplify(points, params, progress)
+        result = simplify(points, params, progress, simplifier=simplifier)
     return Outcome(result, {**(timings or {}), **result.timings}, source=points)
 
 
-def run(path: Path, req: SimplifyRequest, settings: Settings) -> Outcome:
+def run(
+    path: Path, req: SimplifyRequest, settings: Settings, simplifier: Simplifier | None = None
+) -> Outcome:
     """Read the stored upload at ``path`` and simplify it (blocking; run in a worker)."""
     req.params(settings)  # parameter errors before the parse
     cloud, read_s = read_cloud(path, settings)
     points = cloud.points
     check_points(points, req, settings)
-    outcome = run_points(points, req, settings, timings={"read": read_s})
+    outcome = run_points(points, req, settings, timings={"read": read_s}, simplifier=simplifier)
     outcome.cloud = cloud
     return outcome
 

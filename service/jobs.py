@@ -19,6 +19,7 @@ from fastapi import UploadFile
 
 from pcsnet.errors import PcsnetError
 from pcsnet.options import overall_progress
+from pcsnet.simplifier import Simplifier
 from service import compute
 from service.compute import SimplifyRequest
 from service.errors import is_disk_full
@@ -70,10 +71,18 @@ class _Stopping(Exception):
 
 
 class JobManager:
-    """Owns ``DATA_DIR/jobs/`` and the job rows; work runs in the shared WorkerPool."""
+    """Owns ``DATA_DIR/jobs/`` and the job rows; work runs in the shared WorkerPool, on
+    ``simplifier``'s sessions (None: the process's)."""
 
-    def __init__(self, settings: Settings, store: JobStore, pool: WorkerPool) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        store: JobStore,
+        pool: WorkerPool,
+        simplifier: Simplifier | None = None,
+    ) -> None:
         self.settings, self.store, self.pool = settings, store, pool
+        self.simplifier = simplifier
         self.root = settings.data_dir / "jobs"
         self.root.mkdir(parents=True, exist_ok=True)
         self._futures: dict[str, Future] = {}
@@ -214,7 +223,9 @@ class JobManager:
             t = time.perf_counter()
             points = np.load(folder / INPUT, allow_pickle=False)
             timings = {"read": job.read_seconds, "load": time.perf_counter() - t}
-            outcome = compute.run_points(points, req, self.settings, report, timings)
+            outcome = compute.run_points(
+                points, req, self.settings, report, timings, self.simplifier
+            )
             report("write", 0.0)
             compute.write(outcome, req, self.result_path(job))
             summary = outcome.summary()

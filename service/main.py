@@ -12,6 +12,7 @@ from fastapi import Depends, FastAPI
 from pydantic import ValidationError
 
 from pcsnet.errors import PcsnetError
+from pcsnet.simplifier import Simplifier
 from service.auth import ApiKeyMiddleware, require_api_key
 from service.connections import bounded_protocol
 from service.docs import install_docs
@@ -21,18 +22,20 @@ from service.redact import redact_paths
 from service.request_log import RequestLogMiddleware, configure_logging
 from service.routes import health, jobs, model, simplify, viewer
 from service.settings import Settings
-from service.state import lifespan, load_service_model
+from service.state import lifespan, load_service_model, service_simplifier
 from service.store import JobStore
 from service.uploads import FORM_OVERHEAD, BodyLimitMiddleware
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, simplifier: Simplifier | None = None) -> FastAPI:
+    """The app of ``settings`` (default: read from the environment), running on
+    ``simplifier`` (default: a new one of the configured models, loaded at start-up)."""
     settings = settings or Settings()
     configure_logging(settings.log_level)
     app = FastAPI(
         title="PCS-Net point-cloud simplification",
         version="1",
-        lifespan=partial(lifespan, settings=settings),
+        lifespan=partial(lifespan, settings=settings, simplifier=simplifier),
         docs_url=None,  # served by install_docs, assets included
         redoc_url=None,
     )
@@ -72,7 +75,8 @@ def serve(host: str | None = None, port: int | None = None) -> None:
         settings = Settings(**{k: v for k, v in given.items() if v is not None})
         lock_data_dir(settings.data_dir)  # held by this process from now on
         JobStore(settings.database).close()
-        load_service_model(settings)  # cached: the lifespan's own load is then free
+        simplifier = service_simplifier(settings)
+        load_service_model(settings, simplifier)  # held: the lifespan's own load is then free
     except ValidationError as exc:
         print(f"pcsnet serve: error: {_settings_error(exc)}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -80,7 +84,7 @@ def serve(host: str | None = None, port: int | None = None) -> None:
         print(f"pcsnet serve: error: {redact_paths(str(exc))}", file=sys.stderr)
         raise SystemExit(2) from None
     uvicorn.run(
-        create_app(settings),
+        create_app(settings, simplifier),
         host=settings.host,
         port=settings.port,
         log_config=None,

@@ -1,5 +1,6 @@
 """What the app holds while it runs, built and torn down by the lifespan: the settings, the
-job store, the worker pool, the job manager and the one onnxruntime session."""
+job store, the worker pool, the job manager and the one Simplifier (the onnxruntime
+sessions)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ import numpy as np
 from fastapi import FastAPI, Request
 
 from pcsnet.errors import ModelError, PcsnetError
-from pcsnet.runtime import PatchModel, load_model
+from pcsnet.runtime import PatchModel
+from pcsnet.simplifier import Simplifier
 from service.jobs import JobManager
 from service.lock import lock_data_dir
 from service.pool import WorkerPool
@@ -30,7 +32,9 @@ class ServiceState:
     store: JobStore
     pool: WorkerPool
     jobs: JobManager
-    # loaded by the lifespan before the app serves; a start-up without it fails
+    simplifier: Simplifier
+    # the uniform model, loaded by the lifespan before the app serves; a start-up without
+    # it fails
     model: PatchModel | None = None
 
     @property
@@ -42,10 +46,16 @@ def get_state(request: Request) -> ServiceState:
     return request.app.state.service
 
 
-def load_service_model(settings: Settings) -> PatchModel:
-    """Load the session once and run one patch through it, so the first request does not
-    pay for onnxruntime's allocations (and a model that cannot run is caught now)."""
-    model = load_model(settings.model_path, 1)  # the pipeline runs one-thread lanes
+def service_simplifier(settings: Settings) -> Simplifier:
+    """The Simplifier of the configured models (nothing is loaded yet)."""
+    return Simplifier(settings.model_path, settings.adaptive_model, settings.saliency_model)
+
+
+def load_service_model(settings: Settings, simplifier: Simplifier) -> PatchModel:
+    """Load the uniform model into ``simplifier`` and run one patch through it, so the first
+    request does not pay for onnxruntime's allocations (and a model that cannot run is
+    caught now)."""
+    model = simplifier.model(settings.model_path)
     patch = np.random.default_rng(0).normal(size=(1, model.n, 3)).astype(np.float32)
     try:
         model.run(patch)
@@ -56,7 +66,9 @@ def load_service_model(settings: Settings) -> PatchModel:
 
 
 @contextlib.asynccontextmanager
-async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
+async def lifespan(
+    app: FastAPI, settings: Settings, simplifier: Simplifier | None = None
+) -> AsyncIterator[None]:
     try:  # before anything in the data dir is touched: it may be another server's
         lock_data_dir(settings.data_dir)
         store = JobStore(settings.database)
@@ -67,9 +79,11 @@ async def lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
     shutil.rmtree(uploads, ignore_errors=True)  # synchronous uploads never outlive a process
     uploads.mkdir()
     pool = WorkerPool(settings.workers, settings.max_queue, settings.retry_after)
-    state = ServiceState(settings, store, pool, JobManager(settings, store, pool))
+    simplifier = simplifier or service_simplifier(settings)
+    jobs = JobManager(settings, store, pool, simplifier)
+    state = ServiceState(settings, store, pool, jobs, simplifier)
     try:
-        state.model = await asyncio.to_thread(load_service_model, settings)
+        state.model = await asyncio.to_thread(load_service_model, settings, simplifier)
     except PcsnetError as exc:  # no model, no service: the start-up fails (serve() says why)
         log.error("model not loaded", extra={"event": "model_error", "error": str(exc)})
         store.close()

@@ -79,7 +79,7 @@ class Gate:
         self._lock = threading.Lock()
         self._real = compute.run_points
 
-    def __call__(self, points, req, settings, progress=None, timings=None):
+    def __call__(self, points, req, settings, progress=None, timings=None, simplifier=None):
         with self._lock:
             self.running += 1
             self.calls += 1
@@ -88,7 +88,7 @@ class Gate:
         try:
             while not self.open.wait(0.01):
                 progress("infer", 0.5)  # where a deleted or stopping job is stopped
-            return self._real(points, req, settings, progress, timings)
+            return self._real(points, req, settings, progress, timings, simplifier)
         finally:
             with self._lock:
                 self.running -= 1

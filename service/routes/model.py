@@ -46,11 +46,8 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
     missing = settings.adaptive_missing()
     if missing:
         return {"available": False, "reason": missing}
-    from pcsnet.adaptive import load_saliency_model
-    from pcsnet.runtime import load_model
-
-    try:  # loaded once per process; the jobs of mode=adaptive use the same session
-        model = load_model(settings.adaptive_model, 1)
+    try:  # held by the app's Simplifier; the jobs of mode=adaptive use the same session
+        model = state.simplifier.model(settings.adaptive_model)
         out = {
             "available": True,
             "saliency": "geometric (Eq. 14-15 on a 5K subsample of the upload)",
@@ -58,8 +55,10 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
             "saliency_model": None,
         }
         if settings.saliency_model.is_file():  # shipped beside it, for the CLI's --saliency
-            _, sal_meta = load_saliency_model(settings.saliency_model, settings.onnx_threads)
-            out["saliency_model"] = _file_card(settings.saliency_model, sal_meta)
+            saliency = state.simplifier.saliency_model(
+                settings.saliency_model, settings.onnx_threads
+            )
+            out["saliency_model"] = _file_card(settings.saliency_model, saliency.meta)
         return out
     except Exception as err:  # an unreadable file is reported, not a 500
         return {"available": False, "reason": f"unreadable: {redact_paths(str(err))[:200]}"}

@@ -18,7 +18,7 @@ router = APIRouter(tags=["simplify"])
 
 
 def _work(state: ServiceState, path, req: SimplifyRequest) -> tuple[compute.Outcome, bytes]:
-    outcome = compute.run(path, req, state.settings)
+    outcome = compute.run(path, req, state.settings, state.simplifier)
     return outcome, compute.encode(outcome, req)
 
 
