@@ -95,8 +95,22 @@ def test_health_and_model_card(client, service_model: Path):
     assert int(card["metadata"]["n"]) > 0 and int(card["metadata"]["m"]) > 0
     assert card["card"] is None or isinstance(card["card"], str)
     assert client.get("/docs").status_code == 200  # OpenAPI UI
-    paths = set(client.get("/openapi.json").json()["paths"])
-    assert {"/v1/simplify", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/model", "/healthz"} <= paths
+    spec = client.get("/openapi.json").json()
+    assert {"/v1/simplify", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/model", "/healthz"} <= set(
+        spec["paths"]
+    )
+    # the JSON answers are documented by their models
+    for path, method, status, model in (
+        ("/v1/jobs", "post", "202", "JobStatus"),
+        ("/v1/jobs/{job_id}", "get", "200", "JobStatus"),
+        ("/v1/model", "get", "200", "ModelCard"),
+        ("/healthz", "get", "200", "Health"),
+    ):
+        content = spec["paths"][path][method]["responses"][status]["content"]
+        assert content["application/json"]["schema"] == {"$ref": f"#/components/schemas/{model}"}
+    card_schema = spec["components"]["schemas"]["ModelCard"]
+    assert set(card_schema["required"]) >= {"sha256", "metadata", "modes", "limits"}
+    assert set(card) == set(card_schema["properties"])
 
 
 def test_simplify_points_exact_count(client, cloud):

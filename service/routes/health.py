@@ -7,11 +7,12 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
 
+from service.schemas import Health
 from service.state import ServiceState, get_state
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=Health)
 def healthz(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
     return {"status": "ok", "model": state.model.path.name, "in_flight": state.pool.in_flight}

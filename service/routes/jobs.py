@@ -12,6 +12,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from service import compute
 from service.compute import SimplifyRequest, simplify_form
 from service.errors import ApiError
+from service.schemas import JobStatus
 from service.state import ServiceState, get_state
 from service.store import JOB_ID, Job
 
@@ -25,7 +26,7 @@ def _job(state: ServiceState, job_id: str) -> Job:
     return job
 
 
-@router.post("", status_code=202)
+@router.post("", status_code=202, response_model=JobStatus)
 async def submit_job(
     file: Annotated[UploadFile, File(description="point cloud in any format the core reads")],
     req: Annotated[SimplifyRequest, Depends(simplify_form)],
@@ -36,7 +37,7 @@ async def submit_job(
     return JSONResponse(job.public(), 202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 
-@router.get("/{job_id}")
+@router.get("/{job_id}", response_model=JobStatus, response_model_exclude_unset=True)
 def job_status(job_id: str, state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
     """{"id", "status": queued|running|done|failed, "progress" (0..1), "stage", "error"}."""
     return _job(state, job_id).public()

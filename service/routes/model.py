@@ -13,6 +13,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends
 
 from service.redact import redact, redact_paths
+from service.schemas import ModelCard
 from service.state import ServiceState, get_state
 
 router = APIRouter(tags=["model"])
@@ -64,7 +65,7 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
         return {"available": False, "reason": f"unreadable: {redact_paths(str(err))[:200]}"}
 
 
-@router.get("/model")
+@router.get("/model", response_model=ModelCard, response_model_exclude_unset=True)
 def model_card(state: Annotated[ServiceState, Depends(get_state)]) -> dict[str, Any]:
     model = state.model
     stat = model.path.stat()
