@@ -11,13 +11,12 @@ from pathlib import Path
 def example_patches(checkpoint: str, count: int = 16):
     """Patches of the shipped example scan, cut as the pipeline cuts them, for the parity
     check on real data."""
-    import torch
-
     from pcsnet.io import read_points
     from pcsnet.patches import extract_patches, fps_seeds, voronoi_assign
     from pcsnet.sampling import unit_sphere_frame
+    from training.checkpoint import read_checkpoint
 
-    n = torch.load(checkpoint, map_location="cpu", weights_only=False)["model_config"]["n"]
+    n = read_checkpoint(checkpoint)["model_config"]["n"]
     cloud = read_points(Path(__file__).resolve().parents[1] / "examples" / "torus_scan.ply").points
     unit = unit_sphere_frame(cloud).forward(cloud)
     seeds = fps_seeds(unit, count, 0)
@@ -47,17 +46,19 @@ def main(argv: list[str] | None = None) -> int:
             real_patches=example_patches(args.checkpoint),
         )
         if args.weights_out:
-            import torch
+            from dataclasses import asdict
+
+            from training.checkpoint import save_checkpoint
 
             net, state = load_checkpoint(args.checkpoint)
-            torch.save(
+            save_checkpoint(
+                args.weights_out,
                 {
                     "model": net.state_dict(),
-                    "model_config": net.cfg.to_dict(),
+                    "model_config": asdict(net.cfg),
                     "config": state.get("config"),
                     "step": state.get("step"),
                 },
-                args.weights_out,
             )
         if args.card:
             from model_export.card import write_card

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from torch import nn
 
 from model_export.parity import ParityReport, tie_aware_parity
 from pcsnet.patches import canonical_rotations, to_canonical
+from training.checkpoint import read_checkpoint
 from training.model import ModelConfig, PCSNet
 
 OPSET = 17
@@ -53,9 +55,10 @@ def output_names(cfg: ModelConfig) -> list[str]:
 
 
 def load_checkpoint(path: str | Path) -> tuple[PCSNet, dict]:
-    """Model and raw checkpoint dict from a training checkpoint (``last.pt``) or a shipped
-    weights file (``{"model": state_dict, "model_config": {...}}``)."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    """Model and checkpoint dict (:func:`training.checkpoint.read_checkpoint`: migrated to
+    the current format) from a training checkpoint (``last.pt``) or a shipped weights file
+    (``{"model": state_dict, "model_config": {...}, ...}``)."""
+    state = read_checkpoint(path)
     cfg = ModelConfig(**state["model_config"])
     net = PCSNet(cfg)
     net.load_state_dict(state["model"])
@@ -133,7 +136,7 @@ def export(
         # (pcsnet.patches.canonical_rotations) and the outputs back
         "frame": "principal" if cfg.canonical else "seed",
         "opset": OPSET,
-        "model_config": cfg.to_dict(),
+        "model_config": asdict(cfg),
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
         "flops_per_patch": flops_per_patch(net),

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ import torch
 
 from model_export.export import finish_export, random_patches
 from model_export.parity import ParityReport, tie_aware_parity
+from training.checkpoint import read_checkpoint, save_checkpoint
 from training.model import ModelConfig
 from training.saliency_train import SaliencyNet
 
@@ -30,9 +32,10 @@ PARITY_TOL = 1e-4
 
 
 def load_saliency_checkpoint(path: str | Path) -> tuple[SaliencyNet, dict]:
-    """Network and raw checkpoint dict from a saliency training checkpoint or weights file
-    (``{"model": state_dict, "model_config": {...}, "target": {...}}``)."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    """Network and checkpoint dict (:func:`training.checkpoint.read_checkpoint`: migrated to
+    the current format) from a saliency training checkpoint or weights file (``{"model":
+    state_dict, "model_config": {...}, "target": {...}, ...}``)."""
+    state = read_checkpoint(path)
     if "target" not in state:
         raise KeyError(f"{path} is not a saliency checkpoint (no 'target' entry)")
     net = SaliencyNet(ModelConfig(**state["model_config"]), **(state.get("head") or {}))
@@ -98,7 +101,7 @@ def export_saliency(
         "patches_per_mesh": train_cfg.get("data", {}).get("patches_per_mesh"),
         "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
         "opset": OPSET,
-        "model_config": cfg.to_dict(),
+        "model_config": asdict(cfg),
         "head": {"context": net.context, "widths": list(net.widths), "features": net.features},
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
@@ -246,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.weights_out:
             net, state = load_saliency_checkpoint(args.checkpoint)
             keep = ("config", "step", "target", "epochs", "kind", "head")
-            weights = {"model": net.state_dict(), "model_config": net.cfg.to_dict()}
-            torch.save({**weights, **{k: state.get(k) for k in keep}}, args.weights_out)
+            weights = {"model": net.state_dict(), "model_config": asdict(net.cfg)}
+            save_checkpoint(args.weights_out, {**weights, **{k: state.get(k) for k in keep}})
         if args.card:
             card = Path(args.out).with_suffix(".md")
             write_saliency_card(card, Path(args.checkpoint).parent, meta)

@@ -193,14 +193,12 @@ def test_predict_saliency_rejects_missing_and_wrong_models(tmp_path, box):
 # --- adaptive training data and config -----------------------------------------------------
 
 
-def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
+def test_uniform_config_cache_key_is_unchanged():
     pytest.importorskip("torch")
     from training.data import CACHE_VERSION, cache_key
     from training.train import load_config
 
     cfg = load_config(ROOT / "training/configs/uniform.toml")
-    d = cfg.to_dict()
-    assert "patching" not in d["data"] and "init_from" not in d["run"]
     legacy = {k: v for k, v in asdict(cfg.data).items() if k not in ("patching", "saliency_points")}
     blob = json.dumps(
         {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True
@@ -210,12 +208,10 @@ def test_uniform_config_cache_key_and_checkpoint_dict_are_unchanged():
     assert ada.data.patching == "adaptive" and ada.loss.saliency_weighted
     assert cache_key(ada.data, "train", "h") != cache_key(cfg.data, "train", "h")
     assert (ada.model.n, ada.model.m) == (cfg.model.n, cfg.model.m)
-    assert "t_start" not in d["run"] and "saliency_points" not in d["data"]
     assert ada.data.saliency_points == 5000 and ada.run.t_start == 0.1
     assert ada.to_dict()["data"]["saliency_points"] == 5000
     fine = load_config(ROOT / "training/configs/adaptive.toml")
     fine.data.saliency_points = 0
-    assert "saliency_points" not in fine.to_dict()["data"]
     assert cache_key(fine.data, "train", "h") != cache_key(ada.data, "train", "h")
 
 
@@ -237,10 +233,11 @@ UNIFORM_CKPT = ROOT / "training/checkpoints/uniform/last.pt"
 
 @pytest.mark.skipif(not UNIFORM_CKPT.is_file(), reason="no uniform checkpoint")
 def test_uniform_checkpoint_still_resumes_with_the_current_config():
-    torch = pytest.importorskip("torch")
+    pytest.importorskip("torch")
+    from training.checkpoint import read_checkpoint
     from training.train import load_config
 
-    state = torch.load(UNIFORM_CKPT, map_location="cpu", weights_only=False)
+    state = read_checkpoint(UNIFORM_CKPT)
     assert state["config"] == load_config(ROOT / "training/configs/uniform.toml").to_dict()
 
 
@@ -255,13 +252,13 @@ def test_adaptive_smoke_run_fine_tunes_from_init_checkpoint(tmp_path):
     torch.manual_seed(5)
     origin = PCSNet(cfg.model)
     init = tmp_path / "origin.pt"
-    torch.save({"model": origin.state_dict(), "model_config": cfg.model.to_dict(), "step": 7}, init)
+    torch.save({"model": origin.state_dict(), "model_config": asdict(cfg.model), "step": 7}, init)
     # init_weights loads the weights; other sizes are refused
     net = PCSNet(cfg.model)
     assert init_weights(net, cfg.model, str(init), "cpu")["step"] == 7
     for a, b in zip(net.state_dict().values(), origin.state_dict().values(), strict=True):
         assert torch.equal(a, b)
-    other = type(cfg.model)(**{**cfg.model.to_dict(), "m": 8})
+    other = type(cfg.model)(**{**asdict(cfg.model), "m": 8})
     with pytest.raises(ValueError, match="other model sizes"):
         init_weights(PCSNet(other), other, str(init), "cpu")
 

@@ -1,4 +1,5 @@
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ def checkpoint(tmp_path_factory):
         for p in net.parameters():
             p.add_(0.05 * torch.randn_like(p))
     path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    torch.save({"model": net.state_dict(), "model_config": TINY.to_dict(), "step": 0}, path)
+    torch.save({"model": net.state_dict(), "model_config": asdict(TINY), "step": 0}, path)
     return path
 
 
@@ -148,7 +149,9 @@ def test_shipped_model_matches_shipped_weights(shipped):
     assert props["mode"] == "uniform"
     if weights.is_file():
         net, _ = load_checkpoint(weights)
-        assert props["model_config"] == net.cfg.to_dict()
+        # every field the graph records is the weights' (a graph exported before every
+        # field was written out records those that differed from their default)
+        assert {**asdict(net.cfg), **props["model_config"]} == asdict(net.cfg)
         for patches in (real_patches(net.cfg.n, 8), random_patches(net.cfg.n, 4)):
             report = shipped_parity(model, net, props, patches)
             report.check()
@@ -316,11 +319,11 @@ def test_principal_frame_model_is_run_in_each_patch_principal_frame(tmp_path):
     from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
     from pcsnet.runtime import load_model
 
-    cfg = ModelConfig(**{**TINY.to_dict(), "canonical": True})
+    cfg = ModelConfig(**{**asdict(TINY), "canonical": True})
     torch.manual_seed(1)
     net = PCSNet(cfg)
     ck = tmp_path / "canon.pt"
-    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, ck)
     out = tmp_path / "canon.onnx"
     meta = export(ck, out, real_patches=real_patches(cfg.n))
     assert meta["frame"] == "principal" and "principal axes" in meta["normalization"]
@@ -346,7 +349,7 @@ def test_principal_frame_model_is_run_in_each_patch_principal_frame(tmp_path):
 
 def checkpoint_of(net, cfg, tmp_path):
     path = tmp_path / "plain.pt"
-    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path)
+    torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, path)
     return path
 
 
@@ -355,11 +358,11 @@ def test_shared_knn_model_searches_once_per_extractor(tmp_path):
 
     counts = {}
     for share in (False, True):
-        cfg = ModelConfig(**{**TINY.to_dict(), "share_knn": share})
+        cfg = ModelConfig(**{**asdict(TINY), "share_knn": share})
         torch.manual_seed(2)
         net = PCSNet(cfg)
         ck = tmp_path / f"sk{share}.pt"
-        torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+        torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, ck)
         out = tmp_path / f"sk{share}.onnx"
         meta = export(ck, out, real_patches=real_patches(cfg.n))
         assert max(meta["parity_max_abs"].values()) <= 1e-4
@@ -382,14 +385,14 @@ FAST = {"edge": "pooled", "knn": "strata", "k": 4, "share_knn": True, "refine_fr
 def test_refined_model_exports_with_parity(tmp_path, options):
     import onnx
 
-    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16, **options})
+    cfg = ModelConfig(**{**asdict(TINY), "refine": 2, "refine_width": 16, **options})
     torch.manual_seed(6)
     net = PCSNet(cfg)
     with torch.no_grad():  # move the zero-initialised last layers so that the steps act
         for p in net.refine.parameters():
             p.add_(0.05 * torch.randn_like(p))
     ck = tmp_path / "refined.pt"
-    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, ck)
     out = tmp_path / "refined.onnx"
     meta = export(ck, out, real_patches=real_patches(cfg.n))
     assert max(meta["parity_max_abs"].values()) <= 1e-4
@@ -418,7 +421,7 @@ def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus, che
 
     cfg = ModelConfig(
         **{
-            **TINY.to_dict(),
+            **asdict(TINY),
             "canonical": True,
             "refine": 2,
             "refine_width": 16,
@@ -432,7 +435,7 @@ def test_pipeline_uses_the_refinement_from_eight_patches_up(tmp_path, torus, che
         for p in net.refine.parameters():
             p.add_(0.05 * torch.randn_like(p))
     ck = tmp_path / "refined.pt"
-    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, ck)
+    torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, ck)
     model = tmp_path / "refined.onnx"
     export(ck, model)
     cloud = torus(4000, seed=2)

@@ -4,6 +4,7 @@ name them, a head that learns a patch-level target, and training that resumes ex
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from training.checkpoint import FORMAT  # noqa: E402
 from training.data import random_rotations  # noqa: E402
 from training.model import ModelConfig  # noqa: E402
 from training.saliency_train import (  # noqa: E402
@@ -62,12 +64,12 @@ def test_context_head_sees_the_whole_patch():
 def test_head_section_of_the_config(tmp_path):
     base = (ROOT / "training/configs/smoke_saliency.toml").read_text()
     plain = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
-    assert plain.head == HeadConfig() and "head" not in plain.to_dict()
+    assert plain.head == HeadConfig() and plain.to_dict()["head"] == asdict(HeadConfig())
     cfg_file = tmp_path / "c.toml"
     cfg_file.write_text(base + "\n[head]\ncontext = true\nwidths = [0.25, 0.5]\n")
     cfg = load_saliency_config(cfg_file)
     assert cfg.head.context and cfg.head.widths == [0.25, 0.5]
-    assert cfg.to_dict()["head"] == {"context": True, "widths": [0.25, 0.5]}
+    assert cfg.to_dict()["head"] == {"context": True, "widths": [0.25, 0.5], "features": True}
     cfg_file.write_text(base + "\n[head]\nwidths = [0.5]\nfeatures = false\n")
     bare = load_saliency_config(cfg_file)
     assert bare.to_dict()["head"] == {"context": False, "widths": [0.5], "features": False}
@@ -138,7 +140,8 @@ def test_saliency_training_resumes_where_it_stopped(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train_saliency(config("cut"), quiet=True)
     state = torch.load(tmp_path / "ck/cut/last.pt", weights_only=False)
-    assert state["step"] == 4 and state["head"] == {"context": True, "widths": [0.5]}
+    assert state["step"] == 4 and state["format"] == FORMAT
+    assert state["head"] == {"context": True, "widths": [0.5], "features": True}
     monkeypatch.setattr(st, "augment", real_augment)
     resumed = train_saliency(config("cut"), resume=True, quiet=True)
     a = torch.load(tmp_path / "ck/whole/last.pt", weights_only=False)["model"]
@@ -164,7 +167,7 @@ def test_export_of_a_context_head_keeps_parity_and_records_it(tmp_path):
     ckpt = tmp_path / "sal.pt"
     target = {"normalization": "log1p(s_hat / s_ref)", "s_ref": 1e-3, "saliency_k": 20}
     torch.save(
-        {"model": net.state_dict(), "model_config": TINY.to_dict(), "head": head, "target": target},
+        {"model": net.state_dict(), "model_config": asdict(TINY), "head": head, "target": target},
         ckpt,
     )
     loaded, _ = load_saliency_checkpoint(ckpt)

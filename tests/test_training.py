@@ -1,3 +1,5 @@
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ def test_shapes_of_every_module():
     assert q.shape == (3, 8, 3) and r.shape == (3, 8, 3) and s.shape == (3, 8, 64)
     assert net.f(x).shape == (3, 64, net.f.out_channels)
     torch.testing.assert_close(s.sum(-1), torch.ones(3, 8))
-    sal = PCSNet(ModelConfig(**{**TINY.to_dict(), "saliency_head": True}))
+    sal = PCSNet(ModelConfig(**{**asdict(TINY), "saliency_head": True}))
     assert sal.predict_saliency(x).shape == (3, 64)
 
 
@@ -244,7 +246,6 @@ def test_pooled_edge_block_matches_a_naive_edgeconv_twin():
         assert net(x, 0.1)[0].shape == (2, cfg.m, 3)
     with pytest.raises(ValueError, match="edge"):
         ModelConfig(edge="sparse")
-    assert "edge" not in TINY.to_dict() and cfg.to_dict()["edge"] == "pooled"
 
 
 def test_strata_neighbours_are_the_nearest_point_of_each_strided_stratum():
@@ -264,8 +265,6 @@ def test_strata_neighbours_are_the_nearest_point_of_each_strided_stratum():
     assert torch.equal(rows - (torch.arange(3) * 48).view(3, 1, 1), idx.transpose(1, 2))
     with pytest.raises(ValueError, match="divisible"):
         ModelConfig(n=100, m=10, k=8, knn="strata")
-    assert ModelConfig(knn="strata", k=8).to_dict()["knn"] == "strata"
-    assert "knn" not in ModelConfig().to_dict()
 
 
 def test_neighbor_rows_are_the_knn_in_neighbour_major_order():
@@ -317,17 +316,17 @@ def test_refined_model_fine_tunes_from_a_model_without_refinement(tmp_path):
     torch.manual_seed(5)
     plain = PCSNet(TINY).eval()
     path = tmp_path / "plain.pt"
-    torch.save({"model": plain.state_dict(), "model_config": TINY.to_dict(), "step": 7}, path)
-    cfg = ModelConfig(**{**TINY.to_dict(), "refine": 2, "refine_width": 16})
+    torch.save({"model": plain.state_dict(), "model_config": asdict(TINY), "step": 7}, path)
+    cfg = ModelConfig(**{**asdict(TINY), "refine": 2, "refine_width": 16})
     net = PCSNet(cfg).eval()
     assert init_weights(net, cfg, str(path), "cpu")["step"] == 7
     x = torch.randn(3, TINY.n, 3)
     with torch.no_grad():
         torch.testing.assert_close(net(x)[0], plain(x)[0])
-    assert len(net.refine) == 2 and "refine" not in TINY.to_dict()
+    assert len(net.refine) == 2
     # the other way round (refinement weights into a model without them) is refused
     path2 = tmp_path / "refined.pt"
-    torch.save({"model": net.state_dict(), "model_config": cfg.to_dict(), "step": 0}, path2)
+    torch.save({"model": net.state_dict(), "model_config": asdict(cfg), "step": 0}, path2)
     with pytest.raises(ValueError, match="other model sizes"):
         init_weights(PCSNet(TINY), TINY, str(path2), "cpu")
 

@@ -52,18 +52,11 @@ class DataConfig:
         if self.patching not in PATCHINGS:
             raise ValueError(f"data.patching must be one of {PATCHINGS}, got {self.patching!r}")
 
-    def to_dict(self) -> dict:
-        """The fields as a dict; fields added after the uniform model was trained are left out
-        while they hold their default, so older configs, caches and checkpoints still match."""
-        d = asdict(self)
-        for name, default in _LATER_FIELDS.items():
-            if d[name] == default:
-                del d[name]
-        return d
-
 
 PATCHINGS = ("fps", "adaptive")
-_LATER_FIELDS = {"patching": "fps", "saliency_points": 0}
+# fields added after the first caches were cut: they enter the cache key only when they
+# differ from these values, so that the caches cut before them keep their keys
+_KEYED_WHEN_SET = {"patching": "fps", "saliency_points": 0}
 
 
 @dataclass
@@ -163,7 +156,10 @@ def mesh_patches(
 
 def cache_key(cfg: DataConfig, split: str, files_hash: str) -> str:
     """Hash of the data and of every field that changes the patches."""
-    entry = {"cfg": cfg.to_dict(), "split": split, "data": files_hash, "v": CACHE_VERSION}
+    fields = {
+        k: v for k, v in asdict(cfg).items() if k not in _KEYED_WHEN_SET or _KEYED_WHEN_SET[k] != v
+    }
+    entry = {"cfg": fields, "split": split, "data": files_hash, "v": CACHE_VERSION}
     if cfg.patching == "adaptive":
         entry["radius_law"] = RADIUS_LAW
     blob = json.dumps(entry, sort_keys=True)

@@ -8,7 +8,7 @@ growth channels (same function class as the concatenated edge feature, far less 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -87,27 +87,6 @@ class ModelConfig:
             )
         if self.refine_frame == "once" and self.refine_follow:
             raise ValueError('model.refine_follow needs refine_frame = "step"')
-
-    def to_dict(self) -> dict:
-        out = asdict(self)
-        if not out["refine"]:  # configs without refinement read as they always have
-            del out["refine"], out["refine_width"]
-        if out["edge"] == "dense":
-            del out["edge"]
-        if out["knn"] == "exact":
-            del out["knn"]
-        if out["refine_frame"] == "step":
-            del out["refine_frame"]
-        for key in (
-            "refine_tangent",
-            "refine_inputs",
-            "refine_surface",
-            "refine_gate",
-            "refine_follow",
-        ):
-            if not out.get(key):
-                out.pop(key, None)
-        return out
 
 
 def knn_distances(x: torch.Tensor) -> torch.Tensor:

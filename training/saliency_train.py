@@ -36,6 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from pcsnet.saliency import plane_distance, smooth_saliency
+from training.checkpoint import read_checkpoint
 from training.data import DataConfig, PatchSet, augment, build_patches
 from training.model import FeatureExtractor, ModelConfig, local_moments, mlp
 from training.train import (
@@ -132,12 +133,6 @@ class HeadConfig:
     widths: list[float] = field(default_factory=list)
     features: bool = True
 
-    def to_dict(self) -> dict:
-        out = asdict(self)
-        if out["features"]:  # heads with f read as they did before the field
-            del out["features"]
-        return out
-
 
 @dataclass
 class SaliencyConfig:
@@ -147,13 +142,9 @@ class SaliencyConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
 
     def to_dict(self) -> dict:
-        run = asdict(self.run)
-        if not run["init_from"]:
-            del run["init_from"]
-        out = {"run": run, "model": asdict(self.model), "data": self.data.to_dict()}
-        if self.head != HeadConfig():  # configs without [head] read as they always have
-            out["head"] = self.head.to_dict()
-        return out
+        """The sections as dicts, every field written (what checkpoints and summaries
+        record)."""
+        return {k: asdict(getattr(self, k)) for k in ("run", "model", "data", "head")}
 
 
 def load_saliency_config(path: str | Path) -> SaliencyConfig:
@@ -281,7 +272,7 @@ def train_saliency(
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
-        state = torch.load(ckpt, map_location=device, weights_only=False)
+        state = read_checkpoint(ckpt, device)
         if state["config"] != cfg.to_dict() or state["target"]["s_ref"] != s_ref:
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
         net.load_state_dict(state["model"])
@@ -308,8 +299,8 @@ def train_saliency(
             "rng": rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "config": cfg.to_dict(),
-            "model_config": cfg.model.to_dict(),
-            "head": cfg.head.to_dict(),
+            "model_config": asdict(cfg.model),
+            "head": asdict(cfg.head),
             "target": target_info,
             "kind": "saliency",
         }

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 from pcsnet.sampling import farthest_point_sampling
+from training.checkpoint import read_checkpoint, save_checkpoint
 from training.data import DataConfig, PatchSet, augment, build_patches, load_meshes
 from training.losses import total_loss
 from training.model import ModelConfig, PCSNet, temperature
@@ -76,25 +77,9 @@ class Config:
     source: str = field(default="", compare=False)
 
     def to_dict(self) -> dict:
-        """All sections as dicts. Fields added after the uniform model was trained are left
-        out while they hold their default, so its checkpoints still resume."""
-        out = {k: asdict(getattr(self, k)) for k in ("run", "loss")}
-        out["model"] = self.model.to_dict()  # without the refinement fields when it has none
-        if not out["run"]["init_from"]:
-            del out["run"]["init_from"]
-        if out["run"]["t_start"] == 1.0:
-            del out["run"]["t_start"]
-        if not out["run"]["train_only"]:
-            del out["run"]["train_only"]
-        for key in ("canonical", "share_knn"):  # model options added later, off by default
-            if not out["model"][key]:
-                del out["model"][key]
-        if out["loss"]["gamma"] == 0.0:
-            del out["loss"]["gamma"], out["loss"]["uni_scale"], out["loss"]["uni_two_sided"]
-        elif not out["loss"]["uni_two_sided"]:
-            del out["loss"]["uni_two_sided"]
-        out["data"] = self.data.to_dict()
-        return {k: out[k] for k in ("run", "model", "data", "loss")}
+        """The sections as dicts, every field written (what checkpoints and summaries
+        record)."""
+        return {k: asdict(getattr(self, k)) for k in ("run", "model", "data", "loss")}
 
 
 def _fill(cls, values: dict):
@@ -241,14 +226,6 @@ class TrainClock:
             self._saved = time.time()
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """Atomic torch.save."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = False) -> dict:
     """Run (or resume) training; returns the summary written to ``summary.json``."""
     rc = cfg.run
@@ -294,7 +271,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
-        state = torch.load(ckpt, map_location=device, weights_only=False)
+        state = read_checkpoint(ckpt, device)
         if state["config"] != cfg.to_dict():
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
         net.load_state_dict(state["model"])
@@ -320,7 +297,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             "rng": rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "config": cfg.to_dict(),
-            "model_config": cfg.model.to_dict(),
+            "model_config": asdict(cfg.model),
             **({"init_from": init_info} if init_info else {}),
         }
 
@@ -447,12 +424,12 @@ def init_weights(net: PCSNet, model_cfg: ModelConfig, path: str, device: str) ->
     p = _resolve(path)
     if not p.is_file():
         raise ValueError(f"init_from checkpoint not found: {p}")
-    state = torch.load(p, map_location=device, weights_only=False)
+    state = read_checkpoint(p, device)
     # refinement steps may be added to a model trained without them: they start at zero
-    theirs_cfg = state.get("model_config") or {}
-    own = {k: v for k, v in model_cfg.to_dict().items() if not k.startswith("refine")}
+    theirs_cfg = state["model_config"]
+    own = {k: v for k, v in asdict(model_cfg).items() if not k.startswith("refine")}
     theirs = {k: v for k, v in theirs_cfg.items() if not k.startswith("refine")}
-    if own != theirs or theirs_cfg.get("refine", 0) > model_cfg.refine:
+    if own != theirs or theirs_cfg["refine"] > model_cfg.refine:
         raise ValueError(f"init_from checkpoint {p} has other model sizes than [model]")
     missing, unexpected = net.load_state_dict(state["model"], strict=False)
     if unexpected or any(not k.startswith("refine.") for k in missing):

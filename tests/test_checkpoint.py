@@ -1,0 +1,90 @@
+"""training.checkpoint: the format version, the migrations from older versions, and the
+shipped weights read through them."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from training.checkpoint import (  # noqa: E402
+    FORMAT,
+    V0_LEFT_OUT,
+    migrate,
+    read_checkpoint,
+    save_checkpoint,
+)
+from training.model import ModelConfig, PCSNet  # noqa: E402
+from training.saliency_train import HeadConfig, SaliencyConfig  # noqa: E402
+from training.train import Config, load_config  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted((ROOT / "models").glob("*.pt"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_weights_read_at_the_current_format(path):
+    state = read_checkpoint(path)
+    assert state["format"] == FORMAT
+    cfg = ModelConfig(**state["model_config"])
+    assert asdict(cfg) == state["model_config"]  # every field written out
+    if state.get("kind") == "saliency":
+        assert set(state["config"]) == {"run", "model", "data", "head"}
+        assert set(state["head"]) == set(asdict(HeadConfig()))
+    else:
+        assert set(state["config"]) == {"run", "model", "data", "loss"}
+        assert state["config"]["model"] == state["model_config"]
+        PCSNet(cfg).load_state_dict(state["model"])  # strict: the sizes are the weights'
+
+
+def test_shipped_checkpoints_read_as_the_configs_that_made_them():
+    """A version-0 config, migrated, equals the current config read from its TOML file, as
+    a resume compares them."""
+    for toml, weights in (
+        ("uniform", "pcsnet-uniform-v1"),
+        ("uniform-base", "pcsnet-uniform-strata24-base"),
+        ("uniform-refine", "pcsnet-uniform"),
+    ):
+        state = read_checkpoint(ROOT / "models" / f"{weights}.pt")
+        assert state["config"] == load_config(ROOT / f"training/configs/{toml}.toml").to_dict()
+
+
+def test_version_0_fields_left_out_are_written_out():
+    state = {
+        "model": {},
+        "model_config": {"n": 64, "m": 16, "knn": "strata", "k": 8},
+        "config": {
+            "run": {"name": "x", "t_start": 0.1},
+            "model": {"n": 64},
+            "data": {"n": 64},
+            "loss": {"alpha": 0.1, "gamma": 2.0},
+        },
+    }
+    out = migrate(state)
+    assert out["format"] == FORMAT
+    assert out["model_config"] == {
+        **V0_LEFT_OUT["model"],
+        "n": 64,
+        "m": 16,
+        "knn": "strata",
+        "k": 8,
+    }
+    assert out["config"]["run"] == {"init_from": "", "t_start": 0.1, "train_only": "", "name": "x"}
+    assert out["config"]["loss"]["gamma"] == 2.0 and out["config"]["loss"]["uni_two_sided"] is False
+    assert out["config"]["data"]["patching"] == "fps" and "head" not in out["config"]
+    saliency = migrate({"kind": "saliency", "head": {"widths": [0.5]}, "config": {"run": {}}})
+    assert saliency["head"] == {"context": False, "widths": [0.5], "features": True}
+    assert saliency["config"]["head"] == asdict(HeadConfig())
+
+
+def test_the_current_format_reads_back_as_written(tmp_path):
+    for cfg in (Config(), SaliencyConfig()):
+        state = {"model": {}, "model_config": asdict(cfg.model), "config": cfg.to_dict()}
+        save_checkpoint(tmp_path / "ck.pt", state)
+        back = read_checkpoint(tmp_path / "ck.pt")
+        assert back == {**state, "format": FORMAT}
+    with pytest.raises(ValueError, match="newer"):
+        migrate({"format": FORMAT + 1})

@@ -1,0 +1,103 @@
+"""Checkpoints on disk: a dict written by ``torch.save`` (``model``: the state dict,
+``model_config``, ``config`` and, for a training checkpoint, the optimizer, step, RNG
+states...), with ``format``, the version of that layout.
+
+:func:`save_checkpoint` writes the current :data:`FORMAT`; :func:`read_checkpoint` brings an
+older one up to it through :func:`migrate`, one explicit step per version, so the rest of
+the code reads one layout only.
+
+Versions:
+
+- 0 (no ``format`` entry): the configs leave out the fields added after the first uniform
+  model (:data:`V0_LEFT_OUT`) wherever they held their default then.
+- 1: every field of every config section is written.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+FORMAT = 1
+
+# What a version-0 checkpoint left out of each config section, and the value it meant
+V0_LEFT_OUT: dict[str, dict] = {
+    "run": {"init_from": "", "t_start": 1.0, "train_only": ""},
+    "model": {
+        "canonical": False,
+        "share_knn": False,
+        "edge": "dense",
+        "knn": "exact",
+        "refine": 0,
+        "refine_width": 128,
+        "refine_tangent": False,
+        "refine_inputs": False,
+        "refine_surface": False,
+        "refine_gate": False,
+        "refine_follow": False,
+        "refine_frame": "step",
+    },
+    "data": {"patching": "fps", "saliency_points": 0},
+    "loss": {"gamma": 0.0, "uni_scale": 1.0, "uni_two_sided": False},
+    "head": {"context": False, "widths": [], "features": True},
+}
+
+
+def _v0_to_v1(state: dict) -> dict:
+    """Write out the fields version 0 left out (:data:`V0_LEFT_OUT`): in ``model_config``,
+    in the saliency ``head``, and in each section of ``config`` (a saliency run's config
+    without ``head`` had the default head)."""
+
+    def full(section: str, values: dict) -> dict:
+        return {**copy.deepcopy(V0_LEFT_OUT[section]), **values}
+
+    if state.get("model_config") is not None:
+        state["model_config"] = full("model", state["model_config"])
+    if state.get("head") is not None:
+        state["head"] = full("head", state["head"])
+    config = state.get("config")
+    if config:
+        if state.get("kind") == "saliency":
+            config.setdefault("head", {})
+        state["config"] = {
+            k: full(k, v) if k in V0_LEFT_OUT and isinstance(v, dict) else v
+            for k, v in config.items()
+        }
+    return state
+
+
+# MIGRATIONS[v] brings a version-v checkpoint to version v + 1
+MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1]
+assert len(MIGRATIONS) == FORMAT
+
+
+def migrate(state: dict) -> dict:
+    """``state`` (a checkpoint dict of any version, changed in place) at :data:`FORMAT`.
+    ValueError for a checkpoint newer than this code."""
+    version = int(state.get("format", 0))
+    if version > FORMAT:
+        raise ValueError(
+            f"checkpoint format {version} is newer than this code reads ({FORMAT}): update it"
+        )
+    for step in MIGRATIONS[version:]:
+        state = step(state)
+    state["format"] = FORMAT
+    return state
+
+
+def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """The checkpoint at ``path``, migrated to :data:`FORMAT`, tensors on ``device``."""
+    return migrate(torch.load(path, map_location=device, weights_only=False))
+
+
+def save_checkpoint(path: str | Path, state: dict) -> None:
+    """Write ``state`` at :data:`FORMAT` to ``path`` atomically (a sibling, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({**state, "format": FORMAT}, tmp)
+    os.replace(tmp, path)
