@@ -233,7 +233,7 @@ def simplify(
         timings["simplify"] = time.perf_counter() - t
     if params.method != "pcsnet" and params.project == "jet":  # the network's runs in _network
         report("project", 0.0)
-        out = _project(out, unit, params, timings, meta)
+        out = _project(out, unit, params, timings, meta)[0]
     if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
         raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
     result = Result(points=frame.inverse(out), timings=timings, meta=meta)
@@ -270,16 +270,15 @@ def simplify(
     return result
 
 
-def _project(
-    out: np.ndarray, unit: np.ndarray, params: SimplifyParams, timings: dict, meta: dict
-) -> np.ndarray:
-    """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame."""
+def _project(out: np.ndarray, unit: np.ndarray, params: SimplifyParams, timings: dict, meta: dict):
+    """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame: the moved
+    points and the :class:`pcsnet.project.Fits` they landed on."""
     from pcsnet.project import project_auto
 
     t = time.perf_counter()
-    out, meta["project"] = project_auto(out, unit, seed=params.seed)
+    out, meta["project"], fits = project_auto(out, unit, seed=params.seed, with_fits=True)
     timings["project"] = time.perf_counter() - t
-    return out
+    return out, fits
 
 
 def _network(
@@ -351,9 +350,12 @@ def _network(
     report("merge", 0.0)
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     timings["merge"] = time.perf_counter() - t
-    if params.project in ("auto", "jet"):  # before the relaxation, which evens what it moved
+    fits = None
+    if params.project in ("auto", "jet"):
+        # before the relaxation, which then keeps every point on the fit it was projected
+        # onto: the points stay on the input's surface while their spacing is evened out
         report("project", 0.0)
-        merged = _project(merged, unit, params, timings, meta)
+        merged, fits = _project(merged, unit, params, timings, meta)
     if params.relax:
         from pcsnet.relax import relax
 
@@ -363,7 +365,10 @@ def _network(
         if radii is not None:  # adaptive: keep each patch's wanted spacing
             cell = voronoi_assign_weighted(merged, unit[seeds], radii)
             scale = radii[cell] / float(np.median(radii))
-        merged = relax(merged, iterations=params.relax, scale=scale, workers=params.threads)
+        surfaces = fits.surfaces() if fits is not None else None
+        merged = relax(
+            merged, iterations=params.relax, scale=scale, workers=params.threads, surfaces=surfaces
+        )
         timings["relax"] = time.perf_counter() - t
     meta.update(
         {

@@ -22,7 +22,9 @@ from scipy.spatial import cKDTree
 
 from pcsnet.sampling import as_points
 
-GUARD_K = 24  # support of the fit a large one must agree with (project_auto)
+GUARD_K = 24  # least support of the fit a large one must agree with (project_auto)
+GUARD_DIVISOR = 4  # that fit's support: the large one's over this
+GUARD_SPREAD = 3.0  # robust deviations of the gap between the two fits that refuse the large
 _CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay small
 
 
@@ -30,7 +32,7 @@ _CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay s
 class NoiseEstimate:
     """Noise of a cloud against its own local quadratic fits."""
 
-    sigma: float  # rms residual of the fits, corrected for the fitted degrees of freedom
+    sigma: float  # robust spread of the fits' residuals, corrected for the fitted coefficients
     spacing: float  # median nearest-neighbour distance of the cloud
     radius: float  # median distance to the farthest of the fit's neighbours
     fit_points: int  # neighbours per fit
@@ -81,9 +83,10 @@ def _fit(nb: np.ndarray, w: np.ndarray):
 def estimate_noise(
     points: np.ndarray, k: int = 32, samples: int = 2000, seed: int = 0
 ) -> NoiseEstimate:
-    """Noise level of ``points : (N, 3)``: the rms residual of unweighted quadratic fits to
-    the ``k`` nearest neighbours of ``samples`` random points, times √(k / (k − 6)) (six
-    fitted coefficients), and the median nearest-neighbour spacing. On a clean surface the
+    """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
+    value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
+    ``samples`` random points, times √(k / (k − 6)) (six fitted coefficients), and the
+    median nearest-neighbour spacing. On a clean surface the
     residual is the fit's own error (cubic terms), far below the spacing; with Gaussian noise
     of std σ it is about σ. In the points' units."""
     pts = as_points(points)
@@ -99,7 +102,9 @@ def estimate_noise(
     radius = float(np.median(dist[:, -1]))
     nb = pts[idx[:, 1:]]
     residual = _fit(nb, np.ones(nb.shape[:2]))[4]
-    sigma = float(np.sqrt((residual**2).mean() * k / (k - 6)))
+    # the median absolute residual, not the rms: the fits that straddle a crease or a thin
+    # part have residuals far above the noise, and a few of them would set an rms
+    sigma = float(1.4826 * np.median(np.abs(residual)) * math.sqrt(k / (k - 6)))
     return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
 
 
@@ -120,6 +125,84 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     return sums / counts[:, None], counts.astype(np.float64)
 
 
+@dataclass(frozen=True)
+class Fits:
+    """Local quadratic height fields, one per point: ``centroid (M, 3)``, ``tangents (M, 2,
+    3)``, ``normal (M, 3)``, ``coef (M, 6)`` of h = a·u² + b·uv + c·v² + d·u + e·v + f in the
+    frame, and ``reach (M,)``, the radius of each fit's support."""
+
+    centroid: np.ndarray
+    tangents: np.ndarray
+    normal: np.ndarray
+    coef: np.ndarray
+    reach: np.ndarray
+
+    def where(self, mask: np.ndarray, other: Fits) -> Fits:
+        """These fits, with ``other``'s in the rows where ``mask : (M,) bool`` is set."""
+        pick = [
+            np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a) for a, b in self._pairs(other)
+        ]
+        return Fits(*pick)
+
+    def _pairs(self, other: Fits):
+        return [(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__]
+
+    def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
+        the points on."""
+        return self.centroid, self.tangents, self.normal, self.coef
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """``points : (M, 3)`` moved along each fit's normal onto it, their tangential
+        coordinates kept; a move longer than the fit's reach goes to the fit's plane instead,
+        and a point whose plane is farther than that stays: a quadratic extrapolated past its
+        support (a point beside a thin part, all its neighbours on one side) can fly off."""
+        q = np.asarray(points, dtype=np.float64)
+        rel = q - self.centroid
+        u = (rel * self.tangents[:, 0]).sum(axis=1)
+        v = (rel * self.tangents[:, 1]).sum(axis=1)
+        basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
+        height = (basis * self.coef).sum(axis=1)
+        foot = self.centroid + u[:, None] * self.tangents[:, 0] + v[:, None] * self.tangents[:, 1]
+        moved = foot + height[:, None] * self.normal
+        far = np.linalg.norm(moved - q, axis=1) > self.reach
+        moved[far] = foot[far]
+        stay = far & (np.linalg.norm(foot - q, axis=1) > self.reach)
+        moved[stay] = q[stay]
+        return moved
+
+
+def fit_at(
+    points: np.ndarray,
+    surface: np.ndarray,
+    k: int,
+    workers: int = -1,
+    weights: np.ndarray | None = None,
+    tree: cKDTree | None = None,
+) -> Fits:
+    """:class:`Fits` at ``points : (M, 3)``: for each, the ``k`` points of ``surface : (N,
+    3)`` nearest it, Gaussian weights exp(−d²/h²) with h the distance to the k-th of them (so
+    the nearest count most), times ``weights : (N,)`` when given (the counts of
+    :func:`aggregate`'s centroids), and a weighted quadratic height field in their PCA frame.
+    Needs 6 <= k <= N."""
+    pts = as_points(points).astype(np.float64)
+    surf = as_points(surface, "surface")
+    tree = cKDTree(surf) if tree is None else tree
+    parts = []
+    for lo in range(0, len(pts), _CHUNK):
+        dist, idx = tree.query(pts[lo : lo + _CHUNK], k=k, workers=workers)
+        h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
+        w = np.exp(-(dist**2) / h2)
+        if weights is not None:
+            w = w * weights[idx]
+        centroid, tangents, normal, coef, _ = _fit(surf[idx], w)
+        parts.append((centroid, tangents, normal, coef, dist[:, -1]))
+    if not parts:
+        empty = [np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 6))]
+        return Fits(*empty, np.zeros(0))
+    return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(5)))
+
+
 def project(
     points: np.ndarray,
     surface: np.ndarray,
@@ -129,15 +212,10 @@ def project(
     weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Copy ``(M, 3) float64`` of ``points : (M, 3)`` moved onto local fits of ``surface :
-    (N, 3)``: for each point, the ``k`` surface points nearest it, Gaussian weights
-    exp(−d²/h²) with h the distance to the k-th of them (so the nearest count most), a
-    weighted quadratic height field in their PCA frame, and the point moved along the fit's
-    normal onto it (its tangential coordinates kept); a move longer than h goes to the fit's
-    plane instead, and a point whose plane is farther than h stays. ``weights : (N,)``
-    (> 0), when given, multiply the Gaussian ones (the counts of :func:`aggregate`'s
-    centroids). Repeated ``iterations`` times, each from the moved points (a point far off
-    the surface first gets a support on the nearest side, then a centred one).
-    Deterministic."""
+    (N, 3)`` over ``k`` points each (:func:`fit_at`, :meth:`Fits.apply`). ``weights : (N,)``
+    (> 0), when given, weight the surface points. Repeated ``iterations`` times, each from
+    the moved points (a point far off the surface first gets a support on the nearest side,
+    then a centred one). Deterministic."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     if weights is not None:
@@ -152,88 +230,96 @@ def project(
     tree = cKDTree(surf)
     out = pts.copy()
     for _ in range(iterations):
-        for lo in range(0, len(out), _CHUNK):
-            q = out[lo : lo + _CHUNK]
-            dist, idx = tree.query(q, k=k, workers=workers)
-            h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
-            w = np.exp(-(dist**2) / h2)
-            if weights is not None:
-                w = w * weights[idx]
-            centroid, tangents, normal, coef, _ = _fit(surf[idx], w)
-            rel = q - centroid
-            u = (rel * tangents[:, 0]).sum(axis=1)
-            v = (rel * tangents[:, 1]).sum(axis=1)
-            basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
-            height = (basis * coef).sum(axis=1)
-            foot = centroid + u[:, None] * tangents[:, 0] + v[:, None] * tangents[:, 1]
-            moved = foot + height[:, None] * normal
-            # a quadratic extrapolated past its support (a point beside a thin part, all
-            # its neighbours on one side) can fly off: such a point goes to the fit's plane,
-            # or stays where it is if even that is farther than the support's radius
-            reach = dist[:, -1]
-            far = np.linalg.norm(moved - q, axis=1) > reach
-            moved[far] = foot[far]
-            stay = far & (np.linalg.norm(foot - q, axis=1) > reach)
-            moved[stay] = q[stay]
-            out[lo : lo + _CHUNK] = moved
+        out = fit_at(out, surf, k, workers, weights, tree).apply(out)
     return out
 
 
 def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
-    the radius of the estimate's fits) is under 0.08, a clean surface sampled finely, then
+    the radius of the estimate's fits) is under 0.03, a clean surface sampled finely, then
     15 more points per 0.01 of σ / r, up to ``most``: the fit's variance falls as 1 / k, its
     bias on curved parts grows with the support."""
     if noise.radius <= 0:
         return least
     ratio = noise.sigma / noise.radius
-    return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.08)))))
+    return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.03)))))
+
+
+def fit_support(
+    points: np.ndarray, surface: np.ndarray, k: int, radius: float, workers: int = -1
+) -> Fits:
+    """:func:`fit_at` over ``k`` input points; above 64, the fits are made to
+    :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
+    neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
+    k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
+    whatever k."""
+    surf = as_points(surface, "surface")
+    if k <= 64 or radius <= 0:
+        return fit_at(points, surf, min(int(k), len(surf)), workers)
+    per_cell = k / 64.0
+    cell = radius * math.sqrt(per_cell * math.pi / 32.0)
+    centres, counts = aggregate(surf, cell)
+    if counts.mean() < 0.8 * per_cell:  # on a surface the count grows as cell²: one correction
+        centres, counts = aggregate(surf, cell * math.sqrt(per_cell / counts.mean()))
+    kk = int(min(len(centres), max(32, round(k / counts.mean()))))
+    return fit_at(points, centres, kk, workers, weights=counts)
 
 
 def project_support(
     points: np.ndarray, surface: np.ndarray, k: int, radius: float, workers: int = -1
 ) -> np.ndarray:
-    """:func:`project` onto fits over ``k`` input points; above 64, the fits are made to
-    :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
-    neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
-    k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
-    whatever k."""
-    if k <= 64 or radius <= 0:
-        return project(points, surface, k, workers=workers)
-    per_cell = k / 64.0
-    cell = radius * math.sqrt(per_cell * math.pi / 32.0)
-    centres, counts = aggregate(surface, cell)
-    if counts.mean() < 0.8 * per_cell:  # on a surface the count grows as cell²: one correction
-        centres, counts = aggregate(surface, cell * math.sqrt(per_cell / counts.mean()))
-    kk = int(min(len(centres), max(32, round(k / counts.mean()))))
-    return project(points, centres, kk, workers=workers, weights=counts)
+    """``points`` moved onto :func:`fit_support`'s fits."""
+    pts = as_points(points).astype(np.float64)
+    if min(int(k), len(surface)) < 6:
+        return pts.copy()
+    return fit_support(pts, surface, k, radius, workers).apply(pts)
 
 
 def project_auto(
-    points: np.ndarray, surface: np.ndarray, seed: int = 0, workers: int = -1
-) -> tuple[np.ndarray, dict]:
+    points: np.ndarray,
+    surface: np.ndarray,
+    seed: int = 0,
+    workers: int = -1,
+    with_fits: bool = False,
+):
     """:func:`project_support` with ``k`` from :func:`support_size` of
-    :func:`estimate_noise` of the ``surface``, guarded: where the large fit lands farther
-    than the noise σ from a fit over ``GUARD_K`` points (a thin part, a crease: the large
-    support straddles it), the small fit's point is taken. Returns the moved points and the
-    parameters used (the noise estimate, k, the share guarded, the median move)."""
-    noise = estimate_noise(surface, seed=seed)
+    :func:`estimate_noise` of the ``surface``, guarded: each point is also projected onto a
+    fit over k / GUARD_DIVISOR points (at least ``GUARD_K``), and where the two land farther
+    apart than the bulk of the cloud's points do (beyond the median gap plus
+    ``GUARD_SPREAD`` robust deviations: a thin part, a crease, where the large support
+    straddles the surface), the smaller fit is taken. On noisy input the gap of every point
+    is about the small fit's own noise, so only the outliers of that distribution are
+    refused. Returns the moved points ``(M, 3)`` and the parameters used (the noise
+    estimate, k, the share guarded, the median move), and with ``with_fits`` the
+    :class:`Fits` each point landed on as a third value."""
+    pts = as_points(points).astype(np.float64)
+    surf = as_points(surface, "surface")
+    noise = estimate_noise(surf, seed=seed)
     k = support_size(noise)
-    out = project_support(points, surface, k, noise.radius, workers=workers)
+    if min(k, len(surf)) < 6 or len(pts) == 0:
+        raise ValueError("projection needs at least 6 surface points and 1 point")
+    fits = fit_support(pts, surf, k, noise.radius, workers)
+    out = fits.apply(pts)
+    guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     guarded = 0.0
-    if k > GUARD_K:
-        small = project(points, surface, GUARD_K, workers=workers)
-        refused = np.linalg.norm(out - small, axis=1) > noise.sigma
-        out[refused] = small[refused]
-        guarded = float(refused.mean()) if len(refused) else 0.0
-    shift = np.linalg.norm(out - as_points(points), axis=1)
+    if k > guard_k:
+        small = fit_support(pts, surf, guard_k, noise.radius, workers)
+        near = small.apply(pts)
+        gap = np.linalg.norm(out - near, axis=1)
+        median = float(np.median(gap))
+        spread = 1.4826 * float(np.median(np.abs(gap - median)))
+        refused = gap > median + GUARD_SPREAD * spread
+        out[refused] = near[refused]
+        fits = fits.where(refused, small)
+        guarded = float(refused.mean())
+    shift = np.linalg.norm(out - pts, axis=1)
     meta = {
         **noise.as_dict(),
         "k": k,
-        "guard_k": GUARD_K,
+        "guard_k": guard_k,
         "guarded": guarded,
-        "median_shift": float(np.median(shift)) if len(shift) else 0.0,
+        "median_shift": float(np.median(shift)),
     }
     if not np.isfinite(out).all():
         raise RuntimeError("projection produced non-finite points")
-    return out, meta
+    return (out, meta, fits) if with_fits else (out, meta)

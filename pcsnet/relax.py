@@ -71,6 +71,7 @@ def relax(
     scale: np.ndarray | None = None,
     max_shift: float = 1.0,
     workers: int = 0,
+    surfaces: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Relaxed copy ``(M, 3) float64`` of ``points : (M, 3)``.
 
@@ -80,8 +81,11 @@ def relax(
     end from its start, in median spacings. ``scale : (M,)`` (> 0), when given, is
     the wanted relative spacing of each point (adaptive mode): distances are measured in
     units of it, so dense regions stay dense. ``workers``: threads for the iterations (0: one
-    per core); the result does not depend on it. Deterministic; ``iterations = 0`` returns a
-    copy.
+    per core); the result does not depend on it. ``surfaces``: (centroid ``(M, 3)``,
+    tangents ``(M, 2, 3)``, normal ``(M, 3)``, coefficients ``(M, 6)``), one height field
+    per point that it is kept on instead of the fit to its ``surface_k`` neighbours in the
+    cloud (:class:`pcsnet.project.Fits` of the input: the points stay on the input's
+    surface). Deterministic; ``iterations = 0`` returns a copy.
     """
     base = as_points(points).astype(np.float64)
     m = len(base)
@@ -95,11 +99,23 @@ def relax(
     lanes = max(1, min(workers or os.cpu_count() or 1, m // _MIN_ROWS_PER_LANE))
     with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-relax") as pool:
         return _relax(
-            base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes
+            base,
+            iterations,
+            step,
+            neighbours,
+            surface_k,
+            scale,
+            s,
+            max_shift,
+            pool,
+            lanes,
+            surfaces,
         )
 
 
-def _relax(base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes):
+def _relax(
+    base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes, surfaces
+):
     """The body of :func:`relax`, its row blocks run by ``lanes`` threads of ``pool``."""
     m = len(base)
 
@@ -107,18 +123,23 @@ def _relax(base, iterations, step, neighbours, surface_k, scale, s, max_shift, p
         return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
 
     tree = cKDTree(base)
-    # fitted in chunks, one per lane at least: the (chunk, k, 6) design matrices stay
-    # ~100 MB at any cloud size
-    size = min(_CHUNK, -(-m // lanes))
-    parts = run(
-        lambda lo: _local_surfaces(
-            base, tree, base[lo : lo + size], surface_k, 1 if lanes > 1 else -1
-        ),
-        range(0, m, size),
-    )
-    centroid, tangents, normal, coef = (
-        np.concatenate([part[i] for part in parts]) for i in range(4)
-    )
+    if surfaces is not None:
+        centroid, tangents, normal, coef = (np.asarray(a, dtype=np.float64) for a in surfaces)
+        if centroid.shape != (m, 3) or tangents.shape != (m, 2, 3) or coef.shape != (m, 6):
+            raise ValueError(f"surfaces must hold one height field per point ({m})")
+    else:
+        # fitted in chunks, one per lane at least: the (chunk, k, 6) design matrices stay
+        # ~100 MB at any cloud size
+        size = min(_CHUNK, -(-m // lanes))
+        parts = run(
+            lambda lo: _local_surfaces(
+                base, tree, base[lo : lo + size], surface_k, 1 if lanes > 1 else -1
+            ),
+            range(0, m, size),
+        )
+        centroid, tangents, normal, coef = (
+            np.concatenate([part[i] for part in parts]) for i in range(4)
+        )
     # the loop works on coordinate rows (3, M) and (M, k) tables: numpy is several times
     # faster on them than on (M, k, 3) arrays with a trailing axis of 3
     # no point ends more than max_shift spacings from its start, so its neighbours stay

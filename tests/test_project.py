@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from pcsnet import project as pj
 from pcsnet.sampling import sample_surface
+from pcsnet.relax import relax
 
 
 def _sphere(n: int, seed: int) -> np.ndarray:
@@ -169,3 +170,48 @@ def test_network_path_projects_before_the_relaxation():
     assert "project" in on.meta and "project" not in off.meta
     assert list(on.timings).index("project") < list(on.timings).index("relax")
     assert _radial(on.points).mean() < _radial(off.points).mean()
+
+
+def test_guard_refuses_only_the_outliers_on_noisy_input():
+    # a noisy plane: the large and the small fit differ by the small one's noise everywhere;
+    # a guard with a fixed threshold at the noise level refused a third of such points, the
+    # robust one refuses the tail of the gaps only, and the large fits keep their accuracy
+    rng = np.random.default_rng(21)
+    plane = np.column_stack([rng.uniform(0, 1, (80000, 2)), np.zeros(80000)])
+    noisy = plane + rng.normal(0, 0.01, plane.shape)
+    q = noisy[:4000]
+    out, meta = pj.project_auto(q, noisy)
+    assert meta["k"] > meta["guard_k"] and meta["guarded"] < 0.05
+    small = pj.project(q, noisy, meta["guard_k"])
+    inner = (q[:, :2] > 0.1).all(1) & (q[:, :2] < 0.9).all(1)
+    assert np.abs(out[inner, 2]).mean() < 0.7 * np.abs(small[inner, 2]).mean()
+
+
+def test_relaxation_keeps_points_on_the_projection_fits():
+    # a clean torus: the relaxation's own surface (fits to 12 output points, a coarse
+    # sample) cuts its tight curvature; kept on the input's fits the points stay on it
+    torus = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.3, major_sections=192, minor_sections=96
+    )
+    surf, _ = sample_surface(torus.vertices, torus.faces, 15000, seed=22)
+    q, _ = sample_surface(torus.vertices, torus.faces, 1500, seed=23)
+    q = q + np.random.default_rng(24).normal(0, 0.01, q.shape)
+    out, _, fits = pj.project_auto(q, surf, with_fits=True)
+    on_fits = relax(out, iterations=20, surfaces=fits.surfaces())
+    on_cloud = relax(out, iterations=20)
+    err = [_off_torus(x) for x in (out, on_fits, on_cloud)]
+    assert err[1] < 2.5 * err[0] and err[1] < 0.75 * err[2]
+    # the spacing is evened as much either way
+    cv = [float(np.std(d) / np.mean(d)) for d in (_nn(on_fits), _nn(on_cloud), _nn(out))]
+    assert cv[0] < 0.8 * cv[2] and cv[0] < 1.1 * cv[1]
+    with pytest.raises(ValueError, match="surfaces"):
+        relax(out[:-1], iterations=2, surfaces=fits.surfaces())
+
+
+def _off_torus(points, major=1.0, tube=0.3):
+    ring = np.hypot(points[:, 0], points[:, 1]) - major
+    return float(np.abs(np.hypot(ring, points[:, 2]) - tube).mean())
+
+
+def _nn(points):
+    return cKDTree(points).query(points, k=2)[0][:, 1]

@@ -1,0 +1,157 @@
+"""Projection/relaxation orderings on the network's merged output, on val meshes.
+
+    .venv/bin/python experiments/stages/variants.py --meshes fish giraffe --noise 0 0.01 0.02
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from pcsnet.bench import manifest_meshes  # noqa: E402
+from pcsnet.io import read_mesh  # noqa: E402
+from pcsnet.mesh import reconstruct  # noqa: E402
+from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
+from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
+from pcsnet.project import project_auto  # noqa: E402
+from pcsnet.relax import relax  # noqa: E402
+from pcsnet.sampling import sample_surface  # noqa: E402
+from pcsnet.sampling import unit_sphere_frame  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+CACHE = Path("/tmp/stage-cache")
+
+
+def network_output(name, fi, cloud, noise, m):
+    CACHE.mkdir(exist_ok=True)
+    f = CACHE / f"{name}-{noise:g}.npy"
+    if f.exists():
+        return np.load(f)
+    r = simplify(cloud, SimplifyParams(points=m, project="none", relax=0))
+    np.save(f, r.points)
+    return r.points
+
+
+VARIANTS = {}
+
+
+def variant(fn):
+    VARIANTS[fn.__name__] = fn
+    return fn
+
+
+@variant
+def jetwlop(q, cloud):
+    from pcsnet.baselines import jetwlop as run
+
+    key = CACHE / f"jetwlop-{hashlib.sha1(cloud.tobytes()).hexdigest()[:12]}.npy"
+    if key.exists():
+        return np.load(key)
+    out = run(cloud, len(q))
+    np.save(key, out)
+    return out
+
+
+@variant
+def net(q, cloud):
+    return q
+
+
+@variant
+def proj_relax(q, cloud):
+    return relax(project_auto(q, cloud)[0], iterations=30)
+
+
+@variant
+def proj_relax_proj(q, cloud):
+    return project_auto(relax(project_auto(q, cloud)[0], iterations=30), cloud)[0]
+
+
+@variant
+def relax_proj(q, cloud):
+    return project_auto(relax(q, iterations=30), cloud)[0]
+
+
+def pg(q, cloud):
+    return project_auto(q, cloud)[0]
+
+
+@variant
+def pgfit_relax(q, cloud):
+    out, _, fits = project_auto(q, cloud, with_fits=True)
+    return relax(out, iterations=30, surfaces=fits.surfaces())
+
+
+@variant
+def pgfit_relax_pg(q, cloud):
+    out, _, fits = project_auto(q, cloud, with_fits=True)
+    return pg(relax(out, iterations=30, surfaces=fits.surfaces()), cloud)
+
+
+@variant
+def pg_only(q, cloud):
+    return pg(q, cloud)
+
+
+@variant
+def pg_relax(q, cloud):
+    return relax(pg(q, cloud), iterations=30)
+
+
+@variant
+def pg_relax_pg(q, cloud):
+    return pg(relax(pg(q, cloud), iterations=30), cloud)
+
+
+@variant
+def pg_relax10(q, cloud):
+    return relax(pg(q, cloud), iterations=10)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--meshes", nargs="+")
+    ap.add_argument("--noise", nargs="+", type=float, default=[0.0, 0.01, 0.02])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    ap.add_argument("--mesh", action="store_true")
+    ap.add_argument("--out", default="/tmp/stage-variants.json")
+    a = ap.parse_args()
+    files = manifest_meshes(DATA, "val")
+    rows = []
+    for fi, f in enumerate(files):
+        if a.meshes and not any(s in f.stem for s in a.meshes):
+            continue
+        v, fc = read_mesh(f)
+        v = unit_sphere_frame(v).forward(v)
+        clean, _ = sample_surface(v, fc, 150_000, seed=fi)
+        for noise in a.noise:
+            rng = np.random.default_rng(1000 + fi)
+            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+            q = network_output(f.stem, fi, cloud, noise, 15000)
+            for name in a.variants:
+                t = time.perf_counter()
+                out = VARIANTS[name](q, cloud)
+                dt = time.perf_counter() - t
+                row = {"mesh": f.stem, "noise": noise, "variant": name, "s": round(dt, 2)}
+                row["p2f"] = float(point_to_face(out, v, fc))
+                if a.mesh:
+                    mr = reconstruct(out)
+                    ev = evaluate(out, mr.vertices, mr.faces, v, fc)
+                    for k in ("chamfer", "hausdorff", "G", "pct_under_30", "components", "holes"):
+                        row[k] = ev[k]
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    Path(a.out).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
