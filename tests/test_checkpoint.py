@@ -80,6 +80,15 @@ def test_version_0_fields_left_out_are_written_out():
     assert saliency["config"]["head"] == asdict(HeadConfig())
 
 
+def test_version_1_loses_the_unused_saliency_head():
+    state = {"format": 1, "model_config": {"n": 64, "saliency_head": False}}
+    state["config"] = {"model": {"n": 64, "saliency_head": False}}
+    out = migrate(state)
+    assert out["model_config"] == {"n": 64} and out["config"]["model"] == {"n": 64}
+    with pytest.raises(ValueError, match="saliency head"):
+        migrate({"format": 1, "model_config": {"n": 64, "saliency_head": True}})
+
+
 def test_the_current_format_reads_back_as_written(tmp_path):
     for cfg in (Config(), SaliencyConfig()):
         state = {"model": {}, "model_config": asdict(cfg.model), "config": cfg.to_dict()}

@@ -151,7 +151,8 @@ def test_shipped_model_matches_shipped_weights(shipped):
         net, _ = load_checkpoint(weights)
         # every field the graph records is the weights' (a graph exported before every
         # field was written out records those that differed from their default)
-        assert {**asdict(net.cfg), **props["model_config"]} == asdict(net.cfg)
+        own = asdict(net.cfg)
+        assert {k: props["model_config"].get(k, v) for k, v in own.items()} == own
         for patches in (real_patches(net.cfg.n, 8), random_patches(net.cfg.n, 4)):
             report = shipped_parity(model, net, props, patches)
             report.check()

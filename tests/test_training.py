@@ -19,8 +19,6 @@ def test_shapes_of_every_module():
     assert q.shape == (3, 8, 3) and r.shape == (3, 8, 3) and s.shape == (3, 8, 64)
     assert net.f(x).shape == (3, 64, net.f.out_channels)
     torch.testing.assert_close(s.sum(-1), torch.ones(3, 8))
-    sal = PCSNet(ModelConfig(**{**asdict(TINY), "saliency_head": True}))
-    assert sal.predict_saliency(x).shape == (3, 64)
 
 
 def test_tsoftmax_limit_gives_one_hot_rows_and_subset():

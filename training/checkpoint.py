@@ -11,6 +11,9 @@ Versions:
 - 0 (no ``format`` entry): the configs leave out the fields added after the first uniform
   model (:data:`V0_LEFT_OUT`) wherever they held their default then.
 - 1: every field of every config section is written.
+- 2: the model config has no ``saliency_head`` (a saliency regressor on the PCS-Net
+  features that no model used; the saliency network is its own model,
+  :class:`training.saliency_train.SaliencyNet`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-FORMAT = 1
+FORMAT = 2
 
 # What a version-0 checkpoint left out of each config section, and the value it meant
 V0_LEFT_OUT: dict[str, dict] = {
@@ -70,8 +73,19 @@ def _v0_to_v1(state: dict) -> dict:
     return state
 
 
+def _v1_to_v2(state: dict) -> dict:
+    """Drop ``saliency_head`` from the model config (in ``model_config`` and in ``config``'s
+    model section); ValueError for a model that has the head, which this code no longer
+    builds."""
+    config = state.get("config") or {}
+    for model_cfg in (state.get("model_config"), config.get("model")):
+        if model_cfg is not None and model_cfg.pop("saliency_head", False):
+            raise ValueError("checkpoint has a saliency head (model.saliency_head): not built now")
+    return state
+
+
 # MIGRATIONS[v] brings a version-v checkpoint to version v + 1
-MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1]
+MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1, _v1_to_v2]
 assert len(MIGRATIONS) == FORMAT
 
 

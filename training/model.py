@@ -27,7 +27,6 @@ class ModelConfig:
     blocks: int = 2  # dense blocks
     compress: int = 48  # width of the compression layer between blocks
     head: int = 256  # hidden width of the score head
-    saliency_head: bool = False  # adds the saliency regressor (adaptive mode)
     # inputs in each patch's principal frame (normal along z; pcsnet.patches.canonical_rotations)
     canonical: bool = False
     # one kNN search per extractor (on the first block's input), reused by every block: the
@@ -495,7 +494,6 @@ class PCSNet(nn.Module):
         c = self.f.out_channels
         self.score = mlp([2 * c, cfg.head, cfg.m])
         self.offset = mlp([2 * c, 128, 128, 64, 3])
-        self.saliency = mlp([c, 128, 128, 64, 1]) if cfg.saliency_head else None
         self.refine = nn.ModuleList(
             RefineStep(
                 2 * c,
@@ -550,12 +548,6 @@ class PCSNet(nn.Module):
         for step in self.refine:
             q = step(q, fused, pts, frame)
         return q, q0, r, s
-
-    def predict_saliency(self, pts: torch.Tensor) -> torch.Tensor:
-        """Saliency regressor (paper Fig. 6): ``(B, n, 3) → (B, n)``."""
-        if self.saliency is None:
-            raise RuntimeError("this model has no saliency head")
-        return self.saliency(self.f(pts)).squeeze(-1)
 
 
 def temperature(fraction: float, start: float = 1.0, end: float = 0.1) -> float:
