@@ -32,6 +32,7 @@ from pcsnet.options import (
     choices,
 )
 from pcsnet.patches import (
+    PatchFrame,
     extract_patches,
     fps_seeds,
     lloyd_seeds,
@@ -39,6 +40,7 @@ from pcsnet.patches import (
     voronoi_assign_weighted,
 )
 from pcsnet.sampling import (
+    SphereFrame,
     as_points,
     dedupe,
     eliminate,
@@ -48,6 +50,7 @@ from pcsnet.sampling import (
 )
 
 if TYPE_CHECKING:
+    from pcsnet.project import Fits
     from pcsnet.simplifier import Simplifier
 
 Progress = Callable[[str, float], None]
@@ -176,6 +179,29 @@ class Result:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class StageRecord:
+    """What one stage reports: its name (the key in ``Result.timings``), its seconds and the
+    entries it adds to ``Result.meta``. Stages return one; only :func:`simplify` writes them
+    into the result, in the order the stages ran."""
+
+    name: str
+    seconds: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Patches:
+    """The patch stage's output: ``seeds : (K,) int64`` indices into the unit cloud, their
+    Poisson-disk ``radii : (K,)`` (adaptive mode; None in uniform mode), the network inputs
+    ``batch : (K, n, 3) float32`` and each patch's frame."""
+
+    seeds: np.ndarray
+    radii: np.ndarray | None
+    batch: np.ndarray
+    frames: list[PatchFrame]
+
+
 def _noop(stage: str, fraction: float) -> None:
     return None
 
@@ -199,7 +225,6 @@ def simplify(
         simplifier = DEFAULT
     report = progress or _noop
     params.check()
-    timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts = as_points(points)
     if not np.isfinite(pts).all():
@@ -212,7 +237,7 @@ def simplify(
     m_target = params.target(len(pts))
     frame = unit_sphere_frame(pts)
     unit = frame.forward(pts)
-    timings["validate"] = time.perf_counter() - t0
+    timings: dict[str, float] = {"validate": time.perf_counter() - t0}
     meta: dict[str, Any] = {
         "method": params.method,
         "mode": params.mode,
@@ -221,64 +246,133 @@ def simplify(
         "output_points": m_target,
         "seed": params.seed,
     }
+
+    def record(stage: StageRecord) -> None:
+        timings[stage.name] = stage.seconds
+        meta.update(stage.meta)
+
     # stages are reported in the order of pcsnet.options.STAGES
     if params.method == "pcsnet":
-        out = _network(unit, m_target, params, report, timings, meta, simplifier)
+        out, stages, run_meta = _network(unit, m_target, params, report, simplifier)
+        for stage in stages:
+            record(stage)
+        meta.update(run_meta)
     else:
-        from pcsnet.baselines import BASELINES
-
-        t = time.perf_counter()
         report("simplify", 0.0)
-        out = np.asarray(BASELINES[params.method](unit, m_target, params.seed), dtype=np.float64)
-        timings["simplify"] = time.perf_counter() - t
-    if params.method != "pcsnet" and params.project == "jet":  # the network's runs in _network
-        report("project", 0.0)
-        out = _project(out, unit, params, timings, meta)[0]
+        out, stage = _baseline(unit, m_target, params)
+        record(stage)
+        if params.project == "jet":  # the network's runs in _network
+            report("project", 0.0)
+            out, _, stage = _project(out, unit, params)
+            record(stage)
     if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
         raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
     result = Result(points=frame.inverse(out), timings=timings, meta=meta)
     if params.mesh:
-        from pcsnet.mesh import reconstruct
-
         report("mesh", 0.0)
-        t = time.perf_counter()
-        # meshed in a frame set by the bulk of the points (median centre, 95th-percentile
-        # extent): a far outlier would otherwise squeeze the body to a speck that the mesher
-        # cannot resolve in float64
-        centre = np.median(out, axis=0)
-        extent = float(np.percentile(np.linalg.norm(out - centre, axis=1), 95))
-        if not extent > 0:
-            extent = 1.0
-        mesh = reconstruct((out - centre) / extent, method=params.mesher, seed=params.seed)
-        vertices = mesh.vertices * extent + centre
-        if mesh.method in ("co3ne", "bpa"):  # their first M vertices are the points, exactly
-            vertices[: len(out)] = out
-        timings["mesh"] = time.perf_counter() - t
-        if len(mesh.faces) == 0:
-            raise MeshError(
-                f"no triangle could be built on the {m_target} output points (they may be "
-                "collinear, coplanar in a line, or too scattered); ask for points only"
-            )
-        result.mesh_vertices = frame.inverse(vertices)
-        result.faces = np.asarray(mesh.faces, dtype=np.int64)
-        meta["mesh"] = {"method": mesh.method, "faces": int(len(mesh.faces)), **mesh.params}
-        # mesh params are in the meshing frame; record the radius in input units too
-        if mesh.params.get("radius") is not None:
-            meta["mesh"]["radius_input_units"] = float(mesh.params["radius"]) * extent * frame.scale
+        result.mesh_vertices, result.faces, stage = _mesh(out, frame, m_target, params)
+        record(stage)
     timings["total"] = time.perf_counter() - t0
     report("done", 1.0)
     return result
 
 
-def _project(out: np.ndarray, unit: np.ndarray, params: SimplifyParams, timings: dict, meta: dict):
+def _baseline(
+    unit: np.ndarray, m_target: int, params: SimplifyParams
+) -> tuple[np.ndarray, StageRecord]:
+    """A baseline method (pcsnet.baselines) on the unit-sphere cloud: its ``(M, 3) float64``
+    points and the "simplify" stage's record."""
+    from pcsnet.baselines import BASELINES
+
+    t = time.perf_counter()
+    out = np.asarray(BASELINES[params.method](unit, m_target, params.seed), dtype=np.float64)
+    return out, StageRecord("simplify", time.perf_counter() - t)
+
+
+def _project(
+    out: np.ndarray, unit: np.ndarray, params: SimplifyParams
+) -> tuple[np.ndarray, Fits, StageRecord]:
     """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame: the moved
-    points and the :class:`pcsnet.project.Fits` they landed on."""
+    points, the :class:`pcsnet.project.Fits` they landed on and the stage's record (its
+    parameters under ``meta["project"]``)."""
     from pcsnet.project import project_auto
 
     t = time.perf_counter()
-    out, meta["project"], fits = project_auto(out, unit, seed=params.seed, with_fits=True)
-    timings["project"] = time.perf_counter() - t
-    return out, fits
+    out, info, fits = project_auto(out, unit, seed=params.seed, with_fits=True)
+    return out, fits, StageRecord("project", time.perf_counter() - t, {"project": info})
+
+
+def _mesh(
+    out: np.ndarray, frame: SphereFrame, m_target: int, params: SimplifyParams
+) -> tuple[np.ndarray, np.ndarray, StageRecord]:
+    """Mesh ``out : (M, 3)`` (unit-sphere frame): the vertices in the input frame, the faces
+    ``(F, 3) int64`` and the stage's record (the mesher's parameters under ``meta["mesh"]``).
+    MeshError when no triangle can be built."""
+    from pcsnet.mesh import reconstruct
+
+    t = time.perf_counter()
+    # meshed in a frame set by the bulk of the points (median centre, 95th-percentile
+    # extent): a far outlier would otherwise squeeze the body to a speck that the mesher
+    # cannot resolve in float64
+    centre = np.median(out, axis=0)
+    extent = float(np.percentile(np.linalg.norm(out - centre, axis=1), 95))
+    if not extent > 0:
+        extent = 1.0
+    mesh = reconstruct((out - centre) / extent, method=params.mesher, seed=params.seed)
+    vertices = mesh.vertices * extent + centre
+    if mesh.method in ("co3ne", "bpa"):  # their first M vertices are the points, exactly
+        vertices[: len(out)] = out
+    seconds = time.perf_counter() - t
+    if len(mesh.faces) == 0:
+        raise MeshError(
+            f"no triangle could be built on the {m_target} output points (they may be "
+            "collinear, coplanar in a line, or too scattered); ask for points only"
+        )
+    info = {"method": mesh.method, "faces": int(len(mesh.faces)), **mesh.params}
+    # mesh params are in the meshing frame; record the radius in input units too
+    if mesh.params.get("radius") is not None:
+        info["radius_input_units"] = float(mesh.params["radius"]) * extent * frame.scale
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    return frame.inverse(vertices), faces, StageRecord("mesh", seconds, {"mesh": info})
+
+
+def _saliency(
+    unit: np.ndarray, params: SimplifyParams, simplifier: Simplifier
+) -> tuple[np.ndarray, StageRecord]:
+    """Adaptive mode's saliency ŝ ``(N,)`` of the unit cloud (``params.saliency`` picks the
+    source) and the stage's record (source, mean and max under ``meta["saliency"]``)."""
+    t = time.perf_counter()
+    if params.saliency == "network":
+        net = simplifier.saliency_model(params.saliency_model, params.threads)
+        sal = net.predict(unit, params.seed)
+    else:
+        from pcsnet.saliency import coarse_saliency
+
+        sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed)
+    seconds = time.perf_counter() - t
+    info = {"source": params.saliency, "mean": float(sal.mean()), "max": float(sal.max())}
+    return sal, StageRecord("saliency", seconds, {"saliency": info})
+
+
+def _patch(
+    unit: np.ndarray, k: int, n: int, params: SimplifyParams, sal: np.ndarray | None
+) -> tuple[Patches, StageRecord]:
+    """Cut the unit cloud into about k patches of n points: Poisson-disk seeds and weighted
+    cells from the saliency ``sal`` (adaptive mode), or FPS seeds moved by Lloyd steps and
+    their Voronoi cells (uniform mode, ``sal`` None)."""
+    t = time.perf_counter()
+    radii = None
+    if sal is not None:
+        from pcsnet.adaptive import adaptive_cells, adaptive_seeds
+
+        seeds, radii = adaptive_seeds(unit, sal, k, params.seed)
+        labels = adaptive_cells(unit, unit[seeds], radii)
+    else:
+        seeds = lloyd_seeds(unit, fps_seeds(unit, k, params.seed), params.lloyd, params.seed)
+        labels = voronoi_assign(unit, unit[seeds])
+    batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
+    patches = Patches(seeds=seeds, radii=radii, batch=batch, frames=frames)
+    return patches, StageRecord("patch", time.perf_counter() - t)
 
 
 def _network(
@@ -286,49 +380,28 @@ def _network(
     m_target: int,
     params: SimplifyParams,
     report: Progress,
-    timings: dict[str, float],
-    meta: dict[str, Any],
     simplifier: Simplifier,
-) -> np.ndarray:
-    """PCS-Net path in the unit-sphere frame; returns exactly ``m_target`` points."""
+) -> tuple[np.ndarray, list[StageRecord], dict[str, Any]]:
+    """PCS-Net path in the unit-sphere frame: exactly ``m_target`` points, the records of its
+    stages in the order they ran, and the run's description (patches, model, merge counts)
+    for ``Result.meta``."""
     from pcsnet.runtime import run_lanes
 
+    stages: list[StageRecord] = []
     # inference lanes: one single-threaded onnxruntime run per core at a time
     lanes = params.threads or os.cpu_count() or 1
     model = simplifier.model_for(params.mode, params.model)
     n, m = model.n, model.m
     k = min(math.ceil(params.oversampling() * m_target / m), len(unit))
-    radii = None
+    sal = None
     if params.mode == "adaptive":
-        from pcsnet.adaptive import adaptive_cells, adaptive_seeds
-
-        t = time.perf_counter()
         report("saliency", 0.0)
-        if params.saliency == "network":
-            net = simplifier.saliency_model(params.saliency_model, params.threads)
-            sal = net.predict(unit, params.seed)
-        else:
-            from pcsnet.saliency import coarse_saliency
-
-            sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed)
-        timings["saliency"] = time.perf_counter() - t
-        report("patch", 0.0)
-        t = time.perf_counter()
-        seeds, radii = adaptive_seeds(unit, sal, k, params.seed)
-        k = len(seeds)
-        labels = adaptive_cells(unit, unit[seeds], radii)
-        meta["saliency"] = {
-            "source": params.saliency,
-            "mean": float(sal.mean()),
-            "max": float(sal.max()),
-        }
-    else:
-        report("patch", 0.0)
-        t = time.perf_counter()
-        seeds = lloyd_seeds(unit, fps_seeds(unit, k, params.seed), params.lloyd, params.seed)
-        labels = voronoi_assign(unit, unit[seeds])
-    batch, frames, _ = extract_patches(unit, unit[seeds], labels, n, params.seed)
-    timings["patch"] = time.perf_counter() - t
+        sal, stage = _saliency(unit, params, simplifier)
+        stages.append(stage)
+    report("patch", 0.0)
+    patches, stage = _patch(unit, k, n, params, sal)
+    stages.append(stage)
+    seeds, radii, k = patches.seeds, patches.radii, len(patches.seeds)
     t = time.perf_counter()
     refinable = "resampled" in model.outputs
     refined = (
@@ -340,54 +413,67 @@ def _network(
         output = "sampled"
     else:
         output = "simplified" if refined or not refinable else "resampled"
+    batch = patches.batch
     q = run_lanes(model, batch, lanes, output, lambda f: report("infer", f)).astype(np.float64)
-    timings["infer"] = time.perf_counter() - t
+    stages.append(StageRecord("infer", time.perf_counter() - t))
     t = time.perf_counter()
-    scale = np.array([f.scale for f in frames])[:, None, None]
-    center = np.stack([f.center for f in frames])[:, None, :]
+    scale = np.array([f.scale for f in patches.frames])[:, None, None]
+    center = np.stack([f.center for f in patches.frames])[:, None, :]
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
-    timings["merge"] = time.perf_counter() - t
+    stages.append(StageRecord("merge", time.perf_counter() - t))
     fits = None
     if params.project in ("auto", "jet"):
         # before the relaxation, which then keeps every point on the fit it was projected
         # onto: the points stay on the input's surface while their spacing is evened out
         report("project", 0.0)
-        merged, fits = _project(merged, unit, params, timings, meta)
+        merged, fits, stage = _project(merged, unit, params)
+        stages.append(stage)
     if params.relax:
-        from pcsnet.relax import relax
-
         report("relax", 0.0)
-        t = time.perf_counter()
-        scale = None
-        if radii is not None:  # adaptive: keep each patch's wanted spacing
-            cell = voronoi_assign_weighted(merged, unit[seeds], radii)
-            scale = radii[cell] / float(np.median(radii))
-        surfaces = fits.surfaces() if fits is not None else None
-        merged = relax(
-            merged, iterations=params.relax, scale=scale, workers=params.threads, surfaces=surfaces
-        )
-        timings["relax"] = time.perf_counter() - t
-    meta.update(
-        {
-            "patches": int(k),
-            "patch_points": n,
-            "patch_outputs": m,
-            "model": {
-                k2: model.meta.get(k2) for k2 in ("mode", "n", "m", "temperature", "hard_selection")
-            },
-            "model_file": model.path.name,
-            "providers": model.meta.get("providers"),
-            "merge": stats,
-            "relax_iterations": params.relax,
-            **({"refined": bool(refined)} if refinable else {}),
-            "oversample": params.oversampling(),
-            **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
-        }
+        merged, stage = _relax(merged, unit[seeds], radii, fits, params)
+        stages.append(stage)
+    run_meta = {
+        "patches": int(k),
+        "patch_points": n,
+        "patch_outputs": m,
+        "model": {
+            k2: model.meta.get(k2) for k2 in ("mode", "n", "m", "temperature", "hard_selection")
+        },
+        "model_file": model.path.name,
+        "providers": model.meta.get("providers"),
+        "merge": stats,
+        "relax_iterations": params.relax,
+        **({"refined": bool(refined)} if refinable else {}),
+        "oversample": params.oversampling(),
+        **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
+    }
+    return merged, stages, run_meta
+
+
+def _relax(
+    merged: np.ndarray,
+    seed_points: np.ndarray,
+    radii: np.ndarray | None,
+    fits: Fits | None,
+    params: SimplifyParams,
+) -> tuple[np.ndarray, StageRecord]:
+    """Tangential relaxation (pcsnet.relax) of the merged points, on the projection's fits
+    when there are any; adaptive mode (``radii`` given) keeps each patch's wanted spacing."""
+    from pcsnet.relax import relax
+
+    t = time.perf_counter()
+    scale = None
+    if radii is not None:
+        cell = voronoi_assign_weighted(merged, seed_points, radii)
+        scale = radii[cell] / float(np.median(radii))
+    surfaces = fits.surfaces() if fits is not None else None
+    merged = relax(
+        merged, iterations=params.relax, scale=scale, workers=params.threads, surfaces=surfaces
     )
-    return merged
+    return merged, StageRecord("relax", time.perf_counter() - t)
 
 
 def merge_patches(
