@@ -262,38 +262,51 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
     if m == c:
         return np.arange(c, dtype=np.int64)
     tree = cKDTree(cand)
-    spacing = float(np.median(tree.query(cand, k=2, workers=-1)[0][:, 1]))
+    # the rounds work on slots in the tree's leaf order, where a point's neighbours sit near
+    # it in memory (random gathers over a large set dominate otherwise); ties go by the
+    # original index ``ident``
+    ident = tree.indices.astype(np.int64)
+    ordered = cand[ident]
+    spacing = float(np.median(tree.query(ordered, k=2, workers=-1)[0][:, 1]))
     r = max(spacing * np.sqrt(c / m), 1e-12)
     pairs = tree.query_pairs(2 * r, output_type="ndarray")
-    a, b = pairs[:, 0], pairs[:, 1]
-    wv = (1.0 - np.linalg.norm(cand[a] - cand[b], axis=1) / (2 * r)) ** alpha
+    slot = np.empty(c, dtype=np.int64)
+    slot[ident] = np.arange(c)
+    a, b = slot[pairs[:, 0]], slot[pairs[:, 1]]
+    del pairs
+    wv = (1.0 - np.linalg.norm(ordered[a] - ordered[b], axis=1) / (2 * r)) ** alpha
+    a_later = ident[a] > ident[b]
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)
     left = c
     while left > m:
-        live = alive[a] & alive[b]
-        pa, pb = a[live], b[live]
         # a point is a local maximum when no living neighbour outranks it (weight, then index)
-        a_wins = (w[pa] > w[pb]) | ((w[pa] == w[pb]) & (pa > pb))
+        wa, wb = w[a], w[b]
+        a_wins = (wa > wb) | ((wa == wb) & a_later)
         top = alive.copy()
-        top[pa[~a_wins]] = False
-        top[pb[a_wins]] = False
+        top[np.where(a_wins, b, a)] = False
         # ... and among the `surplus` heaviest (weight, then index): the one-at-a-time
         # greedy would take them before any lighter point (a lighter local maximum may still
-        # drop out of the top once its crowded neighbours have gone)
+        # drop out of the top once its crowded neighbours have gone); the surplus-th heaviest
+        # living point is found by a partition, not a sort
         surplus = left - m
-        living = np.flatnonzero(alive)
-        heaviest = np.zeros(c, dtype=bool)
-        heaviest[living[np.lexsort((living, w[living]))[-surplus:]]] = True
-        cand_idx = np.flatnonzero(top & heaviest)
-        alive[cand_idx] = False
-        left -= len(cand_idx)
-        # the weights summed afresh over the living pairs: subtracting the removed points'
-        # shares leaves rounding residues that break exact ties (an isolated pair, a point
-        # left without neighbours), which go by index
-        still = np.flatnonzero(live)[alive[pa] & alive[pb]]
-        w = np.bincount(a[still], wv[still], c) + np.bincount(b[still], wv[still], c)
-    return np.flatnonzero(alive).astype(np.int64)
+        heavy = alive
+        if surplus < left:
+            wl = w[alive]
+            thr = np.partition(wl, left - surplus)[left - surplus]
+            tied = np.sort(ident[alive & (w == thr)])
+            thr_id = tied[len(tied) - (surplus - int((wl > thr).sum()))]
+            heavy = (w > thr) | ((w == thr) & (ident >= thr_id))
+        gone = np.flatnonzero(top & heavy)
+        alive[gone] = False
+        left -= len(gone)
+        # only the pairs of two living points stay; the weights are summed afresh over them:
+        # subtracting the removed points' shares leaves rounding residues that break exact
+        # ties (an isolated pair, a point left without neighbours), which go by index
+        keep = alive[a] & alive[b]
+        a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
+        w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    return np.sort(ident[alive])
 
 
 def _pairwise(points: np.ndarray) -> np.ndarray:
