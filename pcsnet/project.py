@@ -236,13 +236,13 @@ def project(
 
 def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
-    the radius of the estimate's fits) is under 0.03, a clean surface sampled finely, then
+    the radius of the estimate's fits) is under 0.05, a clean surface sampled finely, then
     15 more points per 0.01 of σ / r, up to ``most``: the fit's variance falls as 1 / k, its
     bias on curved parts grows with the support."""
     if noise.radius <= 0:
         return least
     ratio = noise.sigma / noise.radius
-    return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.03)))))
+    return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.05)))))
 
 
 def fit_support(

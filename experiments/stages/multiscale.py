@@ -133,3 +133,67 @@ def project_guarded(points, surface, k=None, guard_div=4, tau=3.0, iterations=1,
             big[bad] = small[bad]
         out = big
     return out, k
+
+
+def project_ici(points, surface, scales=(12, 48, 192, 384), gamma=2.0, workers=-1,
+                return_choice=False):
+    """Intersection of confidence intervals over the scales: the largest support whose
+    projected height stays within gamma standard errors of every smaller one's."""
+    import pcsnet.project as pj
+
+    q = np.asarray(points, dtype=np.float64)
+    surf = np.asarray(surface, dtype=np.float64)
+    noise = pj.estimate_noise(surf)
+    sig = max(noise.sigma, 1e-12)
+    levels = []
+    for k in scales:
+        if k <= 64:
+            levels.append((k, surf, cKDTree(surf), np.ones(len(surf))))
+        else:
+            per_cell = k / 64.0
+            cell = noise.radius * math.sqrt(per_cell * math.pi / 32.0)
+            cen, cnt = pj.aggregate(surf, cell)
+            if cnt.mean() < 0.8 * per_cell:
+                cen, cnt = pj.aggregate(surf, cell * math.sqrt(per_cell / cnt.mean()))
+            kk = int(min(len(cen), max(32, round(k / cnt.mean()))))
+            levels.append((kk, cen, cKDTree(cen), cnt))
+    out = np.empty_like(q)
+    choice = np.zeros(len(q), np.int64)
+    fits_all = []
+    for lo in range(0, len(q), CHUNK):
+        qq = q[lo: lo + CHUNK]
+        moved, se, normals, parts = [], [], [], []
+        for k, s, tr, cnt in levels:
+            dist, idx = tr.query(qq, k=k, workers=workers)
+            h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
+            w = np.exp(-(dist**2) / h2) * cnt[idx]
+            c, t, n, coef, _ = pj._fit(s[idx], w)
+            f = pj.Fits(c, t, n, coef, dist[:, -1])
+            parts.append(f)
+            moved.append(f.apply(qq))
+            neff = w.sum(1) ** 2 / (w**2 / cnt[idx]).sum(1)
+            se.append(sig * np.sqrt(4.0 / neff))
+            normals.append(n)
+        ref = normals[min(1, len(normals) - 1)]
+        lo_b = np.full(len(qq), -np.inf)
+        hi_b = np.full(len(qq), np.inf)
+        alive = np.ones(len(qq), bool)
+        chosen = np.zeros(len(qq), np.int64)
+        for j in range(len(levels)):
+            h = ((moved[j] - qq) * ref).sum(1)
+            lo_b = np.maximum(lo_b, h - gamma * se[j])
+            hi_b = np.minimum(hi_b, h + gamma * se[j])
+            alive &= lo_b <= hi_b
+            chosen[alive] = j
+        res = np.empty_like(qq)
+        fit = parts[0]
+        for j in range(1, len(levels)):
+            fit = fit.where(chosen == j, parts[j])
+        for j in range(len(levels)):
+            sel = chosen == j
+            res[sel] = moved[j][sel]
+        out[lo: lo + CHUNK] = res
+        choice[lo: lo + CHUNK] = chosen
+        fits_all.append(fit)
+    fits = pj.Fits(*(np.concatenate([getattr(f, a) for f in fits_all]) for a in ("centroid", "tangents", "normal", "coef", "reach")))
+    return (out, fits, choice) if return_choice else (out, fits)
