@@ -26,6 +26,7 @@ _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
 _CANDIDATES = 3  # neighbour candidates per point, in multiples of ``neighbours``
 _MIN_ROWS_PER_LANE = 4096  # below this a worker thread costs more than it saves
+_BLOCK = 8192  # rows per step block: its (rows, k) temporaries stay in the cache
 
 
 def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, workers: int):
@@ -96,21 +97,36 @@ def relax(
     s = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     if s.shape != (m,) or not np.all(s > 0):
         raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
+    if surfaces is not None:
+        surfaces = tuple(np.asarray(a, dtype=np.float64) for a in surfaces)
+        centroid, tangents, normal, coef = surfaces
+        if centroid.shape != (m, 3) or tangents.shape != (m, 2, 3) or coef.shape != (m, 6):
+            raise ValueError(f"surfaces must hold one height field per point ({m})")
+    # the rows run in the leaf order of a KD-tree, where a point's neighbours sit near it in
+    # memory: the per-iteration gathers of neighbour rows then hit the cache. A row's
+    # arithmetic does not depend on where it sits (its neighbours and their order do not),
+    # so neither does the result
+    order = cKDTree(base, balanced_tree=False, compact_nodes=False).indices
+    if surfaces is not None:
+        surfaces = tuple(a[order] for a in surfaces)
     lanes = max(1, min(workers or os.cpu_count() or 1, m // _MIN_ROWS_PER_LANE))
     with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-relax") as pool:
-        return _relax(
-            base,
+        moved = _relax(
+            base[order],
             iterations,
             step,
             neighbours,
             surface_k,
-            scale,
-            s,
+            None if scale is None else s[order],
+            s[order],
             max_shift,
             pool,
             lanes,
             surfaces,
         )
+    out = np.empty_like(moved)
+    out[order] = moved
+    return out
 
 
 def _relax(
@@ -124,9 +140,7 @@ def _relax(
 
     tree = cKDTree(base)
     if surfaces is not None:
-        centroid, tangents, normal, coef = (np.asarray(a, dtype=np.float64) for a in surfaces)
-        if centroid.shape != (m, 3) or tangents.shape != (m, 2, 3) or coef.shape != (m, 6):
-            raise ValueError(f"surfaces must hold one height field per point ({m})")
+        centroid, tangents, normal, coef = surfaces
     else:
         # fitted in chunks, one per lane at least: the (chunk, k, 6) design matrices stay
         # ~100 MB at any cloud size
@@ -144,28 +158,38 @@ def _relax(
     # faster on them than on (M, k, 3) arrays with a trailing axis of 3
     # no point ends more than max_shift spacings from its start, so its neighbours stay
     # among the nearest few dozen of its start: they are searched once and re-ranked
-    near_d, cand = tree.query(base, k=min(m, _CANDIDATES * neighbours + 1), workers=-1)
-    cand = cand[:, 1:]
+    # (in chunks, the candidates kept as int32: the float64 distances and int64 indices of
+    # one query over every row would be 400 bytes a point)
+    kc = min(m, _CANDIDATES * neighbours + 1)
+    cand = np.empty((m, kc - 1), dtype=np.int32 if m < 2**31 else np.intp)
+    nearest = np.empty(m)
+    for lo in range(0, m, _CHUNK):
+        dist, found = tree.query(base[lo : lo + _CHUNK], k=kc, workers=-1)
+        cand[lo : lo + _CHUNK], nearest[lo : lo + _CHUNK] = found[:, 1:], dist[:, 1]
+    del dist, found
     # float32 in the loop, about the median point, when its 1e-7 of the extent is far below
     # the spacing (a far outlier can make the extent 1e12 spacings: then float64)
     origin = np.median(base, axis=0)
     extent = float(np.abs(base - origin).max())
-    spacing = float(np.median(near_d[:, 1]))
+    spacing = float(np.median(nearest))
     ftype = np.float32 if spacing > 1e-3 * extent else np.float64
     c0 = (centroid - origin).T.astype(ftype)
     t0, t1, nrm = (a.T.astype(ftype) for a in (tangents[:, 0], tangents[:, 1], normal))
     cf = coef.T.astype(ftype)
     start = (base - origin).T.astype(ftype)
     s = s.astype(ftype)
-    # the rows are cut into one block per worker; a block's step reads every row's position
-    # of the last iteration and writes its own rows of the next, so the blocks only meet at
-    # the global median spacing h: same arithmetic per row as one block, bit for bit
-    cuts = np.linspace(0, m, lanes + 1).astype(int)
+    # the rows are cut into blocks of about _BLOCK rows, shared out among the workers; a
+    # block's step reads every row's position of the last iteration and writes its own rows
+    # of the next, so the blocks only meet at the global median spacing h: same arithmetic
+    # per row as one block, bit for bit
+    cuts = np.linspace(0, m, max(lanes, -(-m // _BLOCK)) + 1).astype(int)
     blocks = [slice(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
     p = start.copy()
     nxt = np.empty_like(p)
-    idx = np.empty((m, neighbours), dtype=np.intp)
-    away: list = [None] * lanes
+    # neighbour tables are (k, rows): the sums over the k neighbours are then k-1 adds of
+    # contiguous rows, not a short reduction per row
+    idx = np.empty((neighbours, m), dtype=np.intp)
+    away: list = [None] * len(blocks)
     limit = np.empty(m, dtype=ftype)
 
     def near_step(i: int, refresh: bool) -> np.ndarray:
@@ -176,13 +200,13 @@ def _relax(
             c = cand[r]
             gap2 = sum((x[r, None] - x.take(c)) ** 2 for x in p)
             near = np.argpartition(gap2, neighbours - 1, axis=1)[:, :neighbours]
-            idx[r] = np.take_along_axis(c, near, axis=1)
-        ix = idx[r]
-        off = [x[r, None] - x.take(ix) for x in p]  # (rows, k) per coordinate
+            idx[:, r] = np.take_along_axis(c, near, axis=1).T
+        ix = idx[:, r]
+        off = [x[r] - x.take(ix) for x in p]  # (k, rows) per coordinate
         d = np.sqrt(off[0] ** 2 + off[1] ** 2 + off[2] ** 2)
-        rel = d if scale is None else d / s[r, None]
+        rel = d if scale is None else d / s[r]
         away[i] = (off, d, rel)
-        return rel.min(axis=1)
+        return rel.min(axis=0)
 
     def move_step(i: int, h: float, first: bool) -> None:
         r = blocks[i]
@@ -190,8 +214,8 @@ def _relax(
         w = np.exp(-((rel / h) ** 2))
         # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
         wn = w / np.maximum(d, 1e-12)
-        wsum = np.maximum(w.sum(axis=1), 1e-12)
-        push = np.stack([(wn * a).sum(axis=1) / wsum for a in off])
+        wsum = np.maximum(w.sum(axis=0), 1e-12)
+        push = np.stack([(wn * a).sum(axis=0) / wsum for a in off])
         # each point keeps the local surface fitted around its start: max_shift keeps it
         # inside that support, and one fit per point (not per iteration) is most of the cost
         n_r, c_r, a_r, b_r, f_r = nrm[:, r], c0[:, r], t0[:, r], t1[:, r], cf[:, r]
@@ -215,10 +239,10 @@ def _relax(
 
     for it in range(iterations):
         refresh = it % _REFRESH == 0
-        mins = run(partial(near_step, refresh=refresh), range(lanes))
+        mins = run(partial(near_step, refresh=refresh), range(len(blocks)))
         h = float(np.median(np.concatenate(mins)))
         if h <= 0:
             break
-        run(partial(move_step, h=h, first=it == 0), range(lanes))
+        run(partial(move_step, h=h, first=it == 0), range(len(blocks)))
         p, nxt = nxt, p
     return p.T.astype(np.float64) + origin
