@@ -20,6 +20,7 @@ SEED_SUBSAMPLE = 200_000
 # minimum): enough for the cell centroids
 LLOYD_POINTS_PER_CELL = 100
 LLOYD_MIN_POINTS = 30_000
+_PATCH_BLOCK = 1 << 19  # patch points normalised per block in extract_patches
 
 
 def fps_seeds(points: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -58,12 +59,18 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
         sub = np.sort(np.random.default_rng(seed + 1).choice(n, size, replace=False))
     cloud = pts[sub]
     tree = cKDTree(cloud)
+    # the queries run in the tree's leaf order (neighbouring queries walk the same nodes:
+    # several times faster than the random order of the subsample) and are scattered back
+    leaf = tree.indices
+    ordered = cloud[leaf]
     kk = min(9, len(cloud))
-    area = tree.query(cloud, k=kk, workers=-1)[0][:, -1] ** 2
+    area = np.empty(len(cloud))
+    area[leaf] = tree.query(ordered, k=kk, workers=-1)[0][:, -1] ** 2
     area = np.maximum(area, 1e-30)
     cur = pts[idx]
+    label = np.empty(len(cloud), dtype=np.intp)
     for _ in range(iterations):
-        label = cKDTree(cur).query(cloud, k=1, workers=-1)[1]
+        label[leaf] = cKDTree(cur).query(ordered, k=1, workers=-1)[1]
         mass = np.bincount(label, area, k)
         cen = np.stack([np.bincount(label, area * cloud[:, c], k) for c in range(3)], axis=1)
         moved = mass > 0
@@ -117,7 +124,17 @@ def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     row of ``seeds : (K, 3)`` (ties go to the lower index, as the KD-tree returns them)."""
     pts = as_points(points)
     sd = as_points(seeds, "seeds")
-    return cKDTree(sd).query(pts, k=1, workers=-1)[1].astype(np.int64)
+    tree = cKDTree(sd)
+    if len(sd) < 2:
+        return np.zeros(len(pts), dtype=np.int64)
+    # a search bounded at a few seed spacings prunes most of the tree; the few points
+    # farther from every seed than that are searched again without the bound
+    bound = 3.0 * float(np.median(tree.query(sd, k=2)[0][:, 1]))
+    dist, label = tree.query(pts, k=1, workers=-1, distance_upper_bound=bound)
+    far = np.flatnonzero(~np.isfinite(dist))
+    if len(far):
+        label[far] = tree.query(pts[far], k=1, workers=-1)[1]
+    return label.astype(np.int64)
 
 
 def voronoi_assign_weighted(points: np.ndarray, seeds: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -154,8 +171,12 @@ def voronoi_assign_weighted(points: np.ndarray, seeds: np.ndarray, radii: np.nda
 def cells(labels: np.ndarray, k: int) -> list[np.ndarray]:
     """Split point indices by cell label: ``cells(labels)[j]`` is the sorted ``int64`` index
     array of the points in cell j (possibly empty)."""
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(k + 1))
+    lab = np.asarray(labels)
+    # a stable sort of 16-bit keys is a radix sort, O(N); the order is the same
+    small = len(lab) > 0 and lab.min() >= 0 and lab.max() < 1 << 16
+    key = lab.astype(np.uint16) if small else lab
+    order = np.argsort(key, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(k + 1))
     return [order[bounds[j] : bounds[j + 1]] for j in range(k)]
 
 
@@ -236,22 +257,25 @@ def extract_patches(
     rng = np.random.default_rng(seed)
     groups = cells(np.asarray(labels, dtype=np.int64), k)
     tree = None
-    batch = np.empty((k, n, 3), dtype=np.float32)
     index = np.empty((k, n), dtype=np.int64)
-    frames: list[PatchFrame] = []
-    for j in range(k):
+    for j in range(k):  # the draws, cell by cell in one stream; the arithmetic below is batched
         cell = groups[j]
         if halo > 0 or len(cell) == 0:
             if tree is None:
                 tree = cKDTree(pts)
             want = min(len(pts), n + halo if halo > 0 else n)
             cell = np.sort(np.atleast_1d(tree.query(sd[j], k=want)[1]).astype(np.int64))
-        chosen = pick_fixed(cell, n, rng)
-        patch = pts[chosen]
-        frame = patch_frame(patch, sd[j])
-        batch[j] = (patch - frame.center) / frame.scale
-        index[j] = chosen
-        frames.append(frame)
+        index[j] = pick_fixed(cell, n, rng)
+    batch = np.empty((k, n, 3), dtype=np.float32)
+    scale = np.empty(k)
+    step = max(1, _PATCH_BLOCK // n)  # cells per block: (block, n, 3) float64 stays small
+    for lo in range(0, k, step):
+        rows = slice(lo, lo + step)
+        offset = pts[index[rows]] - sd[rows, None, :]
+        # patch_frame's unit, for a block of patches at once
+        scale[rows] = np.maximum(np.sqrt((offset**2).sum(axis=2).max(axis=1)), 1e-9)
+        batch[rows] = offset / scale[rows, None, None]
+    frames = [PatchFrame(center=sd[j].copy(), scale=float(scale[j])) for j in range(k)]
     return batch, frames, index
 
 
