@@ -63,6 +63,22 @@ def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, 
     return centroid, tangents, normal, coef
 
 
+def _nearest_candidates(cand: np.ndarray, gap2: np.ndarray, k: int) -> np.ndarray:
+    """The ``k`` entries of each row of ``cand : (rows, C)`` with the smallest ``gap2 :
+    (rows, C)``, in candidate order: those up to the row's k-th smallest gap (a partition of
+    the values, several times faster than an argpartition); a row with ties at that gap
+    takes argpartition's pick."""
+    kth = np.partition(gap2, k - 1, axis=1)[:, k - 1 : k]
+    near = gap2 <= kth
+    tied = np.flatnonzero(near.sum(axis=1) != k)
+    if len(tied) == 0:
+        return cand[near].reshape(-1, k)
+    near[tied] = False
+    pick = np.argpartition(gap2[tied], k - 1, axis=1)[:, :k]
+    near[tied[:, None], pick] = True
+    return cand[near].reshape(-1, k)
+
+
 def relax(
     points: np.ndarray,
     iterations: int = 4,
@@ -199,8 +215,7 @@ def _relax(
         if refresh:  # points move ≤ step·h per iteration: neighbours change slowly
             c = cand[r]
             gap2 = sum((x[r, None] - x.take(c)) ** 2 for x in p)
-            near = np.argpartition(gap2, neighbours - 1, axis=1)[:, :neighbours]
-            idx[:, r] = np.take_along_axis(c, near, axis=1).T
+            idx[:, r] = _nearest_candidates(c, gap2, neighbours).T
         ix = idx[:, r]
         off = [x[r] - x.take(ix) for x in p]  # (k, rows) per coordinate
         d = np.sqrt(off[0] ** 2 + off[1] ** 2 + off[2] ** 2)
