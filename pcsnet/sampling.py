@@ -274,7 +274,13 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
     slot[ident] = np.arange(c)
     a, b = slot[pairs[:, 0]], slot[pairs[:, 1]]
     del pairs
-    wv = (1.0 - np.linalg.norm(ordered[a] - ordered[b], axis=1) / (2 * r)) ** alpha
+    # |p_a - p_b| summed coordinate by coordinate (in np.linalg.norm's order): a reduction
+    # over rows of three is several times slower
+    gap2 = np.zeros(len(a))
+    for x in ordered.T.copy():
+        gap2 += (x[a] - x[b]) ** 2
+    wv = (1.0 - np.sqrt(gap2) / (2 * r)) ** alpha
+    del gap2
     a_later = ident[a] > ident[b]
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)
