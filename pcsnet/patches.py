@@ -58,7 +58,7 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     if size < n:
         sub = np.sort(np.random.default_rng(seed + 1).choice(n, size, replace=False))
     cloud = pts[sub]
-    tree = cKDTree(cloud)
+    tree = cKDTree(cloud, balanced_tree=False)  # sliding midpoint: a faster build
     # the queries run in the tree's leaf order (neighbouring queries walk the same nodes:
     # several times faster than the random order of the subsample) and are scattered back
     leaf = tree.indices
