@@ -273,7 +273,8 @@ def extract_patches(
         rows = slice(lo, lo + step)
         offset = pts[index[rows]] - sd[rows, None, :]
         # patch_frame's unit, for a block of patches at once
-        scale[rows] = np.maximum(np.sqrt((offset**2).sum(axis=2).max(axis=1)), 1e-9)
+        dist2 = offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2  # a row sum
+        scale[rows] = np.maximum(np.sqrt(dist2.max(axis=1)), 1e-9)
         batch[rows] = offset / scale[rows, None, None]
     frames = [PatchFrame(center=sd[j].copy(), scale=float(scale[j])) for j in range(k)]
     return batch, frames, index
