@@ -25,6 +25,13 @@ from pcsnet.sampling import as_points
 GUARD_K = 24  # least support of the fit a large one must agree with (project_auto)
 GUARD_DIVISOR = 4  # that fit's support: the large one's over this
 GUARD_SPREAD = 3.0  # robust deviations of the gap between the two fits that refuse the large
+ANCHOR_K = 24  # support of the anchor fit whose plane the large fit's neighbours are weighed by
+BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
+# the true Gaussian σ over estimate_noise's σ, against the estimate's σ / r: a fit over 32
+# neighbours absorbs more of the noise the closer σ comes to its radius (measured on the val
+# meshes at σ from 0.25% to 3% of the radius)
+_RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
+_TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
 _CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay small
 
 
@@ -40,6 +47,14 @@ class NoiseEstimate:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    def calibrated_sigma(self) -> float:
+        """σ of the Gaussian noise this estimate comes from: ``sigma`` corrected by the
+        measured ratio of the two at this σ / r."""
+        if self.radius <= 0:
+            return self.sigma
+        ratio = self.sigma / self.radius
+        return self.sigma * float(np.interp(ratio, _RATIO, _TRUE_OVER_ESTIMATE))
 
 
 def _frames(nb: np.ndarray, w: np.ndarray):
@@ -179,12 +194,18 @@ def fit_at(
     workers: int = -1,
     weights: np.ndarray | None = None,
     tree: cKDTree | None = None,
+    anchor: Fits | None = None,
+    band: float = 0.0,
 ) -> Fits:
     """:class:`Fits` at ``points : (M, 3)``: for each, the ``k`` points of ``surface : (N,
     3)`` nearest it, Gaussian weights exp(−d²/h²) with h the distance to the k-th of them (so
     the nearest count most), times ``weights : (N,)`` when given (the counts of
     :func:`aggregate`'s centroids), and a weighted quadratic height field in their PCA frame.
-    Needs 6 <= k <= N."""
+    With ``anchor`` (one fit per point, from a small support) and ``band`` > 0, each
+    neighbour's weight is also multiplied by exp(−(o / b)²), o its distance from the
+    anchor's plane and b = band + κ·d²/2 (d its distance along the plane, κ the anchor's
+    largest curvature): where the support straddles a thin wall or a crease, the points of
+    the far sheet count little, while a curved surface keeps its points. Needs 6 <= k <= N."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     tree = cKDTree(surf) if tree is None else tree
@@ -195,12 +216,27 @@ def fit_at(
         w = np.exp(-(dist**2) / h2)
         if weights is not None:
             w = w * weights[idx]
-        centroid, tangents, normal, coef, _ = _fit(surf[idx], w)
+        nb = surf[idx]
+        if anchor is not None and band > 0:
+            w = w * _band_weights(nb, anchor, slice(lo, lo + _CHUNK), band)
+        centroid, tangents, normal, coef, _ = _fit(nb, w)
         parts.append((centroid, tangents, normal, coef, dist[:, -1]))
     if not parts:
         empty = [np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 6))]
         return Fits(*empty, np.zeros(0))
     return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(5)))
+
+
+def _band_weights(nb: np.ndarray, anchor: Fits, rows: slice, band: float) -> np.ndarray:
+    """exp(−(o / b)²) of neighbourhoods ``nb : (B, k, 3)`` about the anchor fits of ``rows``
+    (see :func:`fit_at`)."""
+    c0, n0, co = anchor.centroid[rows], anchor.normal[rows], anchor.coef[rows]
+    kappa = 2.0 * np.maximum(np.abs(co[:, 0]), np.abs(co[:, 2])) + np.abs(co[:, 1])
+    rel = nb - c0[:, None, :]
+    off = (rel * n0[:, None, :]).sum(axis=2)
+    along2 = np.maximum((rel * rel).sum(axis=2) - off * off, 0.0)
+    b = band + 0.5 * kappa[:, None] * along2
+    return np.exp(-((off / np.maximum(b, 1e-12)) ** 2))
 
 
 def project(
@@ -246,23 +282,29 @@ def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
 
 
 def fit_support(
-    points: np.ndarray, surface: np.ndarray, k: int, radius: float, workers: int = -1
+    points: np.ndarray,
+    surface: np.ndarray,
+    k: int,
+    radius: float,
+    workers: int = -1,
+    anchor: Fits | None = None,
+    band: float = 0.0,
 ) -> Fits:
     """:func:`fit_at` over ``k`` input points; above 64, the fits are made to
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
     neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
     k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
-    whatever k."""
+    whatever k. ``anchor``, ``band``: see :func:`fit_at`."""
     surf = as_points(surface, "surface")
     if k <= 64 or radius <= 0:
-        return fit_at(points, surf, min(int(k), len(surf)), workers)
+        return fit_at(points, surf, min(int(k), len(surf)), workers, anchor=anchor, band=band)
     per_cell = k / 64.0
     cell = radius * math.sqrt(per_cell * math.pi / 32.0)
     centres, counts = aggregate(surf, cell)
     if counts.mean() < 0.8 * per_cell:  # on a surface the count grows as cell²: one correction
         centres, counts = aggregate(surf, cell * math.sqrt(per_cell / counts.mean()))
     kk = int(min(len(centres), max(32, round(k / counts.mean()))))
-    return fit_at(points, centres, kk, workers, weights=counts)
+    return fit_at(points, centres, kk, workers, weights=counts, anchor=anchor, band=band)
 
 
 def project_support(
@@ -283,7 +325,9 @@ def project_auto(
     with_fits: bool = False,
 ):
     """:func:`project_support` with ``k`` from :func:`support_size` of
-    :func:`estimate_noise` of the ``surface``, guarded: each point is also projected onto a
+    :func:`estimate_noise` of the ``surface``, the large fit's neighbours weighed by their
+    distance from the plane of a fit over ``ANCHOR_K`` points (a band of ``BAND`` times the
+    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and guarded: each point is also projected onto a
     fit over k / GUARD_DIVISOR points (at least ``GUARD_K``), and where the two land farther
     apart than the bulk of the cloud's points do (beyond the median gap plus
     ``GUARD_SPREAD`` robust deviations: a thin part, a crease, where the large support
@@ -298,7 +342,11 @@ def project_auto(
     k = support_size(noise)
     if min(k, len(surf)) < 6 or len(pts) == 0:
         raise ValueError("projection needs at least 6 surface points and 1 point")
-    fits = fit_support(pts, surf, k, noise.radius, workers)
+    anchor = None
+    if k > ANCHOR_K:
+        anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers)
+    band = BAND * noise.calibrated_sigma()
+    fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=band)
     out = fits.apply(pts)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     guarded = 0.0
