@@ -215,3 +215,27 @@ def _off_torus(points, major=1.0, tube=0.3):
 
 def _nn(points):
     return cKDTree(points).query(points, k=2)[0][:, 1]
+
+
+def test_band_keeps_a_thin_wall_to_its_sheet(monkeypatch):
+    # two noisy sheets 0.03 apart: the large support reaches across; weighed by the distance
+    # from a small anchor fit's plane, the far sheet counts little
+    rng = np.random.default_rng(26)
+    xy = rng.uniform(0, 1, (80000, 2))
+    wall = np.column_stack([xy, 0.03 * rng.integers(0, 2, 80000)])
+    cloud = wall + rng.normal(0, 0.003, wall.shape)
+    lower = cloud[(wall[:, 2] == 0) & (xy > 0.1).all(1) & (xy < 0.9).all(1)][:3000]
+    out, meta = pj.project_auto(lower, cloud)
+    assert meta["k"] > pj.ANCHOR_K
+    monkeypatch.setattr(pj, "BAND", 0.0)
+    plain, _ = pj.project_auto(lower, cloud)
+    assert np.abs(out[:, 2]).mean() < 0.5 * np.abs(plain[:, 2]).mean()
+    assert np.abs(out[:, 2]).mean() < 0.5 * np.abs(lower[:, 2]).mean()
+
+
+def test_calibrated_sigma_tracks_the_true_noise():
+    clean = _sphere(150000, 27)
+    rng = np.random.default_rng(28)
+    for s in (0.005, 0.02):
+        est = pj.estimate_noise(clean + rng.normal(0, s, clean.shape))
+        assert 0.75 * s < est.calibrated_sigma() < 1.3 * s
