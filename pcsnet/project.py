@@ -327,15 +327,15 @@ def project_auto(
     """:func:`project_support` with ``k`` from :func:`support_size` of
     :func:`estimate_noise` of the ``surface``, the large fit's neighbours weighed by their
     distance from the plane of a fit over ``ANCHOR_K`` points (a band of ``BAND`` times the
-    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and guarded: each point is also projected onto a
-    fit over k / GUARD_DIVISOR points (at least ``GUARD_K``), and where the two land farther
-    apart than the bulk of the cloud's points do (beyond the median gap plus
-    ``GUARD_SPREAD`` robust deviations: a thin part, a crease, where the large support
-    straddles the surface), the smaller fit is taken. On noisy input the gap of every point
-    is about the small fit's own noise, so only the outliers of that distribution are
-    refused. Returns the moved points ``(M, 3)`` and the parameters used (the noise
-    estimate, k, the share guarded, the median move), and with ``with_fits`` the
-    :class:`Fits` each point landed on as a third value."""
+    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and guarded:
+    each point is also projected onto a fit over k / GUARD_DIVISOR points (at least
+    ``GUARD_K``), and where the two land farther apart than the bulk of the cloud's points
+    do (beyond the median gap plus ``GUARD_SPREAD`` robust deviations: a thin part, a
+    crease, where the large support straddles the surface), the smaller fit is taken. On
+    noisy input the gap of every point is about the small fit's own noise, so only the
+    outliers of that distribution are refused. Returns the moved points ``(M, 3)`` and the
+    parameters used (the noise estimate, k, the share guarded, the median move), and with
+    ``with_fits`` the :class:`Fits` each point landed on as a third value."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
