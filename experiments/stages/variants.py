@@ -62,6 +62,13 @@ def jetwlop(q, cloud):
 
 
 @variant
+def fps_stage(q, cloud):
+    from pcsnet.baselines import fps
+
+    return pg(fps(cloud, len(q)), cloud)
+
+
+@variant
 def net(q, cloud):
     return q
 
