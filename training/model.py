@@ -160,7 +160,7 @@ def neighbor_rows(x: torch.Tensor, k: int, knn: str = "exact") -> torch.Tensor:
     return idx + offset
 
 
-def gather_neighbors(feat: torch.Tensor, rows: torch.Tensor, channels: int) -> torch.Tensor:
+def gather_neighbours(feat: torch.Tensor, rows: torch.Tensor, channels: int) -> torch.Tensor:
     """``feat : (B, n, C)`` with C = ``channels``, ``rows`` from :func:`neighbor_rows` → edge
     tensor ``(B, k, n, C)`` (neighbour axis before the point axis).
 
@@ -211,7 +211,7 @@ class DenseEdgeBlock(EdgeBlock):
         grown: list[torch.Tensor] = []
         for i, (wc, wn) in enumerate(zip(self.center, self.neigh, strict=True)):
             # edge (b, j, i) = W_n·x_nb(j) + W_c·x_i: the centre term broadcast over j
-            z = gather_neighbors(wn(x), rows, wn.out_features) + wc(x).unsqueeze(1)
+            z = gather_neighbours(wn(x), rows, wn.out_features) + wc(x).unsqueeze(1)
             if grown:
                 # dense[i-1] applied to cat(grown), one column slice per earlier layer: the
                 # same sum without building the (B, k, n, i·g) concatenation
@@ -245,7 +245,7 @@ class PooledEdgeBlock(EdgeBlock):
         feats = [x]
         for wc, wn in zip(self.center, self.neigh, strict=True):
             u = torch.cat(feats, dim=-1) if len(feats) > 1 else x
-            pooled = gather_neighbors(wn(u), rows, wn.out_features).amax(dim=1)
+            pooled = gather_neighbours(wn(u), rows, wn.out_features).amax(dim=1)
             feats.append(torch.relu(wc(u) + pooled))
         return torch.cat(feats, dim=-1)
 
