@@ -70,7 +70,7 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     cur = pts[idx]
     label = np.empty(len(cloud), dtype=np.intp)
     for _ in range(iterations):
-        label[leaf] = cKDTree(cur).query(ordered, k=1, workers=-1)[1]
+        label[leaf] = _nearest_seed(cur, ordered)
         mass = np.bincount(label, area, k)
         cen = np.stack([np.bincount(label, area * cloud[:, c], k) for c in range(3)], axis=1)
         moved = mass > 0
@@ -124,17 +124,22 @@ def voronoi_assign(points: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     row of ``seeds : (K, 3)`` (ties go to the lower index, as the KD-tree returns them)."""
     pts = as_points(points)
     sd = as_points(seeds, "seeds")
-    tree = cKDTree(sd)
-    if len(sd) < 2:
-        return np.zeros(len(pts), dtype=np.int64)
-    # a search bounded at a few seed spacings prunes most of the tree; the few points
-    # farther from every seed than that are searched again without the bound
-    bound = 3.0 * float(np.median(tree.query(sd, k=2)[0][:, 1]))
-    dist, label = tree.query(pts, k=1, workers=-1, distance_upper_bound=bound)
+    return _nearest_seed(sd, pts).astype(np.int64)
+
+
+def _nearest_seed(seeds: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Row of ``seeds : (K, 3)`` nearest each of ``points : (N, 3)``, ``(N,) intp``: a search
+    bounded at three seed spacings prunes most of the tree; the few points farther than that
+    from every seed are searched again without the bound."""
+    tree = cKDTree(seeds)
+    if len(seeds) < 2:
+        return np.zeros(len(points), dtype=np.intp)
+    bound = 3.0 * float(np.median(tree.query(seeds, k=2)[0][:, 1]))
+    dist, label = tree.query(points, k=1, workers=-1, distance_upper_bound=bound)
     far = np.flatnonzero(~np.isfinite(dist))
     if len(far):
-        label[far] = tree.query(pts[far], k=1, workers=-1)[1]
-    return label.astype(np.int64)
+        label[far] = tree.query(points[far], k=1, workers=-1)[1]
+    return label
 
 
 def voronoi_assign_weighted(points: np.ndarray, seeds: np.ndarray, radii: np.ndarray) -> np.ndarray:
