@@ -196,7 +196,8 @@ def fit_at(
     tree: cKDTree | None = None,
     anchor: Fits | None = None,
     band: float = 0.0,
-) -> Fits:
+    inner: int = 0,
+):
     """:class:`Fits` at ``points : (M, 3)``: for each, the ``k`` points of ``surface : (N,
     3)`` nearest it, Gaussian weights exp(−d²/h²) with h the distance to the k-th of them (so
     the nearest count most), times ``weights : (N,)`` when given (the counts of
@@ -205,22 +206,39 @@ def fit_at(
     neighbour's weight is also multiplied by exp(−(o / b)²), o its distance from the
     anchor's plane and b = band + κ·d²/2 (d its distance along the plane, κ the anchor's
     largest curvature): where the support straddles a thin wall or a crease, the points of
-    the far sheet count little, while a curved surface keeps its points. Needs 6 <= k <= N."""
+    the far sheet count little, while a curved surface keeps its points. Needs 6 <= k <= N.
+    With ``inner`` (6 <= inner < k), also the fits to the ``inner`` nearest of the same
+    neighbours (from the same search, without the band): returns ``(fits, inner_fits)``."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     tree = cKDTree(surf) if tree is None else tree
-    parts = []
+    parts: list = []
+    inner_parts: list = []
     for lo in range(0, len(pts), _CHUNK):
         dist, idx = tree.query(pts[lo : lo + _CHUNK], k=k, workers=workers)
-        h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
-        w = np.exp(-(dist**2) / h2)
-        if weights is not None:
-            w = w * weights[idx]
         nb = surf[idx]
+        if inner:
+            inner_parts.append(_fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights))
+        band_w = None
         if anchor is not None and band > 0:
-            w = w * _band_weights(nb, anchor, slice(lo, lo + _CHUNK), band)
-        centroid, tangents, normal, coef, _ = _fit(nb, w)
-        parts.append((centroid, tangents, normal, coef, dist[:, -1]))
+            band_w = _band_weights(nb, anchor, slice(lo, lo + _CHUNK), band)
+        parts.append(_fit_rows(nb, dist, idx, weights, band_w))
+    return (_join(parts), _join(inner_parts)) if inner else _join(parts)
+
+
+def _fit_rows(nb, dist, idx, weights, extra=None) -> tuple:
+    """One block of :func:`fit_at`: the fits' arrays and reaches."""
+    h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
+    w = np.exp(-(dist**2) / h2)
+    if weights is not None:
+        w = w * weights[idx]
+    if extra is not None:
+        w = w * extra
+    centroid, tangents, normal, coef, _ = _fit(nb, w)
+    return centroid, tangents, normal, coef, dist[:, -1]
+
+
+def _join(parts: list) -> Fits:
     if not parts:
         empty = [np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 6))]
         return Fits(*empty, np.zeros(0))
@@ -342,16 +360,20 @@ def project_auto(
     k = support_size(noise)
     if min(k, len(surf)) < 6 or len(pts) == 0:
         raise ValueError("projection needs at least 6 surface points and 1 point")
-    anchor = None
-    if k > ANCHOR_K:
+    guard_k = max(GUARD_K, k // GUARD_DIVISOR)
+    anchor = small = None
+    if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
+        # both small fits are to raw points: one search serves them
+        small, anchor = fit_at(pts, surf, guard_k, workers, inner=ANCHOR_K)
+    elif k > ANCHOR_K:
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers)
     band = BAND * noise.calibrated_sigma()
     fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=band)
     out = fits.apply(pts)
-    guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     guarded = 0.0
     if k > guard_k:
-        small = fit_support(pts, surf, guard_k, noise.radius, workers)
+        if small is None:
+            small = fit_support(pts, surf, guard_k, noise.radius, workers)
         near = small.apply(pts)
         gap = np.linalg.norm(out - near, axis=1)
         median = float(np.median(gap))
