@@ -12,7 +12,8 @@ It is heavy (the 10M-point run takes minutes and gigabytes); run it by hand:
 
     .venv/bin/python bench/scale.py [--sizes 150000 1000000 5000000 10000000]
         [--http-sizes 1000000 5000000] [--model PATH] [--threads 1] [--timeout 3600]
-        [--json OUT.json] [--png docs/scale.png]
+        [--json OUT.json] [--png docs/scale.png] [--before EARLIER.json]
+    .venv/bin/python bench/scale.py --replot docs/bench-scale.json --png docs/scale.png
 
 The model defaults to the shipped models/pcsnet-uniform.onnx, else /tmp/mid.onnx.
 """
@@ -37,7 +38,7 @@ from server import ROOT, Service, default_model  # noqa: E402
 
 from pcsnet.io import write_points  # noqa: E402
 
-STAGES = ("read", "validate", "patch", "infer", "merge", "write")
+STAGES = ("read", "validate", "patch", "infer", "merge", "project", "relax", "write")
 
 
 def torus_file(path: Path, n: int, seed: int = 0) -> Path:
@@ -158,20 +159,33 @@ def run_http(src: Path, n: int, model: Path, threads: int, timeout: float, tmp: 
         server.stop()
 
 
-def plot(rows: list[dict], http: list[dict], path: Path, title: str) -> None:
-    """Two panels: seconds per stage and peak RSS against the input size (log-log)."""
+def plot(
+    rows: list[dict], http: list[dict], path: Path, title: str, before: list[dict] | None = None
+) -> None:
+    """Two panels: seconds per stage and peak RSS against the input size (log-log); with
+    ``before`` (the CLI rows of an earlier run), its curves dotted in the same colours."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ok = [r for r in rows if r.get("exit") == 0]
-    n = np.array([r["points"] for r in ok], dtype=float)
+    def ok(rs):
+        rs = [r for r in rs or [] if r.get("exit") == 0]
+        return rs, np.array([r["points"] for r in rs], dtype=float)
+
+    now, n = ok(rows)
+    old, n_old = ok(before)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    ax1.plot(n, [r["wall_s"] for r in ok], "k-o", label="CLI wall (incl. start-up)")
-    for stage in STAGES:
-        ys = [r["timings_s"].get(stage, np.nan) for r in ok]
-        ax1.plot(n, ys, "--.", label=stage)
+    ax1.plot(n, [r["wall_s"] for r in now], "k-o", label="CLI wall (incl. start-up)")
+    if old:
+        ax1.plot(n_old, [r["wall_s"] for r in old], "k:o", alpha=0.5, label="before")
+    for i, stage in enumerate(STAGES):
+        colour = f"C{i}"
+        ys = [r["timings_s"].get(stage, np.nan) for r in now]
+        ax1.plot(n, ys, "-.", color=colour, label=stage)
+        if old:
+            ys = [r["timings_s"].get(stage, np.nan) for r in old]
+            ax1.plot(n_old, ys, ":", color=colour, alpha=0.6)
     good = [h for h in http if "error" not in h]
     if good:
         ax1.plot(
@@ -182,8 +196,10 @@ def plot(rows: list[dict], http: list[dict], path: Path, title: str) -> None:
         )
     ax1.set(xscale="log", yscale="log", xlabel="input points", ylabel="seconds", title="time")
     ax1.grid(True, which="both", alpha=0.3)
-    ax1.legend(fontsize=7, loc="lower right")
-    ax2.plot(n, [r["peak_rss_mb"] for r in ok], "k-o", label="CLI peak RSS")
+    ax1.legend(fontsize=7, loc="lower right", ncol=2)
+    ax2.plot(n, [r["peak_rss_mb"] for r in now], "k-o", label="CLI peak RSS")
+    if old:
+        ax2.plot(n_old, [r["peak_rss_mb"] for r in old], "k:o", alpha=0.5, label="before")
     if good:
         ax2.plot(
             [h["points"] for h in good],
@@ -195,7 +211,7 @@ def plot(rows: list[dict], http: list[dict], path: Path, title: str) -> None:
     ax2.set(xscale="log", yscale="log", xlabel="input points", ylabel="MB", title="memory")
     ax2.grid(True, which="both", alpha=0.3)
     ax2.legend(fontsize=7)
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(title + (" (dotted: before)" if old else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -212,7 +228,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the report here too")
     p.add_argument("--png", type=Path, help="plot the cost curve here (needs matplotlib)")
     p.add_argument("--workdir", type=Path, help="keep the generated files here (default: temp)")
+    p.add_argument(
+        "--before", type=Path, help="an earlier report: kept in this one and dotted in the plot"
+    )
+    p.add_argument("--replot", type=Path, help="plot this report (--png) instead of running")
     args = p.parse_args(argv)
+    if args.replot:
+        report = json.loads(args.replot.read_text())
+        title = f"pcsnet simplify --ratio 0.1, {report.get('threads', 1)} onnxruntime thread(s)"
+        before = (report.get("before") or {}).get("cli")
+        plot(report["cli"], report.get("http_jobs", []), args.png, title, before)
+        return 0
     model = args.model or default_model()
     report: dict = {"model": str(model), "threads": args.threads, "cpus": os.cpu_count()}
     with tempfile.TemporaryDirectory(prefix="pcsnet-scale-") as tmp_name:
@@ -235,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
             http.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
     report |= {"cli": rows, "http_jobs": http}
+    before = json.loads(args.before.read_text()) if args.before else None
+    if before is not None:
+        report["before"] = before
     text = json.dumps(report, indent=1)
     print(text)
     if args.json:
@@ -243,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         title = (
             f"pcsnet simplify --ratio 0.1, model {model.name}, {args.threads} onnxruntime thread(s)"
         )
-        plot(rows, http, args.png, title)
+        plot(rows, http, args.png, title, (before or {}).get("cli"))
     return 0 if all(r.get("exit") == 0 for r in rows) and all("error" not in h for h in http) else 1
 
 
