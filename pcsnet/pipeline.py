@@ -291,10 +291,10 @@ def _baseline(
 
 def _project(
     out: np.ndarray, unit: np.ndarray, params: SimplifyParams
-) -> tuple[np.ndarray, Fits, StageRecord]:
+) -> tuple[np.ndarray, Fits | None, StageRecord]:
     """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame: the moved
-    points, the :class:`pcsnet.project.Fits` they landed on and the stage's record (its
-    parameters under ``meta["project"]``)."""
+    points, the :class:`pcsnet.project.Fits` they landed on (None when none) and the
+    stage's record (its parameters under ``meta["project"]``)."""
     from pcsnet.project import project_auto
 
     t = time.perf_counter()

@@ -15,7 +15,7 @@ the output points are read; nothing is learned.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -101,9 +101,11 @@ def estimate_noise(
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
     ``samples`` random points, times √(k / (k − 6)) (six fitted coefficients), and the
-    median nearest-neighbour spacing. On a clean surface the
-    residual is the fit's own error (cubic terms), far below the spacing; with Gaussian noise
-    of std σ it is about σ. In the points' units."""
+    median nearest-neighbour spacing. On a clean surface the residual is the fit's own error
+    (cubic terms), far below the spacing; with Gaussian noise of std σ it is about σ while σ
+    is well below the fits' radius, and falls short of it as σ nears that radius (the fit
+    absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
+    the points' units."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
@@ -154,13 +156,11 @@ class Fits:
 
     def where(self, mask: np.ndarray, other: Fits) -> Fits:
         """These fits, with ``other``'s in the rows where ``mask : (M,) bool`` is set."""
-        pick = [
-            np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a) for a, b in self._pairs(other)
-        ]
-        return Fits(*pick)
-
-    def _pairs(self, other: Fits):
-        return [(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__]
+        out = {}
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            out[f.name] = np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a)
+        return Fits(**out)
 
     def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
@@ -353,14 +353,16 @@ def project_auto(
     noisy input the gap of every point is about the small fit's own noise, so only the
     outliers of that distribution are refused. Returns the moved points ``(M, 3)`` and the
     parameters used (the noise estimate, k, the share guarded, the median move), and with
-    ``with_fits`` the :class:`Fits` each point landed on as a third value."""
+    ``with_fits`` the :class:`Fits` each point landed on as a third value (None where
+    nothing was fitted: no points, or fewer than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
     k = support_size(noise)
-    if min(k, len(surf)) < 6 or len(pts) == 0:
-        raise ValueError("projection needs at least 6 surface points and 1 point")
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
+    meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "guarded": 0.0, "median_shift": 0.0}
+    if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
+        return (pts, meta, None) if with_fits else (pts, meta)
     anchor = small = None
     if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
         # both small fits are to raw points: one search serves them
@@ -370,7 +372,6 @@ def project_auto(
     band = BAND * noise.calibrated_sigma()
     fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=band)
     out = fits.apply(pts)
-    guarded = 0.0
     if k > guard_k:
         if small is None:
             small = fit_support(pts, surf, guard_k, noise.radius, workers)
@@ -381,15 +382,8 @@ def project_auto(
         refused = gap > median + GUARD_SPREAD * spread
         out[refused] = near[refused]
         fits = fits.where(refused, small)
-        guarded = float(refused.mean())
-    shift = np.linalg.norm(out - pts, axis=1)
-    meta = {
-        **noise.as_dict(),
-        "k": k,
-        "guard_k": guard_k,
-        "guarded": guarded,
-        "median_shift": float(np.median(shift)),
-    }
+        meta["guarded"] = float(refused.mean())
+    meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
         raise RuntimeError("projection produced non-finite points")
     return (out, meta, fits) if with_fits else (out, meta)

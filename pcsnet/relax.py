@@ -115,8 +115,8 @@ def relax(
         raise ValueError(f"scale must be ({m},) positive, got {s.shape}")
     if surfaces is not None:
         surfaces = tuple(np.asarray(a, dtype=np.float64) for a in surfaces)
-        centroid, tangents, normal, coef = surfaces
-        if centroid.shape != (m, 3) or tangents.shape != (m, 2, 3) or coef.shape != (m, 6):
+        shapes = [a.shape for a in surfaces]
+        if shapes != [(m, 3), (m, 2, 3), (m, 3), (m, 6)]:
             raise ValueError(f"surfaces must hold one height field per point ({m})")
     # the rows run in the leaf order of a KD-tree, where a point's neighbours sit near it in
     # memory: the per-iteration gathers of neighbour rows then hit the cache. A row's

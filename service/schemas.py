@@ -9,10 +9,12 @@ summary's ``attributes``, the reason of an available mode) stays out of the answ
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from dataclasses import fields
+from typing import Any, Literal, get_type_hints
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from service.compute import SimplifyRequest
 from service.store import STATUSES
 
 
@@ -35,19 +37,16 @@ class JobResult(BaseModel):
     attributes: str | None = Field(None, description="the input attributes kept and dropped")
 
 
-class JobRequest(BaseModel):
-    """The form fields the job was submitted with."""
-
-    model_config = ConfigDict(extra="allow")
-
-    points: int | None = None
-    ratio: float | None = None
-    mode: str = "uniform"
-    output: str = "points"
-    format: str = "ply"
-    method: str = "pcsnet"
-    seed: int = 0
-    attributes: str = "keep"
+# the form fields the job was submitted with: the fields of service.compute.SimplifyRequest
+JobRequest = create_model(
+    "JobRequest",
+    __config__=ConfigDict(extra="allow"),
+    __doc__="The form fields the job was submitted with.",
+    **{
+        f.name: (get_type_hints(SimplifyRequest)[f.name], f.default)
+        for f in fields(SimplifyRequest)
+    },
+)
 
 
 class JobStatus(BaseModel):

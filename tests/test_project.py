@@ -239,3 +239,12 @@ def test_calibrated_sigma_tracks_the_true_noise():
     for s in (0.005, 0.02):
         est = pj.estimate_noise(clean + rng.normal(0, s, clean.shape))
         assert 0.75 * s < est.calibrated_sigma() < 1.3 * s
+
+
+def test_nothing_to_fit_moves_nothing():
+    surf = _sphere(2000, 29)
+    empty, meta, fits = pj.project_auto(np.zeros((0, 3)), surf, with_fits=True)
+    assert empty.shape == (0, 3) and fits is None and meta["median_shift"] == 0.0
+    q = _sphere(10, 30) * 1.1
+    out, meta = pj.project_auto(q, surf[:5])
+    np.testing.assert_array_equal(out, q)

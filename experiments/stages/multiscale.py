@@ -37,7 +37,14 @@ def move(q, c, t, n, coef, reach):
     rel = q - c
     u = (rel * t[:, 0]).sum(1)
     v = (rel * t[:, 1]).sum(1)
-    hgt = coef[:, 0] * u * u + coef[:, 1] * u * v + coef[:, 2] * v * v + coef[:, 3] * u + coef[:, 4] * v + coef[:, 5]
+    hgt = (
+        coef[:, 0] * u * u
+        + coef[:, 1] * u * v
+        + coef[:, 2] * v * v
+        + coef[:, 3] * u
+        + coef[:, 4] * v
+        + coef[:, 5]
+    )
     foot = c + u[:, None] * t[:, 0] + v[:, None] * t[:, 1]
     moved = foot + hgt[:, None] * n
     far = np.linalg.norm(moved - q, axis=1) > reach
@@ -47,8 +54,16 @@ def move(q, c, t, n, coef, reach):
     return moved
 
 
-def project_multiscale(points, surface, scales=(12, 48, 192, 768), inner=24, gamma=2.5,
-                       radius=None, workers=-1, return_choice=False):
+def project_multiscale(
+    points,
+    surface,
+    scales=(12, 48, 192, 768),
+    inner=24,
+    gamma=2.5,
+    radius=None,
+    workers=-1,
+    return_choice=False,
+):
     q = np.asarray(points, dtype=np.float64)
     surf = np.asarray(surface, dtype=np.float64)
     tree = cKDTree(surf)
@@ -74,7 +89,6 @@ def project_multiscale(points, surface, scales=(12, 48, 192, 768), inner=24, gam
         qq = q[lo : lo + CHUNK]
         idx_in = tree.query(qq, k=inner, workers=workers)[1]
         pin = surf[idx_in]
-        best = None
         alive = np.ones(len(qq), bool)
         chosen = np.zeros(len(qq), np.int64)
         fits = []
@@ -107,11 +121,15 @@ def robust_noise(surf, tree, k=32, samples=2000, seed=0):
     at = surf[rng.choice(len(surf), size=min(samples, len(surf)), replace=False)]
     dist, idx = tree.query(at, k=k + 1)
     r = _fit(surf[idx[:, 1:]], np.ones((len(at), k)))[4]
-    return 1.4826 * float(np.median(np.abs(r))) * math.sqrt(k / (k - 6)), float(np.median(dist[:, -1]))
+    return 1.4826 * float(np.median(np.abs(r))) * math.sqrt(k / (k - 6)), float(
+        np.median(dist[:, -1])
+    )
 
 
-def project_guarded(points, surface, k=None, guard_div=4, tau=3.0, iterations=1, workers=-1, kmax=384):
-    from pcsnet.project import project, project_support
+def project_guarded(
+    points, surface, k=None, guard_div=4, tau=3.0, iterations=1, workers=-1, kmax=384
+):
+    from pcsnet.project import project_support
 
     q = np.asarray(points, dtype=np.float64)
     surf = np.asarray(surface, dtype=np.float64)
@@ -135,8 +153,9 @@ def project_guarded(points, surface, k=None, guard_div=4, tau=3.0, iterations=1,
     return out, k
 
 
-def project_ici(points, surface, scales=(12, 48, 192, 384), gamma=2.0, workers=-1,
-                return_choice=False):
+def project_ici(
+    points, surface, scales=(12, 48, 192, 384), gamma=2.0, workers=-1, return_choice=False
+):
     """Intersection of confidence intervals over the scales: the largest support whose
     projected height stays within gamma standard errors of every smaller one's."""
     import pcsnet.project as pj
@@ -161,7 +180,7 @@ def project_ici(points, surface, scales=(12, 48, 192, 384), gamma=2.0, workers=-
     choice = np.zeros(len(q), np.int64)
     fits_all = []
     for lo in range(0, len(q), CHUNK):
-        qq = q[lo: lo + CHUNK]
+        qq = q[lo : lo + CHUNK]
         moved, se, normals, parts = [], [], [], []
         for k, s, tr, cnt in levels:
             dist, idx = tr.query(qq, k=k, workers=workers)
@@ -192,8 +211,13 @@ def project_ici(points, surface, scales=(12, 48, 192, 384), gamma=2.0, workers=-
         for j in range(len(levels)):
             sel = chosen == j
             res[sel] = moved[j][sel]
-        out[lo: lo + CHUNK] = res
-        choice[lo: lo + CHUNK] = chosen
+        out[lo : lo + CHUNK] = res
+        choice[lo : lo + CHUNK] = chosen
         fits_all.append(fit)
-    fits = pj.Fits(*(np.concatenate([getattr(f, a) for f in fits_all]) for a in ("centroid", "tangents", "normal", "coef", "reach")))
+    fits = pj.Fits(
+        *(
+            np.concatenate([getattr(f, a) for f in fits_all])
+            for a in ("centroid", "tangents", "normal", "coef", "reach")
+        )
+    )
     return (out, fits, choice) if return_choice else (out, fits)

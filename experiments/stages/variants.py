@@ -1,6 +1,6 @@
 """Projection/relaxation orderings on the network's merged output, on val meshes.
 
-    .venv/bin/python experiments/stages/variants.py --meshes fish giraffe --noise 0 0.01 0.02
+.venv/bin/python experiments/stages/variants.py --meshes fish giraffe --noise 0 0.01 0.02
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
 from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
-from pcsnet.sampling import sample_surface  # noqa: E402
-from pcsnet.sampling import unit_sphere_frame  # noqa: E402
+from pcsnet.sampling import (
+    sample_surface,  # noqa: E402
+    unit_sphere_frame,  # noqa: E402
+)
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 CACHE = Path("/tmp/stage-cache")
@@ -124,6 +126,22 @@ def pg_relax10(q, cloud):
     return relax(pg(q, cloud), iterations=10)
 
 
+def val_clouds(meshes, noises, n=150_000, m=15000):
+    """(mesh name, GT vertices, faces, noisy cloud, σ, the network's merged output) for the
+    val meshes whose names contain one of ``meshes`` (all when empty), at each σ of
+    ``noises``: the clouds of pcsnet.bench.quality."""
+    for fi, f in enumerate(manifest_meshes(DATA, "val")):
+        if meshes and not any(s in f.stem for s in meshes):
+            continue
+        v, fc = read_mesh(f)
+        v = unit_sphere_frame(v).forward(v)
+        clean, _ = sample_surface(v, fc, n, seed=fi)
+        for noise in noises:
+            rng = np.random.default_rng(1000 + fi)
+            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+            yield f.stem, v, fc, cloud, noise, network_output(f.stem, fi, cloud, noise, m)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--meshes", nargs="+")
@@ -132,31 +150,21 @@ def main():
     ap.add_argument("--mesh", action="store_true")
     ap.add_argument("--out", default="/tmp/stage-variants.json")
     a = ap.parse_args()
-    files = manifest_meshes(DATA, "val")
     rows = []
-    for fi, f in enumerate(files):
-        if a.meshes and not any(s in f.stem for s in a.meshes):
-            continue
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, fc, 150_000, seed=fi)
-        for noise in a.noise:
-            rng = np.random.default_rng(1000 + fi)
-            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
-            q = network_output(f.stem, fi, cloud, noise, 15000)
-            for name in a.variants:
-                t = time.perf_counter()
-                out = VARIANTS[name](q, cloud)
-                dt = time.perf_counter() - t
-                row = {"mesh": f.stem, "noise": noise, "variant": name, "s": round(dt, 2)}
-                row["p2f"] = float(point_to_face(out, v, fc))
-                if a.mesh:
-                    mr = reconstruct(out)
-                    ev = evaluate(out, mr.vertices, mr.faces, v, fc)
-                    for k in ("chamfer", "hausdorff", "G", "pct_under_30", "components", "holes"):
-                        row[k] = ev[k]
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for name_, v, fc, cloud, noise, q in val_clouds(a.meshes, a.noise):
+        for name in a.variants:
+            t = time.perf_counter()
+            out = VARIANTS[name](q, cloud)
+            dt = time.perf_counter() - t
+            row = {"mesh": name_, "noise": noise, "variant": name, "s": round(dt, 2)}
+            row["p2f"] = float(point_to_face(out, v, fc))
+            if a.mesh:
+                mr = reconstruct(out)
+                ev = evaluate(out, mr.vertices, mr.faces, v, fc)
+                for k in ("chamfer", "hausdorff", "G", "pct_under_30", "components", "holes"):
+                    row[k] = ev[k]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     Path(a.out).write_text(json.dumps(rows, indent=1))
 
 
