@@ -234,11 +234,12 @@ UNIFORM_CKPT = ROOT / "training/checkpoints/uniform/last.pt"
 @pytest.mark.skipif(not UNIFORM_CKPT.is_file(), reason="no uniform checkpoint")
 def test_uniform_checkpoint_still_resumes_with_the_current_config():
     pytest.importorskip("torch")
-    from training.checkpoint import read_checkpoint
+    from training.checkpoint import read_checkpoint, run_identity
     from training.train import load_config
 
     state = read_checkpoint(UNIFORM_CKPT)
-    assert state["config"] == load_config(ROOT / "training/configs/uniform.toml").to_dict()
+    wanted = load_config(ROOT / "training/configs/uniform.toml").to_dict()
+    assert run_identity(state["config"]) == run_identity(wanted)
 
 
 def test_adaptive_smoke_run_fine_tunes_from_init_checkpoint(tmp_path):

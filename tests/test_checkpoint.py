@@ -15,6 +15,7 @@ from training.checkpoint import (  # noqa: E402
     V0_LEFT_OUT,
     migrate,
     read_checkpoint,
+    run_identity,
     save_checkpoint,
 )
 from training.model import ModelConfig, PCSNet  # noqa: E402
@@ -49,7 +50,16 @@ def test_shipped_checkpoints_read_as_the_configs_that_made_them():
         ("uniform-refine", "pcsnet-uniform"),
     ):
         state = read_checkpoint(ROOT / "models" / f"{weights}.pt")
-        assert state["config"] == load_config(ROOT / f"training/configs/{toml}.toml").to_dict()
+        wanted = load_config(ROOT / f"training/configs/{toml}.toml").to_dict()
+        assert run_identity(state["config"]) == run_identity(wanted)
+
+
+def test_run_identity_ignores_where_the_data_sits_and_nothing_else():
+    cfg = load_config(ROOT / "training/configs/uniform.toml").to_dict()
+    moved = {**cfg, "data": {**cfg["data"], "data_dir": "/elsewhere/shared/data"}}
+    other = {**cfg, "data": {**cfg["data"], "n": cfg["data"]["n"] + 1}}
+    assert run_identity(moved) == run_identity(cfg)
+    assert run_identity(other) != run_identity(cfg)
 
 
 def test_version_0_fields_left_out_are_written_out():

@@ -103,6 +103,15 @@ def migrate(state: dict) -> dict:
     return state
 
 
+def run_identity(config: dict) -> dict:
+    """``config`` without the fields that say where things are rather than what the run is
+    (``data.data_dir``: the same data may sit under another checkout; the cache key holds
+    a hash of the split's files). Two configs with equal identities make the same run, so
+    a resume and a card check compare these."""
+    data = {k: v for k, v in config.get("data", {}).items() if k != "data_dir"}
+    return {**config, "data": data}
+
+
 def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     """The checkpoint at ``path``, migrated to :data:`FORMAT`, tensors on ``device``."""
     return migrate(torch.load(path, map_location=device, weights_only=False))

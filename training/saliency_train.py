@@ -36,7 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from pcsnet.saliency import plane_distance, smooth_saliency
-from training.checkpoint import read_checkpoint
+from training.checkpoint import read_checkpoint, run_identity
 from training.data import DataConfig, PatchSet, augment, build_patches
 from training.model import FeatureExtractor, ModelConfig, local_moments, mlp
 from training.train import (
@@ -273,7 +273,7 @@ def train_saliency(
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
         state = read_checkpoint(ckpt, device)
-        if state["config"] != cfg.to_dict() or state["target"]["s_ref"] != s_ref:
+        if run_identity(state["config"]) != run_identity(cfg.to_dict()) or state["target"]["s_ref"] != s_ref:
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])

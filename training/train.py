@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 from pcsnet.sampling import farthest_point_sampling
-from training.checkpoint import read_checkpoint, save_checkpoint
+from training.checkpoint import read_checkpoint, run_identity, save_checkpoint
 from training.data import DataConfig, PatchSet, augment, build_patches, load_meshes
 from training.losses import total_loss
 from training.model import ModelConfig, PCSNet, temperature
@@ -272,7 +272,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
         state = read_checkpoint(ckpt, device)
-        if state["config"] != cfg.to_dict():
+        if run_identity(state["config"]) != run_identity(cfg.to_dict()):
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
