@@ -273,7 +273,8 @@ def train_saliency(
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
         state = read_checkpoint(ckpt, device)
-        if run_identity(state["config"]) != run_identity(cfg.to_dict()) or state["target"]["s_ref"] != s_ref:
+        same = run_identity(state["config"]) == run_identity(cfg.to_dict())
+        if not same or state["target"]["s_ref"] != s_ref:
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
