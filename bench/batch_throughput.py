@@ -13,7 +13,8 @@
 Run it by hand (minutes):
 
     .venv/bin/python bench/batch_throughput.py [--files 12] [--points 20000] [--workers 1 2]
-        [--tiled-points 2000000] [--tile-points 500000] [--single] [--json OUT.json]
+        [--tiled-points 2000000] [--tile-points 500000] [--tiled-ratio R] [--single]
+        [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -46,6 +47,28 @@ def sheet(n: int, seed: int = 0) -> np.ndarray:
     xy = np.random.default_rng(seed).uniform(0.0, 100.0, (n, 2))
     z = 5.0 * np.sin(xy[:, 0] / 16.0) * np.cos(xy[:, 1] / 20.0)
     return np.c_[xy, z]
+
+
+SHEET_CHUNK = 10_000_000  # larger sheets are made and written this many points at a time
+
+
+def write_sheet(path: Path, n: int) -> None:
+    """The sheet of ``n`` points at ``path``; above ``SHEET_CHUNK`` points a LAZ file is
+    written chunk by chunk (each chunk its own seed), so no array of the whole cloud exists."""
+    if n <= SHEET_CHUNK or path.suffix != ".laz":
+        write_points(path, sheet(n))
+        return
+    import laspy
+
+    header = laspy.LasHeader(version="1.4", point_format=6)
+    header.scales = np.array([1e-4, 1e-4, 1e-4])
+    header.offsets = np.zeros(3)
+    with laspy.open(path, mode="w", header=header, do_compress=True) as writer:
+        for i, start in enumerate(range(0, n, SHEET_CHUNK)):
+            pts = sheet(min(SHEET_CHUNK, n - start), seed=i)
+            record = laspy.ScaleAwarePointRecord.zeros(len(pts), header=header)
+            record.x, record.y, record.z = pts[:, 0], pts[:, 1], pts[:, 2]
+            writer.write_points(record)
 
 
 def run_timed(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
@@ -103,7 +126,7 @@ def bench_tiled(
 ) -> dict:
     path = tmp / "sheet.laz"
     t = time.perf_counter()
-    write_points(path, sheet(n))
+    write_sheet(path, n)
     write_s = time.perf_counter() - t
     out = tmp / "tiled"
     cmd = [sys.executable, "-m", "pcsnet.cli", "batch", str(path), "-o", str(out)]
@@ -158,6 +181,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--tiled-points", type=int, default=2_000_000, help="0: skip")
     ap.add_argument("--tile-points", type=int, default=500_000)
+    ap.add_argument("--tiled-ratio", type=float, help="the tiled run's ratio (default: --ratio)")
     ap.add_argument("--single", action="store_true", help="also the single-process run")
     ap.add_argument("--skip-batch", action="store_true")
     ap.add_argument("--json", help="write the figures here")
@@ -173,7 +197,7 @@ def main() -> None:
             figures["tiled"] = bench_tiled(
                 Path(tmp),
                 args.tiled_points,
-                args.ratio,
+                args.tiled_ratio or args.ratio,
                 args.tile_points,
                 max(args.workers),
                 args.single,

@@ -8,23 +8,30 @@ frame of those points: a jet of degree 2, as in CGAL's ``jet_smooth_point_set``)
 the point onto the fit along the fit's normal, keeping its tangential place, so the spacing
 the simplifier made stays. The support grows with the input's noise: with ``k`` chosen by
 :func:`support_size` from :func:`estimate_noise`, a clean input is fitted over few points
-(no smoothing of detail), a noisy one over many (the noise averages out). Only the input and
-the output points are read; nothing is learned.
+(no smoothing of detail), a noisy one over many (the noise averages out). Where the large
+support is biased (tight curvature, thin parts, creases), :func:`project_auto` blends
+towards a fit over a quarter of it, by how far the two disagree beyond what their
+predicted noise explains. Only the input and the output points are read; nothing is
+learned.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.sampling import as_points
 
-GUARD_K = 24  # least support of the fit a large one must agree with (project_auto)
+GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
 GUARD_DIVISOR = 4  # that fit's support: the large one's over this
-GUARD_SPREAD = 3.0  # robust deviations of the gap between the two fits that refuse the large
+BLEND_NEIGHBOURS = 16  # output points over which the blend averages gaps and variances
+# median over a cloud of gap² / (its expected variance) between the small and the large fit
+# where neither is biased (noisy spheres, σ from 0.25% to 2%: 0.37 to 0.47); a cloud whose
+# median is higher has noise the variance model misses, and its variances are scaled up
+BLEND_RATIO = 0.45
 ANCHOR_K = 24  # support of the anchor fit whose plane the large fit's neighbours are weighed by
 BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # the true Gaussian σ over estimate_noise's σ, against the estimate's σ / r: a fit over 32
@@ -32,7 +39,8 @@ BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # meshes at σ from 0.25% to 3% of the radius)
 _RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
 _TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
-_CHUNK = 4096  # output rows per fit block: (chunk, k, 6) design matrices stay small
+_CHUNK = 4096  # points per neighbour search
+_BLOCK = 256  # neighbourhoods per fit: a (block, 6, k) array stays in cache
 
 
 @dataclass(frozen=True)
@@ -62,37 +70,64 @@ def _frames(nb: np.ndarray, w: np.ndarray):
     centroid ``(B, 3)`` and the eigenvectors ``(B, 3, 3)`` as columns, smallest (the normal)
     first."""
     wn = w / w.sum(axis=1, keepdims=True)
-    centroid = (nb * wn[:, :, None]).sum(axis=1)
+    centroid = np.matmul(wn[:, None, :], nb)[:, 0]
     centered = nb - centroid[:, None, :]
-    cov = (centered * wn[:, :, None]).transpose(0, 2, 1) @ centered
+    cov = np.matmul(centered.transpose(0, 2, 1) * wn[:, None, :], centered)
     return centroid, np.linalg.eigh(cov)[1]
 
 
-def _fit(nb: np.ndarray, w: np.ndarray):
+def _fit(
+    nb: np.ndarray,
+    w: np.ndarray,
+    residuals: bool = True,
+    at: np.ndarray | None = None,
+    noise: np.ndarray | None = None,
+):
     """Weighted quadratic height fields h = a·u² + b·uv + c·v² + d·u + e·v + f of
     neighbourhoods ``nb : (B, k, 3)`` in their PCA frames. Returns centroid ``(B, 3)``,
-    tangents ``(B, 2, 3)``, normal ``(B, 3)``, coefficients ``(B, 6)`` and the residuals
-    ``(B, k)``. A small ridge on the non-constant terms (in units of the support's extent)
-    keeps flat, collinear or coincident supports solvable and planar."""
+    tangents ``(B, 2, 3)``, normal ``(B, 3)``, coefficients ``(B, 6)``, the residuals ``(B,
+    k)`` (None unless ``residuals``) and the spread ``(B,)`` (None unless ``at``): the
+    standard deviation of the fitted height at ``at : (B, 3)``, per unit noise, for
+    independent noise in h of variance ``noise : (B, k)`` (× σ², ones when None) at each
+    neighbour: x·C·x with C = G⁻¹ XᵀW diag(noise) W X G⁻¹ (G = XᵀWX) and x the monomials
+    at ``at``. A small ridge on the non-constant terms (in units of the support's extent)
+    keeps flat, collinear or coincident supports solvable and planar. Every product is a
+    batched matmul over (B, 6, k) blocks: callers pass a few hundred neighbourhoods at a
+    time (``_BLOCK``) so the blocks stay in cache."""
     centroid, vecs = _frames(nb, w)
-    local = (nb - centroid[:, None, :]) @ vecs  # (B, k, 3): h, u, v
+    local = np.matmul(nb - centroid[:, None, :], vecs)  # (B, k, 3): h, u, v
     h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
-    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)
-    weighted = design * w[:, :, None]
-    gram = weighted.transpose(0, 2, 1) @ design
-    rhs = (weighted * h[:, :, None]).sum(axis=1)
+    design = np.empty(u.shape + (6,))
+    np.multiply(u, u, out=design[:, :, 0])
+    np.multiply(u, v, out=design[:, :, 1])
+    np.multiply(v, v, out=design[:, :, 2])
+    design[:, :, 3] = u
+    design[:, :, 4] = v
+    design[:, :, 5] = 1.0
+    weighted = design.transpose(0, 2, 1) * w[:, None, :]  # (B, 6, k)
+    gram = np.matmul(weighted, design)
+    rhs = np.matmul(weighted, h[:, :, None])
     wsum = w.sum(axis=1)
-    scale2 = (w * (u * u + v * v)).sum(axis=1) / wsum
-    ridge = np.zeros((len(nb), 6, 6))
-    for j in range(3):
-        ridge[:, j, j] = 1e-6 * scale2**2 * wsum
-    for j in (3, 4):
-        ridge[:, j, j] = 1e-9 * scale2 * wsum
-    ridge[:, 5, 5] = 1e-12 * wsum
-    coef = np.linalg.solve(gram + ridge, rhs[:, :, None])[:, :, 0]
-    residual = h - (design * coef[:, None, :]).sum(axis=2)
+    scale2 = (gram[:, 3, 3] + gram[:, 4, 4]) / wsum  # weighted mean of u² + v²
+    diag = np.arange(6)
+    gram[:, diag[:3], diag[:3]] += (1e-6 * scale2**2 * wsum)[:, None]
+    gram[:, diag[3:5], diag[3:5]] += (1e-9 * scale2 * wsum)[:, None]
+    gram[:, 5, 5] += 1e-12 * wsum
+    spread = None
+    if at is None:
+        coef = np.linalg.solve(gram, rhs)[:, :, 0]
+    else:
+        inverse = np.linalg.inv(gram)
+        coef = np.matmul(inverse, rhs)[:, :, 0]
+        pq = np.matmul((at - centroid)[:, None, :], vecs[:, :, 1:])[:, 0]  # (B, 2): u, v
+        x = np.stack([pq[:, 0] ** 2, pq[:, 0] * pq[:, 1], pq[:, 1] ** 2, pq[:, 0], pq[:, 1]], 1)
+        x = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+        lever = np.matmul(np.matmul(x[:, None, :], inverse), weighted)[:, 0]  # (B, k)
+        var = (lever * lever * (1.0 if noise is None else noise)).sum(axis=1)
+        spread = np.sqrt(var)
+    residual = h - np.matmul(design, coef[:, :, None])[:, :, 0] if residuals else None
     tangents = vecs[:, :, 1:].transpose(0, 2, 1)
-    return centroid, tangents, vecs[:, :, 0], coef, residual
+    return centroid, tangents, vecs[:, :, 0], coef, residual, spread
 
 
 def estimate_noise(
@@ -146,21 +181,33 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
 class Fits:
     """Local quadratic height fields, one per point: ``centroid (M, 3)``, ``tangents (M, 2,
     3)``, ``normal (M, 3)``, ``coef (M, 6)`` of h = a·u² + b·uv + c·v² + d·u + e·v + f in the
-    frame, and ``reach (M,)``, the radius of each fit's support."""
+    frame, ``reach (M,)``, the radius of each fit's support, and ``spread (M,)`` (None when
+    not known), the standard deviation of each fit's height at the point it was made for,
+    per unit noise σ of its input points."""
 
     centroid: np.ndarray
     tangents: np.ndarray
     normal: np.ndarray
     coef: np.ndarray
     reach: np.ndarray
+    spread: np.ndarray | None = None
 
     def where(self, mask: np.ndarray, other: Fits) -> Fits:
         """These fits, with ``other``'s in the rows where ``mask : (M,) bool`` is set."""
         out = {}
         for f in fields(self):
             a, b = getattr(self, f.name), getattr(other, f.name)
+            if a is None or b is None:
+                out[f.name] = None
+                continue
             out[f.name] = np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a)
         return Fits(**out)
+
+    def shifted(self, offset: np.ndarray) -> Fits:
+        """These fits moved by ``offset : (M,)`` along their normals (the constant term)."""
+        coef = self.coef.copy()
+        coef[:, 5] += offset
+        return replace(self, coef=coef)
 
     def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
@@ -214,35 +261,45 @@ def fit_at(
     tree = cKDTree(surf) if tree is None else tree
     parts: list = []
     inner_parts: list = []
-    for lo in range(0, len(pts), _CHUNK):
-        dist, idx = tree.query(pts[lo : lo + _CHUNK], k=k, workers=workers)
-        nb = surf[idx]
-        if inner:
-            inner_parts.append(_fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights))
-        band_w = None
-        if anchor is not None and band > 0:
-            band_w = _band_weights(nb, anchor, slice(lo, lo + _CHUNK), band)
-        parts.append(_fit_rows(nb, dist, idx, weights, band_w))
+    for start in range(0, len(pts), _CHUNK):
+        dist_c, idx_c = tree.query(pts[start : start + _CHUNK], k=k, workers=workers)
+        for off in range(0, len(idx_c), _BLOCK):
+            dist, idx = dist_c[off : off + _BLOCK], idx_c[off : off + _BLOCK]
+            nb = surf[idx]
+            at = pts[start + off : start + off + len(idx)]
+            if inner:
+                inner_parts.append(
+                    _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, at)
+                )
+            band_w = None
+            if anchor is not None and band > 0:
+                lo = start + off
+                band_w = _band_weights(nb, anchor, slice(lo, lo + _BLOCK), band)
+            parts.append(_fit_rows(nb, dist, idx, weights, band_w, at))
     return (_join(parts), _join(inner_parts)) if inner else _join(parts)
 
 
-def _fit_rows(nb, dist, idx, weights, extra=None) -> tuple:
-    """One block of :func:`fit_at`: the fits' arrays and reaches."""
+def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
+    """One block of :func:`fit_at`: the fits' arrays, reaches and spreads at ``at``. A
+    neighbour that is a centroid of ``weights`` points carries 1 / weights of the noise
+    variance."""
     h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
     w = np.exp(-(dist**2) / h2)
+    noise = None
     if weights is not None:
         w = w * weights[idx]
+        noise = 1.0 / weights[idx]
     if extra is not None:
         w = w * extra
-    centroid, tangents, normal, coef, _ = _fit(nb, w)
-    return centroid, tangents, normal, coef, dist[:, -1]
+    centroid, tangents, normal, coef, _, spread = _fit(nb, w, False, at, noise)
+    return centroid, tangents, normal, coef, dist[:, -1], spread
 
 
 def _join(parts: list) -> Fits:
     if not parts:
         empty = [np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 6))]
-        return Fits(*empty, np.zeros(0))
-    return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(5)))
+        return Fits(*empty, np.zeros(0), np.zeros(0))
+    return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(6)))
 
 
 def _band_weights(nb: np.ndarray, anchor: Fits, rows: slice, band: float) -> np.ndarray:
@@ -341,26 +398,38 @@ def project_auto(
     seed: int = 0,
     workers: int = -1,
     with_fits: bool = False,
+    blend: bool = True,
 ):
     """:func:`project_support` with ``k`` from :func:`support_size` of
     :func:`estimate_noise` of the ``surface``, the large fit's neighbours weighed by their
     distance from the plane of a fit over ``ANCHOR_K`` points (a band of ``BAND`` times the
-    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and guarded:
-    each point is also projected onto a fit over k / GUARD_DIVISOR points (at least
-    ``GUARD_K``), and where the two land farther apart than the bulk of the cloud's points
-    do (beyond the median gap plus ``GUARD_SPREAD`` robust deviations: a thin part, a
-    crease, where the large support straddles the surface), the smaller fit is taken. On
-    noisy input the gap of every point is about the small fit's own noise, so only the
-    outliers of that distribution are refused. Returns the moved points ``(M, 3)`` and the
-    parameters used (the noise estimate, k, the share guarded, the median move), and with
-    ``with_fits`` the :class:`Fits` each point landed on as a third value (None where
-    nothing was fitted: no points, or fewer than six surface points)."""
+    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and blended with
+    a small fit over k / GUARD_DIVISOR points (at least ``GUARD_K``).
+
+    The blend: a large fit has less variance and more bias (curvature, thin parts and
+    creases its support straddles) than a small one. With g the small fit's height above
+    the large one along the large one's normal, and Δv = σ² (s_small² − s_large²) the
+    variance the small fit adds (σ the calibrated noise, s the fits' spreads at the point),
+    E[g²] ≈ b² + Δv where b is the large fit's bias; the combination that minimises the
+    expected squared error moves the point by w·g, w = max(0, 1 − Δv / g²), with g² and Δv
+    averaged over the ``BLEND_NEIGHBOURS`` nearest output points (bias varies slowly over
+    the surface, the noise in g² does not). Where the cloud's median g² / Δv exceeds
+    ``BLEND_RATIO`` the variance model falls short (the small fits meet noise of the order of
+    their radius) and Δv is scaled by the excess.
+
+    ``blend`` False leaves the large fits alone (the ablation's row). Returns the moved points
+    ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
+    variance scale, the median move), and with ``with_fits`` the :class:`Fits` each point
+    landed on as a third value (the large fit shifted by w·g, or where w > 1/2 the small one
+    shifted by −(1 − w)·g; None where nothing was fitted: no points, or fewer than six
+    surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
-    meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "guarded": 0.0, "median_shift": 0.0}
+    meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
+    meta["median_shift"] = 0.0
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
     anchor = small = None
@@ -369,20 +438,25 @@ def project_auto(
         small, anchor = fit_at(pts, surf, guard_k, workers, inner=ANCHOR_K)
     elif k > ANCHOR_K:
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers)
-    band = BAND * noise.calibrated_sigma()
-    fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=band)
+    sigma = noise.calibrated_sigma()
+    fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=BAND * sigma)
     out = fits.apply(pts)
-    if k > guard_k:
+    if blend and k > guard_k and len(pts) > 1:
         if small is None:
             small = fit_support(pts, surf, guard_k, noise.radius, workers)
-        near = small.apply(pts)
-        gap = np.linalg.norm(out - near, axis=1)
-        median = float(np.median(gap))
-        spread = 1.4826 * float(np.median(np.abs(gap - median)))
-        refused = gap > median + GUARD_SPREAD * spread
-        out[refused] = near[refused]
-        fits = fits.where(refused, small)
-        meta["guarded"] = float(refused.mean())
+        gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
+        added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
+        scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
+        near = cKDTree(pts).query(pts, k=min(BLEND_NEIGHBOURS, len(pts)), workers=workers)[1]
+        gap2, added = (gap**2)[near].mean(axis=1), added[near].mean(axis=1)
+        w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
+        out = out + (w * gap)[:, None] * fits.normal
+        # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted
+        # onto it (a point the relaxation moves keeps the offset: the smaller fit follows a
+        # biased region more closely)
+        facing = (small.normal * fits.normal).sum(axis=1)
+        fits = fits.shifted(w * gap).where(w > 0.5, small.shifted((w - 1.0) * gap * facing))
+        meta["blend"], meta["blend_scale"] = float(w.mean()), scale
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
         raise RuntimeError("projection produced non-finite points")

@@ -8,8 +8,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pcsnet import project as pj
-from pcsnet.sampling import sample_surface
 from pcsnet.relax import relax
+from pcsnet.sampling import sample_surface
 
 
 def _sphere(n: int, seed: int) -> np.ndarray:
@@ -141,9 +141,9 @@ def test_no_point_flies_off_beside_a_thin_part():
     assert (np.linalg.norm(out - q, axis=1) <= reach + 1e-12).all()
 
 
-def test_large_support_is_refused_on_thin_parts():
+def test_blend_takes_the_small_fit_on_thin_parts():
     # a thin noisy cylinder (radius 0.03): fits over hundreds of points straddle the tube,
-    # the small-support fit does not; the guard keeps the small one there
+    # the small-support fit does not; the blend moves the points to the small one there
     rng = np.random.default_rng(17)
     t, z = rng.uniform(0, 2 * np.pi, 60000), rng.uniform(-1, 1, 60000)
     tube = np.column_stack([0.03 * np.cos(t), 0.03 * np.sin(t), z])
@@ -152,7 +152,7 @@ def test_large_support_is_refused_on_thin_parts():
     cloud += rng.normal(0, 0.004, cloud.shape)
     q = cloud[::60]
     out, meta = pj.project_auto(q, cloud)
-    assert meta["k"] > pj.GUARD_K and 0 < meta["guarded"] < 1
+    assert meta["k"] > pj.GUARD_K and 0 < meta["blend"] < 1
     on_tube = np.abs(q[:, 0]) < 0.1
     r = np.hypot(out[on_tube, 0], out[on_tube, 1])
     assert (
@@ -172,16 +172,15 @@ def test_network_path_projects_before_the_relaxation():
     assert _radial(on.points).mean() < _radial(off.points).mean()
 
 
-def test_guard_refuses_only_the_outliers_on_noisy_input():
-    # a noisy plane: the large and the small fit differ by the small one's noise everywhere;
-    # a guard with a fixed threshold at the noise level refused a third of such points, the
-    # robust one refuses the tail of the gaps only, and the large fits keep their accuracy
+def test_blend_keeps_the_large_fit_where_the_gap_is_noise():
+    # a noisy plane: the large and the small fit differ by the small one's noise everywhere,
+    # which the fits' spreads predict; the blend stays with the large fits and their accuracy
     rng = np.random.default_rng(21)
     plane = np.column_stack([rng.uniform(0, 1, (80000, 2)), np.zeros(80000)])
     noisy = plane + rng.normal(0, 0.01, plane.shape)
     q = noisy[:4000]
     out, meta = pj.project_auto(q, noisy)
-    assert meta["k"] > meta["guard_k"] and meta["guarded"] < 0.05
+    assert meta["k"] > meta["guard_k"] and meta["blend"] < 0.1
     small = pj.project(q, noisy, meta["guard_k"])
     inner = (q[:, :2] > 0.1).all(1) & (q[:, :2] < 0.9).all(1)
     assert np.abs(out[inner, 2]).mean() < 0.7 * np.abs(small[inner, 2]).mean()
@@ -248,3 +247,21 @@ def test_nothing_to_fit_moves_nothing():
     q = _sphere(10, 30) * 1.1
     out, meta = pj.project_auto(q, surf[:5])
     np.testing.assert_array_equal(out, q)
+
+
+@pytest.mark.parametrize("k", [96, 384])
+def test_spread_predicts_the_scatter_of_the_fitted_height(k):
+    # a plane with noise along its normal, redrawn: the standard deviation of the fitted
+    # height at one point matches the predicted spread (raw points at k = 96, count-weighted
+    # cell centroids at k = 384), the noise well under the support's radius
+    rng = np.random.default_rng(31)
+    plane = np.column_stack([rng.uniform(0, 1, (40000, 2)), np.zeros(40000)])
+    at = np.array([[0.5, 0.5, 0.0]])
+    radius = cKDTree(plane).query(at, k=33)[0][0, -1]
+    heights, spreads = [], []
+    for i in range(200):
+        cloud = plane + np.random.default_rng(100 + i).normal(0, 0.002, plane.shape) * [0, 0, 1]
+        fits = pj.fit_support(at, cloud, k, radius)
+        heights.append(fits.apply(at)[0, 2])
+        spreads.append(fits.spread[0])
+    assert np.std(heights) / 0.002 == pytest.approx(np.mean(spreads), rel=0.15)
