@@ -131,7 +131,11 @@ def _fit(
 
 
 def estimate_noise(
-    points: np.ndarray, k: int = 32, samples: int = 2000, seed: int = 0
+    points: np.ndarray,
+    k: int = 32,
+    samples: int = 2000,
+    seed: int = 0,
+    tree: cKDTree | None = None,
 ) -> NoiseEstimate:
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
@@ -140,7 +144,7 @@ def estimate_noise(
     (cubic terms), far below the spacing; with Gaussian noise of std σ it is about σ while σ
     is well below the fits' radius, and falls short of it as σ nears that radius (the fit
     absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
-    the points' units."""
+    the points' units. ``tree``: a ``cKDTree`` of ``points`` when one is at hand."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
@@ -148,7 +152,7 @@ def estimate_noise(
         return NoiseEstimate(sigma=0.0, spacing=0.0, radius=0.0, fit_points=k, samples=0)
     rng = np.random.default_rng(seed)
     at = pts[rng.choice(n, size=min(samples, n), replace=False)]
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if tree is None else tree
     dist, idx = tree.query(at, k=k + 1, workers=-1)
     spacing = float(np.median(dist[:, 1]))
     radius = float(np.median(dist[:, -1]))
@@ -364,15 +368,18 @@ def fit_support(
     workers: int = -1,
     anchor: Fits | None = None,
     band: float = 0.0,
+    tree: cKDTree | None = None,
 ) -> Fits:
     """:func:`fit_at` over ``k`` input points; above 64, the fits are made to
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
     neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
     k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
-    whatever k. ``anchor``, ``band``: see :func:`fit_at`."""
+    whatever k. ``anchor``, ``band``: see :func:`fit_at`; ``tree``: a ``cKDTree`` of
+    ``surface`` when one is at hand."""
     surf = as_points(surface, "surface")
     if k <= 64 or radius <= 0:
-        return fit_at(points, surf, min(int(k), len(surf)), workers, anchor=anchor, band=band)
+        kk = min(int(k), len(surf))
+        return fit_at(points, surf, kk, workers, tree=tree, anchor=anchor, band=band)
     per_cell = k / 64.0
     cell = radius * math.sqrt(per_cell * math.pi / 32.0)
     centres, counts = aggregate(surf, cell)
@@ -425,7 +432,8 @@ def project_auto(
     surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
-    noise = estimate_noise(surf, seed=seed)
+    tree = cKDTree(surf) if len(surf) else None  # one search tree for every raw-point fit
+    noise = estimate_noise(surf, seed=seed, tree=tree)
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
@@ -435,15 +443,15 @@ def project_auto(
     anchor = small = None
     if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
         # both small fits are to raw points: one search serves them
-        small, anchor = fit_at(pts, surf, guard_k, workers, inner=ANCHOR_K)
+        small, anchor = fit_at(pts, surf, guard_k, workers, tree=tree, inner=ANCHOR_K)
     elif k > ANCHOR_K:
-        anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers)
+        anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree)
     sigma = noise.calibrated_sigma()
-    fits = fit_support(pts, surf, k, noise.radius, workers, anchor=anchor, band=BAND * sigma)
+    fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
     out = fits.apply(pts)
     if blend and k > guard_k and len(pts) > 1:
         if small is None:
-            small = fit_support(pts, surf, guard_k, noise.radius, workers)
+            small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
         gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
         added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
         scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
