@@ -32,6 +32,11 @@ BLEND_NEIGHBOURS = 16  # output points over which the blend averages gaps and va
 # where neither is biased (noisy spheres, σ from 0.25% to 2%: 0.37 to 0.47); a cloud whose
 # median is higher has noise the variance model misses, and its variances are scaled up
 BLEND_RATIO = 0.45
+# a first pass whose variance scale exceeds this ran from points too far off the surface for
+# the variance model (noise of the order of the small fit's radius): a second pass starts
+# from its output, on the surface, where the model holds again (val: the second pass's scale
+# is 1.0-1.5)
+REPASS_SCALE = 2.0
 ANCHOR_K = 24  # support of the anchor fit whose plane the large fit's neighbours are weighed by
 BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # the true Gaussian σ over estimate_noise's σ, against the estimate's σ / r: a fit over 32
@@ -422,14 +427,15 @@ def project_auto(
     averaged over the ``BLEND_NEIGHBOURS`` nearest output points (bias varies slowly over
     the surface, the noise in g² does not). Where the cloud's median g² / Δv exceeds
     ``BLEND_RATIO`` the variance model falls short (the small fits meet noise of the order of
-    their radius) and Δv is scaled by the excess.
+    their radius) and Δv is scaled by the excess; when that scale exceeds ``REPASS_SCALE``
+    the whole projection runs a second time from the moved points.
 
     ``blend`` False leaves the large fits alone (the ablation's row). Returns the moved points
     ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
-    variance scale, the median move), and with ``with_fits`` the :class:`Fits` each point
-    landed on as a third value (the large fit shifted by w·g, or where w > 1/2 the small one
-    shifted by −(1 − w)·g; None where nothing was fitted: no points, or fewer than six
-    surface points)."""
+    variance scale of the last pass, the passes, the median move), and with ``with_fits`` the
+    :class:`Fits` each point landed on as a third value (the large fit shifted by w·g, or
+    where w > 1/2 the small one shifted by −(1 − w)·g; None where nothing was fitted: no
+    points, or fewer than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     tree = cKDTree(surf) if len(surf) else None  # one search tree for every raw-point fit
@@ -437,9 +443,24 @@ def project_auto(
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
-    meta["median_shift"] = 0.0
+    meta.update(passes=1, median_shift=0.0)
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
+    args = (surf, tree, noise, k, guard_k, workers, blend)
+    out, fits, meta["blend"], meta["blend_scale"] = _project_once(pts, *args)
+    if meta["blend_scale"] > REPASS_SCALE:
+        meta["first_blend_scale"] = meta["blend_scale"]
+        out, fits, meta["blend"], meta["blend_scale"] = _project_once(out, *args)
+        meta["passes"] = 2
+    meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
+    if not np.isfinite(out).all():
+        raise RuntimeError("projection produced non-finite points")
+    return (out, meta, fits) if with_fits else (out, meta)
+
+
+def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
+    """One pass of :func:`project_auto` from ``pts``: the moved points, the fits they landed
+    on, the mean blend weight and the variance scale."""
     anchor = small = None
     if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
         # both small fits are to raw points: one search serves them
@@ -449,23 +470,20 @@ def project_auto(
     sigma = noise.calibrated_sigma()
     fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
     out = fits.apply(pts)
-    if blend and k > guard_k and len(pts) > 1:
-        if small is None:
-            small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
-        gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
-        added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
-        scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
-        near = cKDTree(pts).query(pts, k=min(BLEND_NEIGHBOURS, len(pts)), workers=workers)[1]
-        gap2, added = (gap**2)[near].mean(axis=1), added[near].mean(axis=1)
-        w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
-        out = out + (w * gap)[:, None] * fits.normal
-        # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted
-        # onto it (a point the relaxation moves keeps the offset: the smaller fit follows a
-        # biased region more closely)
-        facing = (small.normal * fits.normal).sum(axis=1)
-        fits = fits.shifted(w * gap).where(w > 0.5, small.shifted((w - 1.0) * gap * facing))
-        meta["blend"], meta["blend_scale"] = float(w.mean()), scale
-    meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
-    if not np.isfinite(out).all():
-        raise RuntimeError("projection produced non-finite points")
-    return (out, meta, fits) if with_fits else (out, meta)
+    if not (blend and k > guard_k and len(pts) > 1):
+        return out, fits, 0.0, 1.0
+    if small is None:
+        small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
+    gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
+    added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
+    scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
+    near = cKDTree(pts).query(pts, k=min(BLEND_NEIGHBOURS, len(pts)), workers=workers)[1]
+    gap2, added = (gap**2)[near].mean(axis=1), added[near].mean(axis=1)
+    w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
+    out = out + (w * gap)[:, None] * fits.normal
+    # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted onto
+    # it (a point the relaxation moves keeps the offset: the smaller fit follows a biased
+    # region more closely)
+    facing = (small.normal * fits.normal).sum(axis=1)
+    fits = fits.shifted(w * gap).where(w > 0.5, small.shifted((w - 1.0) * gap * facing))
+    return out, fits, float(w.mean()), scale

@@ -265,3 +265,19 @@ def test_spread_predicts_the_scatter_of_the_fitted_height(k):
         heights.append(fits.apply(at)[0, 2])
         spreads.append(fits.spread[0])
     assert np.std(heights) / 0.002 == pytest.approx(np.mean(spreads), rel=0.15)
+
+
+def test_second_pass_starts_from_the_first_passes_output(monkeypatch):
+    # a variance scale above REPASS_SCALE runs the projection again from the moved points
+    rng = np.random.default_rng(41)
+    cloud = _sphere(20000, 42) + rng.normal(0, 0.02, (20000, 3))
+    q = _sphere(1000, 43) + rng.normal(0, 0.01, (1000, 3))
+    monkeypatch.setattr(pj, "REPASS_SCALE", float("inf"))
+    once, meta1 = pj.project_auto(q, cloud)
+    twice_by_hand, _ = pj.project_auto(once, cloud)
+    assert meta1["passes"] == 1
+    monkeypatch.setattr(pj, "REPASS_SCALE", 0.0)
+    twice, meta2 = pj.project_auto(q, cloud)
+    assert meta2["passes"] == 2 and meta2["first_blend_scale"] == meta1["blend_scale"]
+    np.testing.assert_allclose(twice, twice_by_hand, rtol=0, atol=1e-12)
+    assert _radial(twice).mean() <= _radial(once).mean() * 1.05
