@@ -253,6 +253,7 @@ def fit_at(
     anchor: Fits | None = None,
     band: float = 0.0,
     inner: int = 0,
+    spread: bool = True,
 ):
     """:class:`Fits` at ``points : (M, 3)``: for each, the ``k`` points of ``surface : (N,
     3)`` nearest it, Gaussian weights exp(−d²/h²) with h the distance to the k-th of them (so
@@ -264,7 +265,9 @@ def fit_at(
     largest curvature): where the support straddles a thin wall or a crease, the points of
     the far sheet count little, while a curved surface keeps its points. Needs 6 <= k <= N.
     With ``inner`` (6 <= inner < k), also the fits to the ``inner`` nearest of the same
-    neighbours (from the same search, without the band): returns ``(fits, inner_fits)``."""
+    neighbours (from the same search, without the band, without spreads): returns ``(fits,
+    inner_fits)``. ``spread`` False leaves :attr:`Fits.spread` None (it costs a 6 × 6
+    inverse per fit)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     tree = cKDTree(surf) if tree is None else tree
@@ -278,13 +281,13 @@ def fit_at(
             at = pts[start + off : start + off + len(idx)]
             if inner:
                 inner_parts.append(
-                    _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, at)
+                    _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, None)
                 )
             band_w = None
             if anchor is not None and band > 0:
                 lo = start + off
                 band_w = _band_weights(nb, anchor, slice(lo, lo + _BLOCK), band)
-            parts.append(_fit_rows(nb, dist, idx, weights, band_w, at))
+            parts.append(_fit_rows(nb, dist, idx, weights, band_w, at if spread else None))
     return (_join(parts), _join(inner_parts)) if inner else _join(parts)
 
 
@@ -308,7 +311,8 @@ def _join(parts: list) -> Fits:
     if not parts:
         empty = [np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 6))]
         return Fits(*empty, np.zeros(0), np.zeros(0))
-    return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(6)))
+    spread = None if parts[0][5] is None else np.concatenate([p[5] for p in parts])
+    return Fits(*(np.concatenate([p[i] for p in parts]) for i in range(5)), spread)
 
 
 def _band_weights(nb: np.ndarray, anchor: Fits, rows: slice, band: float) -> np.ndarray:
@@ -466,7 +470,7 @@ def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
         # both small fits are to raw points: one search serves them
         small, anchor = fit_at(pts, surf, guard_k, workers, tree=tree, inner=ANCHOR_K)
     elif k > ANCHOR_K:
-        anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree)
+        anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree, spread=False)
     sigma = noise.calibrated_sigma()
     fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
     out = fits.apply(pts)
