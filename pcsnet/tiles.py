@@ -285,12 +285,64 @@ def _sample_chunk(path: str, start: int, stop: int, k: int, seed: int):
     return pts.min(axis=0), pts.max(axis=0), pts[np.sort(pick)]
 
 
+GRID_CELLS = 16_000_000  # largest cell grid over the tiles' cut planes core_tiles builds
+
+
+def core_tiles(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Index ``(N,)`` of the tile whose core [lo, hi) holds each of ``points : (N, 3)``; the
+    cores must tile space (a :class:`TilePlan`'s do). The distinct finite faces along each
+    axis cut space into a grid whose every cell lies in one core; a point's cell comes from
+    a binary search per axis, so the cost is N log T, not N · T. A grid of more than
+    ``GRID_CELLS`` cells falls back to testing each core."""
+    edges = [np.unique(np.concatenate([lo[:, a], hi[:, a]])) for a in range(3)]
+    edges = [e[np.isfinite(e)] for e in edges]
+    shape = tuple(len(e) + 1 for e in edges)
+    if math.prod(shape) > GRID_CELLS:
+        owner = np.full(len(points), -1, dtype=np.int64)
+        for t in range(len(lo)):
+            owner[inside(points, lo[t], hi[t])] = t
+        return owner
+    grid = np.full(shape, -1, dtype=np.int64)
+    for t in range(len(lo)):
+        # cells along an axis: from the first edge above lo to the last edge below hi
+        span = [
+            slice(
+                int(np.searchsorted(edges[a], lo[t, a], side="right")),
+                int(np.searchsorted(edges[a], hi[t, a], side="left")) + 1,
+            )
+            for a in range(3)
+        ]
+        grid[tuple(span)] = t
+    cell = [np.searchsorted(edges[a], points[:, a], side="right") for a in range(3)]
+    return grid[cell[0], cell[1], cell[2]]
+
+
+def partition(
+    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The points ``(N, 3)`` in each tile's core-plus-margin box [lo − margin, hi + margin)
+    (T arrays, in the points' order) and the count of points in each core ``(T,)``. A point
+    can only be in the padded box of a tile that meets the core holding it, so each tile
+    tests the points of those cores only."""
+    owner = core_tiles(points, lo, hi)
+    counts = np.bincount(owner, minlength=len(lo))
+    order = np.argsort(owner, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    # meets[t, n]: the core of n meets the padded box of t
+    meets = ((lo[None] <= hi[:, None] + margin) & (lo[:, None] - margin <= hi[None])).all(axis=2)
+    pieces = []
+    for t in range(len(lo)):
+        near = np.flatnonzero(meets[t])
+        rows = np.concatenate([order[starts[n] : starts[n + 1]] for n in near])
+        rows = np.sort(rows[inside(points[rows], lo[t], hi[t], margin)])
+        pieces.append(points[rows])
+    return pieces, counts
+
+
 def _partition_chunk(path: str, start: int, stop: int, lo, hi, margin: float):
     """The chunk's points in each tile's core-plus-margin box (T arrays), then its core
     counts ``(T,)``: T + 1 values."""
-    pts = _finite(open_source(path).read(start, stop))
-    pieces = [pts[inside(pts, lo[t], hi[t], margin)] for t in range(len(lo))]
-    counts = np.array([int(inside(pts, lo[t], hi[t]).sum()) for t in range(len(lo))])
+    pieces, counts = partition(_finite(open_source(path).read(start, stop)), lo, hi, margin)
     return (*pieces, counts)
 
 

@@ -15,10 +15,12 @@ from pcsnet.pipeline import SimplifyParams
 from pcsnet.tiles import (
     TilePlan,
     apportion,
+    core_tiles,
     count_points,
     inside,
     mend_seams,
     open_source,
+    partition,
     plan_tiles,
     seam_spacing_ratio,
     simplify_tiled,
@@ -132,3 +134,39 @@ def test_laz_by_tiles_reads_chunks_by_seek(tmp_path: Path) -> None:
     assert result.meta["tiles"] == 2 and result.meta["chunks"] == 3
     assert result.points.shape == (1200, 3)
     assert len(np.unique(result.points, axis=0)) == 1200
+
+
+@pytest.mark.parametrize("n_tiles", [1, 2, 7, 40])
+def test_partition_matches_testing_every_tile(n_tiles) -> None:
+    # the pieces and core counts equal those of testing every point against every box, in
+    # the points' order, also for points exactly on a cut plane
+    sample = wavy_sheet(20000, seed=3)
+    plan = plan_tiles(sample, n_tiles, 0.01)
+    points = wavy_sheet(30000, seed=4)
+    faces = plan.lo[np.isfinite(plan.lo)]
+    if len(faces):
+        points[:50, 0] = faces[0]  # on a face
+        points[50:100, 1] = faces[-1]
+    pieces, counts = partition(points, plan.lo, plan.hi, plan.margin)
+    for t in range(n_tiles):
+        np.testing.assert_array_equal(
+            pieces[t], points[inside(points, plan.lo[t], plan.hi[t], plan.margin)]
+        )
+        assert counts[t] == inside(points, plan.lo[t], plan.hi[t]).sum()
+    assert counts.sum() == len(points)
+    np.testing.assert_array_equal(
+        core_tiles(points, plan.lo, plan.hi),
+        np.argmax(
+            np.stack([inside(points, plan.lo[t], plan.hi[t]) for t in range(n_tiles)]), axis=0
+        ),
+    )
+
+
+def test_core_tiles_without_the_grid_gives_the_same_owners(monkeypatch) -> None:
+    import pcsnet.tiles as tiles
+
+    plan = plan_tiles(wavy_sheet(20000, seed=5), 12, 0.01)
+    points = wavy_sheet(5000, seed=6)
+    with_grid = core_tiles(points, plan.lo, plan.hi)
+    monkeypatch.setattr(tiles, "GRID_CELLS", 0)
+    np.testing.assert_array_equal(core_tiles(points, plan.lo, plan.hi), with_grid)
