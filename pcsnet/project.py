@@ -18,7 +18,7 @@ learned.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -211,12 +211,6 @@ class Fits:
                 continue
             out[f.name] = np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a)
         return Fits(**out)
-
-    def shifted(self, offset: np.ndarray) -> Fits:
-        """These fits moved by ``offset : (M,)`` along their normals (the constant term)."""
-        coef = self.coef.copy()
-        coef[:, 5] += offset
-        return replace(self, coef=coef)
 
     def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
@@ -454,6 +448,7 @@ def project_auto(
     out, fits, meta["blend"], meta["blend_scale"] = _project_once(pts, *args)
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
+        fits = None  # freed before the second pass makes its own
         out, fits, meta["blend"], meta["blend_scale"] = _project_once(out, *args)
         meta["passes"] = 2
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
@@ -473,6 +468,7 @@ def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree, spread=False)
     sigma = noise.calibrated_sigma()
     fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
+    del anchor
     out = fits.apply(pts)
     if not (blend and k > guard_k and len(pts) > 1):
         return out, fits, 0.0, 1.0
@@ -481,13 +477,26 @@ def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
     scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
-    near = cKDTree(pts).query(pts, k=min(BLEND_NEIGHBOURS, len(pts)), workers=workers)[1]
-    gap2, added = (gap**2)[near].mean(axis=1), added[near].mean(axis=1)
+    gap2, added = _neighbour_means(pts, np.stack([gap**2, added], axis=1), workers).T
     w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
     out = out + (w * gap)[:, None] * fits.normal
     # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted onto
     # it (a point the relaxation moves keeps the offset: the smaller fit follows a biased
     # region more closely)
-    facing = (small.normal * fits.normal).sum(axis=1)
-    fits = fits.shifted(w * gap).where(w > 0.5, small.shifted((w - 1.0) * gap * facing))
-    return out, fits, float(w.mean()), scale
+    # (in place: both fits are this pass's own arrays, and at a million points each is
+    # 160 MB)
+    small.coef[:, 5] += (w - 1.0) * gap * (small.normal * fits.normal).sum(axis=1)
+    fits.coef[:, 5] += w * gap
+    return out, fits.where(w > 0.5, small), float(w.mean()), scale
+
+
+def _neighbour_means(points: np.ndarray, values: np.ndarray, workers: int) -> np.ndarray:
+    """Mean ``(M, C)`` of ``values : (M, C)`` over each point's ``BLEND_NEIGHBOURS`` nearest
+    points (itself included), searched in chunks so the neighbour lists stay small."""
+    tree = cKDTree(points)
+    k = min(BLEND_NEIGHBOURS, len(points))
+    out = np.empty_like(values)
+    for lo in range(0, len(points), 16 * _CHUNK):
+        near = tree.query(points[lo : lo + 16 * _CHUNK], k=k, workers=workers)[1]
+        out[lo : lo + len(near)] = values[near].mean(axis=1)
+    return out
