@@ -436,15 +436,14 @@ def project_auto(
     points, or fewer than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
-    tree = cKDTree(surf) if len(surf) else None  # one search tree for every raw-point fit
-    noise = estimate_noise(surf, seed=seed, tree=tree)
+    noise = estimate_noise(surf, seed=seed)
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
     meta.update(passes=1, median_shift=0.0)
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
-    args = (surf, tree, noise, k, guard_k, workers, blend)
+    args = (surf, noise, k, guard_k, workers, blend)
     out, fits, meta["blend"], meta["blend_scale"] = _project_once(pts, *args)
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
@@ -457,9 +456,12 @@ def project_auto(
     return (out, meta, fits) if with_fits else (out, meta)
 
 
-def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
+def _project_once(pts, surf, noise, k, guard_k, workers, blend):
     """One pass of :func:`project_auto` from ``pts``: the moved points, the fits they landed
-    on, the mean blend weight and the variance scale."""
+    on, the mean blend weight and the variance scale. The fits to raw points share one
+    search tree, freed before the fits to cell centroids (at 10M input points it holds
+    about 300 MB)."""
+    tree = cKDTree(surf)
     anchor = small = None
     if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
         # both small fits are to raw points: one search serves them
@@ -467,13 +469,21 @@ def _project_once(pts, surf, tree, noise, k, guard_k, workers, blend):
     elif k > ANCHOR_K:
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree, spread=False)
     sigma = noise.calibrated_sigma()
-    fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
+    aggregated = k > 64 and noise.radius > 0  # fit_support's switch to cell centroids
+    if not aggregated:
+        fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
+    needs_small = blend and k > guard_k and len(pts) > 1
+    if needs_small and small is None and not (guard_k > 64 and noise.radius > 0):
+        small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
+    del tree
+    if aggregated:
+        fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma)
     del anchor
     out = fits.apply(pts)
-    if not (blend and k > guard_k and len(pts) > 1):
+    if not needs_small:
         return out, fits, 0.0, 1.0
     if small is None:
-        small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
+        small = fit_support(pts, surf, guard_k, noise.radius, workers)
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
     scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
