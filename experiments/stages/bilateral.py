@@ -42,7 +42,7 @@ def bilateral_fits(q, surf, k, radius, sigma, anchor_k=24, tau=3.0, workers=-1):
         d2 = (rel**2).sum(-1) - off**2
         band = tau * sigma + 0.5 * kappa[:, None] * d2
         w = w * np.exp(-((off / np.maximum(band, 1e-12)) ** 2))
-        c, t, n, coef, _ = pj._fit(cen[idx], w)
+        c, t, n, coef, *_ = pj._fit(cen[idx], w)
         parts.append((c, t, n, coef, dist[:, -1]))
     return pj.Fits(*(np.concatenate([p[i] for p in parts]) for i in range(5)))
 

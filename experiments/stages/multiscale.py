@@ -18,7 +18,7 @@ def fits_at(q, surf, tree, k, weights=None, workers=-1):
     w = np.exp(-(dist**2) / h2)
     if weights is not None:
         w = w * weights[idx]
-    c, t, n, coef, _ = _fit(surf[idx], w)
+    c, t, n, coef, *_ = _fit(surf[idx], w)
     return c, t, n, coef, dist[:, -1]
 
 
@@ -186,7 +186,7 @@ def project_ici(
             dist, idx = tr.query(qq, k=k, workers=workers)
             h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
             w = np.exp(-(dist**2) / h2) * cnt[idx]
-            c, t, n, coef, _ = pj._fit(s[idx], w)
+            c, t, n, coef, *_ = pj._fit(s[idx], w)
             f = pj.Fits(c, t, n, coef, dist[:, -1])
             parts.append(f)
             moved.append(f.apply(qq))
