@@ -14,6 +14,9 @@ import pcsnet.project as pj
 CHUNK = 4096
 
 
+GUARD_SPREAD = 3.0  # the guard these variants were measured with: median gap + 3 MADs
+
+
 def bilateral_fits(q, surf, k, radius, sigma, anchor_k=24, tau=3.0, workers=-1):
     tree = cKDTree(surf)
     anchor = pj.fit_at(q, surf, anchor_k, workers, tree=tree)
@@ -71,7 +74,7 @@ def project_bilateral(points, surface, tau=3.0, workers=-1, correct=True):
         gap = np.linalg.norm(out - near, axis=1)
         med = float(np.median(gap))
         spread = 1.4826 * float(np.median(np.abs(gap - med)))
-        refused = gap > med + pj.GUARD_SPREAD * spread
+        refused = gap > med + GUARD_SPREAD * spread
         out[refused] = near[refused]
         fits = fits.where(refused, small)
     return out, fits

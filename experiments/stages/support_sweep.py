@@ -54,7 +54,7 @@ def main():
                 "p2f": float(point_to_face(out, v, fc)),
                 "sigma": meta["sigma"],
                 "radius": meta["radius"],
-                "guarded": meta["guarded"],
+                "blend": meta["blend"],
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
