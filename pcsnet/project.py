@@ -113,7 +113,9 @@ def _fit(
     gram = np.matmul(weighted, design)
     rhs = np.matmul(weighted, h[:, :, None])
     wsum = w.sum(axis=1)
-    scale2 = (gram[:, 3, 3] + gram[:, 4, 4]) / wsum  # weighted mean of u² + v²
+    # weighted mean of u² + v², floored so that a support of coincident points (u = v = 0)
+    # still gets a ridge and a solvable system
+    scale2 = np.maximum((gram[:, 3, 3] + gram[:, 4, 4]) / wsum, 1e-30)
     diag = np.arange(6)
     gram[:, diag[:3], diag[:3]] += (1e-6 * scale2**2 * wsum)[:, None]
     gram[:, diag[3:5], diag[3:5]] += (1e-9 * scale2 * wsum)[:, None]
@@ -122,12 +124,14 @@ def _fit(
     if at is None:
         coef = np.linalg.solve(gram, rhs)[:, :, 0]
     else:
-        inverse = np.linalg.inv(gram)
-        coef = np.matmul(inverse, rhs)[:, :, 0]
         pq = np.matmul((at - centroid)[:, None, :], vecs[:, :, 1:])[:, 0]  # (B, 2): u, v
         x = np.stack([pq[:, 0] ** 2, pq[:, 0] * pq[:, 1], pq[:, 1] ** 2, pq[:, 0], pq[:, 1]], 1)
         x = np.concatenate([x, np.ones((len(x), 1))], axis=1)
-        lever = np.matmul(np.matmul(x[:, None, :], inverse), weighted)[:, 0]  # (B, k)
+        # one solve for the coefficients and for G⁻¹x (G is symmetric): the height at ``at``
+        # is (G⁻¹x)·XᵀW h, a weighted sum of the neighbours' heights
+        both = np.linalg.solve(gram, np.concatenate([rhs, x[:, :, None]], axis=2))
+        coef = both[:, :, 0]
+        lever = np.matmul(both[:, None, :, 1], weighted)[:, 0]  # (B, k)
         var = (lever * lever * (1.0 if noise is None else noise)).sum(axis=1)
         spread = np.sqrt(var)
     residual = h - np.matmul(design, coef[:, :, None])[:, :, 0] if residuals else None
