@@ -18,7 +18,10 @@ learned.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields
+from itertools import repeat
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -269,24 +272,33 @@ def fit_at(
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     tree = cKDTree(surf) if tree is None else tree
-    parts: list = []
-    inner_parts: list = []
-    for start in range(0, len(pts), _CHUNK):
-        dist_c, idx_c = tree.query(pts[start : start + _CHUNK], k=k, workers=workers)
-        for off in range(0, len(idx_c), _BLOCK):
-            dist, idx = dist_c[off : off + _BLOCK], idx_c[off : off + _BLOCK]
-            nb = surf[idx]
-            at = pts[start + off : start + off + len(idx)]
-            if inner:
-                inner_parts.append(
-                    _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, None)
-                )
-            band_w = None
-            if anchor is not None and band > 0:
-                lo = start + off
-                band_w = _band_weights(nb, anchor, slice(lo, lo + _BLOCK), band)
-            parts.append(_fit_rows(nb, dist, idx, weights, band_w, at if spread else None))
-    return (_join(parts), _join(inner_parts)) if inner else _join(parts)
+
+    def block(start: int, off: int, dist_c: np.ndarray, idx_c: np.ndarray) -> tuple:
+        dist, idx = dist_c[off : off + _BLOCK], idx_c[off : off + _BLOCK]
+        nb = surf[idx]
+        at = pts[start + off : start + off + len(idx)]
+        small = None
+        if inner:
+            small = _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, None)
+        band_w = None
+        if anchor is not None and band > 0:
+            lo = start + off
+            band_w = _band_weights(nb, anchor, slice(lo, lo + _BLOCK), band)
+        return small, _fit_rows(nb, dist, idx, weights, band_w, at if spread else None)
+
+    # the blocks are independent and NumPy's batched linear algebra releases the GIL: a
+    # thread per core; the results are joined in block order, whatever finishes first
+    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
+    results: list = []
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for start in range(0, len(pts), _CHUNK):
+            dist_c, idx_c = tree.query(pts[start : start + _CHUNK], k=k, workers=workers)
+            offsets = range(0, len(idx_c), _BLOCK)
+            results += pool.map(block, repeat(start), offsets, repeat(dist_c), repeat(idx_c))
+    parts = [r[1] for r in results]
+    if inner:
+        return _join(parts), _join([r[0] for r in results])
+    return _join(parts)
 
 
 def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
