@@ -29,6 +29,8 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from density_figure import density  # noqa: E402
+
 from pcsnet.bench import DEFAULT_DATA, manifest_meshes  # noqa: E402
 from pcsnet.feature_metrics import (  # noqa: E402
     EDGE_BAND,
@@ -44,11 +46,6 @@ from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
 from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
 
 M = 15_000
-
-
-def density(points: np.ndarray, k: int = 8) -> np.ndarray:
-    r = cKDTree(points).query(points, k=k + 1)[0][:, -1]
-    return 1.0 / (np.pi * np.maximum(r, 1e-12) ** 2)
 
 
 def busiest(points: np.ndarray, radius: float) -> np.ndarray:

@@ -147,7 +147,6 @@ def estimate_noise(
     k: int = 32,
     samples: int = 2000,
     seed: int = 0,
-    tree: cKDTree | None = None,
 ) -> NoiseEstimate:
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
@@ -156,7 +155,7 @@ def estimate_noise(
     (cubic terms), far below the spacing; with Gaussian noise of std σ it is about σ while σ
     is well below the fits' radius, and falls short of it as σ nears that radius (the fit
     absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
-    the points' units. ``tree``: a ``cKDTree`` of ``points`` when one is at hand."""
+    the points' units."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
@@ -164,8 +163,7 @@ def estimate_noise(
         return NoiseEstimate(sigma=0.0, spacing=0.0, radius=0.0, fit_points=k, samples=0)
     rng = np.random.default_rng(seed)
     at = pts[rng.choice(n, size=min(samples, n), replace=False)]
-    tree = cKDTree(pts) if tree is None else tree
-    dist, idx = tree.query(at, k=k + 1, workers=-1)
+    dist, idx = cKDTree(pts).query(at, k=k + 1, workers=-1)
     spacing = float(np.median(dist[:, 1]))
     radius = float(np.median(dist[:, -1]))
     nb = pts[idx[:, 1:]]
@@ -396,7 +394,7 @@ def fit_support(
     whatever k. ``anchor``, ``band``: see :func:`fit_at`; ``tree``: a ``cKDTree`` of
     ``surface`` when one is at hand."""
     surf = as_points(surface, "surface")
-    if k <= 64 or radius <= 0:
+    if not _on_centroids(k, radius):
         kk = min(int(k), len(surf))
         return fit_at(points, surf, kk, workers, tree=tree, anchor=anchor, band=band)
     per_cell = k / 64.0
@@ -406,6 +404,11 @@ def fit_support(
         centres, counts = aggregate(surf, cell * math.sqrt(per_cell / counts.mean()))
     kk = int(min(len(centres), max(32, round(k / counts.mean()))))
     return fit_at(points, centres, kk, workers, weights=counts, anchor=anchor, band=band)
+
+
+def _on_centroids(k: int, radius: float) -> bool:
+    """Whether :func:`fit_support` fits ``k`` points through cell centroids."""
+    return k > 64 and radius > 0
 
 
 def project_support(
@@ -479,17 +482,18 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend):
     about 300 MB)."""
     tree = cKDTree(surf)
     anchor = small = None
-    if k > guard_k and ANCHOR_K < guard_k <= 64 and guard_k <= len(surf):
+    raw_small = not _on_centroids(guard_k, noise.radius)
+    if k > guard_k and ANCHOR_K < guard_k <= len(surf) and raw_small:
         # both small fits are to raw points: one search serves them
         small, anchor = fit_at(pts, surf, guard_k, workers, tree=tree, inner=ANCHOR_K)
     elif k > ANCHOR_K:
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree, spread=False)
     sigma = noise.calibrated_sigma()
-    aggregated = k > 64 and noise.radius > 0  # fit_support's switch to cell centroids
+    aggregated = _on_centroids(k, noise.radius)
     if not aggregated:
         fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
     needs_small = blend and k > guard_k and len(pts) > 1
-    if needs_small and small is None and not (guard_k > 64 and noise.radius > 0):
+    if needs_small and small is None and raw_small:
         small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
     del tree
     if aggregated:
@@ -508,9 +512,8 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend):
     out = out + (w * gap)[:, None] * fits.normal
     # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted onto
     # it (a point the relaxation moves keeps the offset: the smaller fit follows a biased
-    # region more closely)
-    # (in place: both fits are this pass's own arrays, and at a million points each is
-    # 160 MB)
+    # region more closely); shifted in place: both are this pass's own arrays, 160 MB each
+    # at a million points
     small.coef[:, 5] += (w - 1.0) * gap * (small.normal * fits.normal).sum(axis=1)
     fits.coef[:, 5] += w * gap
     return out, fits.where(w > 0.5, small), float(w.mean()), scale

@@ -232,13 +232,9 @@ def inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pad: float = 0.0)
 def distance_to_seams(points: np.ndarray, plan: TilePlan) -> np.ndarray:
     """Distance ``(N,)`` of each of ``points : (N, 3)`` to the nearest inner face of the tile
     whose core holds it (inf for a single tile)."""
-    dist = np.full(len(points), np.inf)
-    for t in range(len(plan)):
-        own = inside(points, plan.lo[t], plan.hi[t])
-        p = points[own]
-        gaps = np.concatenate([p - plan.lo[t], plan.hi[t] - p], axis=1)  # inf at outer faces
-        dist[own] = gaps.min(axis=1) if len(p) else dist[own]
-    return dist
+    owner = core_tiles(points, plan.lo, plan.hi)
+    gaps = np.concatenate([points - plan.lo[owner], plan.hi[owner] - points], axis=1)
+    return gaps.min(axis=1)  # inf at outer faces
 
 
 def seam_spacing_ratio(points: np.ndarray, plan: TilePlan) -> float:
