@@ -143,10 +143,10 @@ def test_partition_matches_testing_every_tile(n_tiles) -> None:
     sample = wavy_sheet(20000, seed=3)
     plan = plan_tiles(sample, n_tiles, 0.01)
     points = wavy_sheet(30000, seed=4)
-    faces = plan.lo[np.isfinite(plan.lo)]
-    if len(faces):
-        points[:50, 0] = faces[0]  # on a face
-        points[50:100, 1] = faces[-1]
+    for axis in (0, 1):  # 50 points on a cut plane across each axis that has one
+        faces = plan.lo[:, axis][np.isfinite(plan.lo[:, axis])]
+        if len(faces):
+            points[50 * axis : 50 * axis + 50, axis] = faces[-1]
     pieces, counts = partition(points, plan.lo, plan.hi, plan.margin)
     for t in range(n_tiles):
         np.testing.assert_array_equal(

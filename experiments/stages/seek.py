@@ -31,15 +31,15 @@ from pcsnet.relax import relax  # noqa: E402
 
 SEEK_K = 96
 WIDTH = 0.7
-STEPS = 8
+STEPS = 15
 
 
-def heights(fits: pj.Fits, rows: slice, p: np.ndarray) -> np.ndarray:
-    """Heights (B, k) of p : (B, k, 3) above the quadratic fits of ``rows``."""
-    frame = np.concatenate([fits.normal[rows, :, None], fits.tangents[rows].transpose(0, 2, 1)], 2)
-    local = np.matmul(p - fits.centroid[rows, None, :], frame)
+def heights(fits: pj.Fits, p: np.ndarray) -> np.ndarray:
+    """Heights (M, k) of p : (M, k, 3) above the quadratic fits, one per row."""
+    frame = np.concatenate([fits.normal[:, :, None], fits.tangents.transpose(0, 2, 1)], 2)
+    local = np.matmul(p - fits.centroid[:, None, :], frame)
     h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
-    co = fits.coef[rows, :, None]
+    co = fits.coef[:, :, None]
     quad = co[:, 0] * u * u + co[:, 1] * u * v + co[:, 2] * v * v + co[:, 3] * u + co[:, 4] * v
     return h - quad - co[:, 5]
 
@@ -52,9 +52,8 @@ def seek(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         return points
     large = pj.fit_support(points, cloud, k, noise.radius)
     dist, idx = cKDTree(cloud).query(points, k=SEEK_K, workers=-1)
-    rows = slice(None)
-    h = heights(large, rows, cloud[idx]) / (WIDTH * sigma)
-    start = heights(large, rows, points[:, None, :])[:, 0] / (WIDTH * sigma)
+    h = heights(large, cloud[idx]) / (WIDTH * sigma)
+    start = heights(large, points[:, None, :])[:, 0] / (WIDTH * sigma)
     log_near = -(dist**2) / dist[:, -1:] ** 2
     t = start.copy()
     for _ in range(STEPS):
