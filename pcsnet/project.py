@@ -40,6 +40,10 @@ BLEND_RATIO = 0.45
 # from its output, on the surface, where the model holds again (val: the second pass's scale
 # is 1.0-1.5)
 REPASS_SCALE = 2.0
+# the most the second pass scales its variances by: from points on the surface the model
+# holds (val, 12 meshes at 1% and 2%: 1.0-1.5), so a higher median gap there is the large
+# fit's bias over most of the cloud (thin walls, creases), which the blend is there to follow
+SECOND_PASS_SCALE = 1.5
 ANCHOR_K = 24  # support of the anchor fit whose plane the large fit's neighbours are weighed by
 BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # the true Gaussian σ over estimate_noise's σ, against the estimate's σ / r: a fit over 32
@@ -445,7 +449,8 @@ def project_auto(
     the surface, the noise in g² does not). Where the cloud's median g² / Δv exceeds
     ``BLEND_RATIO`` the variance model falls short (the small fits meet noise of the order of
     their radius) and Δv is scaled by the excess; when that scale exceeds ``REPASS_SCALE``
-    the whole projection runs a second time from the moved points.
+    the whole projection runs a second time from the moved points, its scale held to at most
+    ``SECOND_PASS_SCALE``.
 
     ``blend`` False leaves the large fits alone (the ablation's row). Returns the moved points
     ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
@@ -467,7 +472,9 @@ def project_auto(
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
         fits = None  # freed before the second pass makes its own
-        out, fits, meta["blend"], meta["blend_scale"] = _project_once(out, *args)
+        out, fits, meta["blend"], meta["blend_scale"] = _project_once(
+            out, *args, most_scale=SECOND_PASS_SCALE
+        )
         meta["passes"] = 2
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
@@ -475,11 +482,11 @@ def project_auto(
     return (out, meta, fits) if with_fits else (out, meta)
 
 
-def _project_once(pts, surf, noise, k, guard_k, workers, blend):
+def _project_once(pts, surf, noise, k, guard_k, workers, blend, most_scale=math.inf):
     """One pass of :func:`project_auto` from ``pts``: the moved points, the fits they landed
-    on, the mean blend weight and the variance scale. The fits to raw points share one
-    search tree, freed before the fits to cell centroids (at 10M input points it holds
-    about 300 MB)."""
+    on, the mean blend weight and the variance scale (at most ``most_scale``). The fits to
+    raw points share one search tree, freed before the fits to cell centroids (at 10M input
+    points it holds about 300 MB)."""
     tree = cKDTree(surf)
     anchor = small = None
     raw_small = not _on_centroids(guard_k, noise.radius)
@@ -506,7 +513,7 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend):
         small = fit_support(pts, surf, guard_k, noise.radius, workers)
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
-    scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
+    scale = min(most_scale, max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO))
     gap2, added = _neighbour_means(pts, np.stack([gap**2, added], axis=1), workers).T
     w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
     out = out + (w * gap)[:, None] * fits.normal

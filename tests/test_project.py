@@ -281,3 +281,27 @@ def test_second_pass_starts_from_the_first_passes_output(monkeypatch):
     assert meta2["passes"] == 2 and meta2["first_blend_scale"] == meta1["blend_scale"]
     np.testing.assert_allclose(twice, twice_by_hand, rtol=0, atol=1e-12)
     assert _radial(twice).mean() <= _radial(once).mean() * 1.05
+
+
+def test_second_pass_scale_is_capped_where_the_large_fit_is_biased(monkeypatch):
+    # two noisy sheets 7.5σ apart and nothing else: the large fits lean across to the far
+    # sheet everywhere, so the median gap between the fits is bias, not noise the variance
+    # model missed; the second pass starts on the surface and holds its scale to
+    # SECOND_PASS_SCALE, so the blend follows the small fits to the nearer sheet
+    rng = np.random.default_rng(45)
+    xy = rng.uniform(0, 1, (80000, 2))
+    wall = np.column_stack([xy, 0.03 * rng.integers(0, 2, 80000)])
+    cloud = wall + rng.normal(0, 0.004, wall.shape)
+    q = cloud[::40]
+    inner = (q[:, :2] > 0.1).all(1) & (q[:, :2] < 0.9).all(1)
+
+    def err(p):
+        return np.minimum(np.abs(p[inner, 2]), np.abs(p[inner, 2] - 0.03)).mean()
+
+    capped, meta = pj.project_auto(q, cloud)
+    assert meta["passes"] == 2 and meta["first_blend_scale"] > pj.REPASS_SCALE
+    assert meta["blend_scale"] == pj.SECOND_PASS_SCALE
+    monkeypatch.setattr(pj, "SECOND_PASS_SCALE", float("inf"))
+    free, meta_free = pj.project_auto(q, cloud)
+    assert meta_free["blend_scale"] > 1.5 and meta_free["blend"] < meta["blend"]
+    assert err(capped) < 0.8 * err(free) and err(capped) < 0.6 * err(q)

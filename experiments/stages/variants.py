@@ -101,6 +101,12 @@ def pgfit_relax(q, cloud):
 
 
 @variant
+def pgfit_relax_half(q, cloud):
+    out, _, fits = project_auto(q, cloud, with_fits=True)
+    return relax(out, iterations=30, surfaces=fits.surfaces(), max_shift=0.5)
+
+
+@variant
 def pgfit_relax_noblend(q, cloud):
     out, _, fits = project_auto(q, cloud, with_fits=True, blend=False)
     return relax(out, iterations=30, surfaces=fits.surfaces())
