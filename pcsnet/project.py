@@ -456,8 +456,10 @@ def project_auto(
     ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
     variance scale of the last pass, the passes, the median move), and with ``with_fits`` the
     :class:`Fits` each point landed on as a third value (the large fit shifted by w·g, or
-    where w > 1/2 the small one shifted by −(1 − w)·g; None where nothing was fitted: no
-    points, or fewer than six surface points)."""
+    where w > 1/2 the small one shifted by −(1 − w)·g, unless a second pass ran and its
+    scale stayed within ``SECOND_PASS_SCALE``: the small fits then meet noise of the order
+    of their radius; None where nothing was fitted: no points, or fewer than six surface
+    points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
@@ -472,9 +474,7 @@ def project_auto(
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
         fits = None  # freed before the second pass makes its own
-        out, fits, meta["blend"], meta["blend_scale"] = _project_once(
-            out, *args, most_scale=SECOND_PASS_SCALE
-        )
+        out, fits, meta["blend"], meta["blend_scale"] = _project_once(out, *args, second=True)
         meta["passes"] = 2
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
@@ -482,11 +482,11 @@ def project_auto(
     return (out, meta, fits) if with_fits else (out, meta)
 
 
-def _project_once(pts, surf, noise, k, guard_k, workers, blend, most_scale=math.inf):
-    """One pass of :func:`project_auto` from ``pts``: the moved points, the fits they landed
-    on, the mean blend weight and the variance scale (at most ``most_scale``). The fits to
-    raw points share one search tree, freed before the fits to cell centroids (at 10M input
-    points it holds about 300 MB)."""
+def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False):
+    """One pass of :func:`project_auto` from ``pts`` (``second``: the second pass, its scale
+    held to ``SECOND_PASS_SCALE``): the moved points, the fits they landed on, the mean blend
+    weight and the variance scale. The fits to raw points share one search tree, freed
+    before the fits to cell centroids (at 10M input points it holds about 300 MB)."""
     tree = cKDTree(surf)
     anchor = small = None
     raw_small = not _on_centroids(guard_k, noise.radius)
@@ -513,16 +513,24 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, most_scale=math.
         small = fit_support(pts, surf, guard_k, noise.radius, workers)
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
-    scale = min(most_scale, max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO))
+    scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
+    # a second pass whose scale stays within the bound ran on a cloud whose first pass met
+    # noise of the order of the small fits' radius; above it, the gap is the large fits' bias
+    noisy_small = second and scale <= SECOND_PASS_SCALE
+    if second:
+        scale = min(scale, SECOND_PASS_SCALE)
     gap2, added = _neighbour_means(pts, np.stack([gap**2, added], axis=1), workers).T
     w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
     out = out + (w * gap)[:, None] * fits.normal
     # the surfaces the relaxation keeps the points on: the fit nearer the blend, shifted onto
     # it (a point the relaxation moves keeps the offset: the smaller fit follows a biased
-    # region more closely); shifted in place: both are this pass's own arrays, 160 MB each
-    # at a million points
-    small.coef[:, 5] += (w - 1.0) * gap * (small.normal * fits.normal).sum(axis=1)
+    # region more closely), unless the small fits are that noisy: their tilt then carries
+    # the relaxed points off the surface; shifted in place: both are this pass's own arrays,
+    # 160 MB each at a million points
     fits.coef[:, 5] += w * gap
+    if noisy_small:
+        return out, fits, float(w.mean()), scale
+    small.coef[:, 5] += (w - 1.0) * gap * (small.normal * fits.normal).sum(axis=1)
     return out, fits.where(w > 0.5, small), float(w.mean()), scale
 
 

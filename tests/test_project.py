@@ -298,10 +298,30 @@ def test_second_pass_scale_is_capped_where_the_large_fit_is_biased(monkeypatch):
     def err(p):
         return np.minimum(np.abs(p[inner, 2]), np.abs(p[inner, 2] - 0.03)).mean()
 
-    capped, meta = pj.project_auto(q, cloud)
+    capped, meta, fits = pj.project_auto(q, cloud, with_fits=True)
     assert meta["passes"] == 2 and meta["first_blend_scale"] > pj.REPASS_SCALE
     assert meta["blend_scale"] == pj.SECOND_PASS_SCALE
+    # the scale was held: bias, so the relaxation keeps the small fits where the blend took them
+    assert fits.reach.min() < 0.75 * fits.reach.max()
     monkeypatch.setattr(pj, "SECOND_PASS_SCALE", float("inf"))
     free, meta_free = pj.project_auto(q, cloud)
     assert meta_free["blend_scale"] > 1.5 and meta_free["blend"] < meta["blend"]
     assert err(capped) < 0.8 * err(free) and err(capped) < 0.6 * err(q)
+
+
+def test_a_noise_bound_second_pass_keeps_the_relaxation_on_the_large_fits(monkeypatch):
+    # a second pass whose scale stays within SECOND_PASS_SCALE ran because the small fits
+    # meet noise of the order of their radius: their tilt would carry relaxed points off, so
+    # every point keeps the large fit (shifted by the blend)
+    rng = np.random.default_rng(47)
+    sphere = _sphere(60000, 48)
+    cloud = sphere + rng.normal(0, 0.03, sphere.shape)
+    q = sphere[::20] + rng.normal(0, 0.05, (3000, 3))
+    monkeypatch.setattr(pj, "REPASS_SCALE", 0.0)
+    out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
+    assert meta["passes"] == 2 and meta["blend_scale"] <= pj.SECOND_PASS_SCALE
+    small = pj.fit_support(out, cloud, meta["guard_k"], meta["radius"])
+    assert fits.reach.min() > small.reach.max()
+    on_large = relax(out, iterations=30, surfaces=fits.surfaces())
+    on_small = relax(out, iterations=30, surfaces=small.surfaces())
+    assert _radial(on_large).mean() < 0.85 * _radial(on_small).mean()
