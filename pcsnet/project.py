@@ -40,10 +40,14 @@ BLEND_RATIO = 0.45
 # from its output, on the surface, where the model holds again (val: the second pass's scale
 # is 1.0-1.5)
 REPASS_SCALE = 2.0
-# the most the second pass scales its variances by: from points on the surface the model
-# holds (val, 12 meshes at 1% and 2%: 1.0-1.5), so a higher median gap there is the large
-# fit's bias over most of the cloud (thin walls, creases), which the blend is there to follow
-SECOND_PASS_SCALE = 1.5
+# the second pass starts from points on the surface, where the variance model holds (val, 12
+# meshes at 1% and 2%: the scale its median gap asks for is 1.0-1.49): it scales its
+# variances by at most this, so that a higher median gap there, the large fit's bias over
+# most of the cloud (thin walls, creases), is what the blend follows
+SECOND_PASS_SCALE = 1.0
+# a second pass whose median gap asks for a scale within this ran on a cloud whose first
+# pass met noise of the order of the small fits' radius; above it, the gap is bias
+SECOND_PASS_NOISE = 1.5
 ANCHOR_K = 24  # support of the anchor fit whose plane the large fit's neighbours are weighed by
 BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # the true Gaussian σ over estimate_noise's σ, against the estimate's σ / r: a fit over 32
@@ -457,9 +461,9 @@ def project_auto(
     variance scale of the last pass, the passes, the median move), and with ``with_fits`` the
     :class:`Fits` each point landed on as a third value (the large fit shifted by w·g, or
     where w > 1/2 the small one shifted by −(1 − w)·g, unless a second pass ran and its
-    scale stayed within ``SECOND_PASS_SCALE``: the small fits then meet noise of the order
-    of their radius; None where nothing was fitted: no points, or fewer than six surface
-    points)."""
+    median gap asked for a scale within ``SECOND_PASS_NOISE``: the small fits then meet
+    noise of the order of their radius; None where nothing was fitted: no points, or fewer
+    than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
@@ -470,11 +474,13 @@ def project_auto(
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
     args = (surf, noise, k, guard_k, workers, blend)
-    out, fits, meta["blend"], meta["blend_scale"] = _project_once(pts, *args)
+    out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(pts, *args)
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
         fits = None  # freed before the second pass makes its own
-        out, fits, meta["blend"], meta["blend_scale"] = _project_once(out, *args, second=True)
+        out, fits, meta["blend"], meta["blend_scale"], meta["second_gap_scale"] = _project_once(
+            out, *args, second=True
+        )
         meta["passes"] = 2
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
@@ -485,8 +491,9 @@ def project_auto(
 def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False):
     """One pass of :func:`project_auto` from ``pts`` (``second``: the second pass, its scale
     held to ``SECOND_PASS_SCALE``): the moved points, the fits they landed on, the mean blend
-    weight and the variance scale. The fits to raw points share one search tree, freed
-    before the fits to cell centroids (at 10M input points it holds about 300 MB)."""
+    weight, the variance scale used and the one the median gap asked for. The fits to raw
+    points share one search tree, freed before the fits to cell centroids (at 10M input
+    points it holds about 300 MB)."""
     tree = cKDTree(surf)
     anchor = small = None
     raw_small = not _on_centroids(guard_k, noise.radius)
@@ -508,17 +515,14 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False):
     del anchor
     out = fits.apply(pts)
     if not needs_small:
-        return out, fits, 0.0, 1.0
+        return out, fits, 0.0, 1.0, 1.0
     if small is None:
         small = fit_support(pts, surf, guard_k, noise.radius, workers)
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
-    scale = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
-    # a second pass whose scale stays within the bound ran on a cloud whose first pass met
-    # noise of the order of the small fits' radius; above it, the gap is the large fits' bias
-    noisy_small = second and scale <= SECOND_PASS_SCALE
-    if second:
-        scale = min(scale, SECOND_PASS_SCALE)
+    asked = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)
+    noisy_small = second and asked <= SECOND_PASS_NOISE
+    scale = min(asked, SECOND_PASS_SCALE) if second else asked
     gap2, added = _neighbour_means(pts, np.stack([gap**2, added], axis=1), workers).T
     w = np.clip(1.0 - scale * added / np.maximum(gap2, 1e-30), 0.0, 1.0)
     out = out + (w * gap)[:, None] * fits.normal
@@ -529,9 +533,9 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False):
     # 160 MB each at a million points
     fits.coef[:, 5] += w * gap
     if noisy_small:
-        return out, fits, float(w.mean()), scale
+        return out, fits, float(w.mean()), scale, asked
     small.coef[:, 5] += (w - 1.0) * gap * (small.normal * fits.normal).sum(axis=1)
-    return out, fits.where(w > 0.5, small), float(w.mean()), scale
+    return out, fits.where(w > 0.5, small), float(w.mean()), scale, asked
 
 
 def _neighbour_means(points: np.ndarray, values: np.ndarray, workers: int) -> np.ndarray:

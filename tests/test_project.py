@@ -287,7 +287,8 @@ def test_second_pass_scale_is_capped_where_the_large_fit_is_biased(monkeypatch):
     # two noisy sheets 7.5σ apart and nothing else: the large fits lean across to the far
     # sheet everywhere, so the median gap between the fits is bias, not noise the variance
     # model missed; the second pass starts on the surface and holds its scale to
-    # SECOND_PASS_SCALE, so the blend follows the small fits to the nearer sheet
+    # SECOND_PASS_SCALE, so the blend follows the small fits to the nearer sheet, and the
+    # relaxation keeps the small fits where the blend took them
     rng = np.random.default_rng(45)
     xy = rng.uniform(0, 1, (80000, 2))
     wall = np.column_stack([xy, 0.03 * rng.integers(0, 2, 80000)])
@@ -300,8 +301,8 @@ def test_second_pass_scale_is_capped_where_the_large_fit_is_biased(monkeypatch):
 
     capped, meta, fits = pj.project_auto(q, cloud, with_fits=True)
     assert meta["passes"] == 2 and meta["first_blend_scale"] > pj.REPASS_SCALE
+    assert meta["second_gap_scale"] > pj.SECOND_PASS_NOISE
     assert meta["blend_scale"] == pj.SECOND_PASS_SCALE
-    # the scale was held: bias, so the relaxation keeps the small fits where the blend took them
     assert fits.reach.min() < 0.75 * fits.reach.max()
     monkeypatch.setattr(pj, "SECOND_PASS_SCALE", float("inf"))
     free, meta_free = pj.project_auto(q, cloud)
@@ -310,8 +311,8 @@ def test_second_pass_scale_is_capped_where_the_large_fit_is_biased(monkeypatch):
 
 
 def test_a_noise_bound_second_pass_keeps_the_relaxation_on_the_large_fits(monkeypatch):
-    # a second pass whose scale stays within SECOND_PASS_SCALE ran because the small fits
-    # meet noise of the order of their radius: their tilt would carry relaxed points off, so
+    # a second pass whose gap asks for a scale within SECOND_PASS_NOISE ran because the small
+    # fits meet noise of the order of their radius: their tilt would carry relaxed points off, so
     # every point keeps the large fit (shifted by the blend)
     rng = np.random.default_rng(47)
     sphere = _sphere(60000, 48)
@@ -319,7 +320,7 @@ def test_a_noise_bound_second_pass_keeps_the_relaxation_on_the_large_fits(monkey
     q = sphere[::20] + rng.normal(0, 0.05, (3000, 3))
     monkeypatch.setattr(pj, "REPASS_SCALE", 0.0)
     out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
-    assert meta["passes"] == 2 and meta["blend_scale"] <= pj.SECOND_PASS_SCALE
+    assert meta["passes"] == 2 and meta["second_gap_scale"] <= pj.SECOND_PASS_NOISE
     small = pj.fit_support(out, cloud, meta["guard_k"], meta["radius"])
     assert fits.reach.min() > small.reach.max()
     on_large = relax(out, iterations=30, surfaces=fits.surfaces())
