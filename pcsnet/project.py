@@ -37,8 +37,8 @@ BLEND_NEIGHBOURS = 16  # output points over which the blend averages gaps and va
 BLEND_RATIO = 0.45
 # a first pass whose variance scale exceeds this ran from points too far off the surface for
 # the variance model (noise of the order of the small fit's radius): a second pass starts
-# from its output, on the surface, where the model holds again (val: the second pass's scale
-# is 1.0-1.5)
+# from its output, on the surface, where the model holds again (val: the scale a second
+# pass's median gap asks for is 1.0-1.49)
 REPASS_SCALE = 2.0
 # the second pass starts from points on the surface, where the variance model holds (val, 12
 # meshes at 1% and 2%: the scale its median gap asks for is 1.0-1.49): it scales its
@@ -458,12 +458,13 @@ def project_auto(
 
     ``blend`` False leaves the large fits alone (the ablation's row). Returns the moved points
     ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
-    variance scale of the last pass, the passes, the median move), and with ``with_fits`` the
-    :class:`Fits` each point landed on as a third value (the large fit shifted by w·g, or
-    where w > 1/2 the small one shifted by −(1 − w)·g, unless a second pass ran and its
-    median gap asked for a scale within ``SECOND_PASS_NOISE``: the small fits then meet
-    noise of the order of their radius; None where nothing was fitted: no points, or fewer
-    than six surface points)."""
+    variance scale of the last pass, the passes, the median move; after a second pass the
+    first pass's scale and the one the second pass's median gap asked for), and with
+    ``with_fits`` the :class:`Fits` each point landed on as a third value (the large fit
+    shifted by w·g, or where w > 1/2 the small one shifted by −(1 − w)·g, unless a second
+    pass ran and its median gap asked for a scale within ``SECOND_PASS_NOISE``: the small
+    fits then meet noise of the order of their radius; None where nothing was fitted: no
+    points, or fewer than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
     noise = estimate_noise(surf, seed=seed)
