@@ -37,8 +37,7 @@ BLEND_NEIGHBOURS = 16  # output points over which the blend averages gaps and va
 BLEND_RATIO = 0.45
 # a first pass whose variance scale exceeds this ran from points too far off the surface for
 # the variance model (noise of the order of the small fit's radius): a second pass starts
-# from its output, on the surface, where the model holds again (val: the scale a second
-# pass's median gap asks for is 1.0-1.49)
+# from its output, on the surface, where the model holds again (SECOND_PASS_SCALE)
 REPASS_SCALE = 2.0
 # the second pass starts from points on the surface, where the variance model holds (val, 12
 # meshes at 1% and 2%: the scale its median gap asks for is 1.0-1.49): it scales its
