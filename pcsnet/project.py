@@ -154,6 +154,7 @@ def estimate_noise(
     k: int = 32,
     samples: int = 2000,
     seed: int = 0,
+    tree: cKDTree | None = None,
 ) -> NoiseEstimate:
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
@@ -162,7 +163,7 @@ def estimate_noise(
     (cubic terms), far below the spacing; with Gaussian noise of std σ it is about σ while σ
     is well below the fits' radius, and falls short of it as σ nears that radius (the fit
     absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
-    the points' units."""
+    the points' units. ``tree``: a ``cKDTree`` of ``points`` when one is at hand."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
@@ -170,7 +171,8 @@ def estimate_noise(
         return NoiseEstimate(sigma=0.0, spacing=0.0, radius=0.0, fit_points=k, samples=0)
     rng = np.random.default_rng(seed)
     at = pts[rng.choice(n, size=min(samples, n), replace=False)]
-    dist, idx = cKDTree(pts).query(at, k=k + 1, workers=-1)
+    tree = surface_tree(pts) if tree is None else tree
+    dist, idx = tree.query(at, k=k + 1, workers=-1)
     spacing = float(np.median(dist[:, 1]))
     radius = float(np.median(dist[:, -1]))
     nb = pts[idx[:, 1:]]
@@ -179,6 +181,12 @@ def estimate_noise(
     # part have residuals far above the noise, and a few of them would set an rms
     sigma = float(1.4826 * np.median(np.abs(residual)) * math.sqrt(k / (k - 6)))
     return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
+
+
+def surface_tree(points: np.ndarray) -> cKDTree:
+    """A ``cKDTree`` of ``points``, split at sliding midpoints rather than medians: built in
+    about 60% of the time at 10M points, its exact nearest-neighbour queries as fast."""
+    return cKDTree(points, balanced_tree=False)
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
@@ -276,7 +284,7 @@ def fit_at(
     inverse per fit)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
-    tree = cKDTree(surf) if tree is None else tree
+    tree = surface_tree(surf) if tree is None else tree
 
     def block(start: int, off: int, dist_c: np.ndarray, idx_c: np.ndarray) -> tuple:
         dist, idx = dist_c[off : off + _BLOCK], idx_c[off : off + _BLOCK]
@@ -366,7 +374,7 @@ def project(
     k = min(int(k), len(surf))
     if k < 6:  # a quadratic needs six points
         return pts.copy()
-    tree = cKDTree(surf)
+    tree = surface_tree(surf)
     out = pts.copy()
     for _ in range(iterations):
         out = fit_at(out, surf, k, workers, weights, tree).apply(out)
@@ -466,7 +474,10 @@ def project_auto(
     points, or fewer than six surface points)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
-    noise = estimate_noise(surf, seed=seed)
+    # one search tree of the input serves the noise estimate and the first pass, which frees
+    # it (``trees`` is emptied) before its fits to cell centroids
+    trees = [surface_tree(surf)] if len(surf) else []
+    noise = estimate_noise(surf, seed=seed, tree=trees[0] if trees else None)
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
@@ -474,7 +485,7 @@ def project_auto(
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
     args = (surf, noise, k, guard_k, workers, blend)
-    out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(pts, *args)
+    out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(pts, *args, trees=trees)
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
         fits = None  # freed before the second pass makes its own
@@ -488,13 +499,14 @@ def project_auto(
     return (out, meta, fits) if with_fits else (out, meta)
 
 
-def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False):
+def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False, trees=None):
     """One pass of :func:`project_auto` from ``pts`` (``second``: the second pass, its scale
     held to ``SECOND_PASS_SCALE``): the moved points, the fits they landed on, the mean blend
     weight, the variance scale used and the one the median gap asked for. The fits to raw
     points share one search tree, freed before the fits to cell centroids (at 10M input
-    points it holds about 300 MB)."""
-    tree = cKDTree(surf)
+    points it holds about 300 MB); ``trees``: a list holding that tree when one is at hand,
+    emptied here so that the tree is freed."""
+    tree = trees.pop() if trees else surface_tree(surf)
     anchor = small = None
     raw_small = not _on_centroids(guard_k, noise.radius)
     if k > guard_k and ANCHOR_K < guard_k <= len(surf) and raw_small:
