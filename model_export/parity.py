@@ -219,16 +219,19 @@ def tie_aware_parity(
     patches: np.ndarray,
     atol: float = PARITY_ATOL,
     tie_rtol: float = TIE_RTOL,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> ParityReport:
-    """Compare the graph ``model`` (input ``points``) with the torch ``forward`` (patches →
-    the tensors of ``output_names``, in that order) on ``patches : (B, n, 3)``, as the module
-    docstring describes. Nothing is raised: see :meth:`ParityReport.check`."""
+    """Compare the graph ``model`` (input ``points``, and the inputs ``extra`` names, fed to
+    both sides as they are: ``forward`` closes over them) with the torch ``forward``
+    (patches → the tensors of ``output_names``, in that order) on ``patches : (B, n, 3)``, as
+    the module docstring describes. Nothing is raised: see :meth:`ParityReport.check`."""
     import onnxruntime as ort
 
     probed, searches = with_search_outputs(model)
     sess = ort.InferenceSession(probed.SerializeToString(), providers=["CPUExecutionProvider"])
     x = np.ascontiguousarray(patches, dtype=np.float32)
-    got = sess.run([*output_names, *(name for _, name in searches)], {"points": x})
+    feed = {"points": x, **(extra or {})}
+    got = sess.run([*output_names, *(name for _, name in searches)], feed)
     outputs, indices = got[: len(output_names)], got[len(output_names) :]
     xt = torch.from_numpy(x)
     recorded = [(op, v) for (op, _), v in zip(searches, indices, strict=True)]

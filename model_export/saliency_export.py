@@ -3,6 +3,8 @@ parity against torch and write the metadata that ``pcsnet.adaptive.predict_salie
 
 Graph: ``points : (B, n, 3) float32`` in the patch frame → ``saliency : (B, n) float32``, the
 normalized target y = log1p(ŝ / s_ref); ŝ = s_ref · expm1(y) with ``s_ref`` from the metadata.
+A network trained with ``[head] scale`` has a second input, ``scale : (B,) float32``, each
+patch's radius in the cloud's unit-sphere frame.
 
 ``python -m model_export.saliency_export --checkpoint training/checkpoints/saliency/last.pt
 --out models/pcsnet-saliency.onnx [--weights-out models/pcsnet-saliency.pt] [--card]``
@@ -57,10 +59,22 @@ def torus_patches(n: int, count: int = 6, seed: int = 0) -> np.ndarray:
     return extract_patches(pts, pts[seeds], labels, n, seed)[0]
 
 
-def parity(net: SaliencyNet, onnx_path: Path, patches: np.ndarray) -> ParityReport:
+def parity(
+    net: SaliencyNet, onnx_path: Path, patches: np.ndarray, scale: np.ndarray | None = None
+) -> ParityReport:
     """Tie-aware parity (:func:`model_export.parity.tie_aware_parity`) of y between
-    onnxruntime and torch on ``patches : (B, n, 3)``."""
-    return tie_aware_parity(lambda x: [net(x)], onnx.load(str(onnx_path)), ["saliency"], patches)
+    onnxruntime and torch on ``patches : (B, n, 3)``; a network with the ``scale`` input gets
+    ``scale : (B,)`` (default: radii spread over 0.03-0.3)."""
+    model = onnx.load(str(onnx_path))
+    if not net.scale:
+        return tie_aware_parity(lambda x: [net(x)], model, ["saliency"], patches)
+    if scale is None:
+        scale = np.geomspace(0.03, 0.3, len(patches))
+    r = np.ascontiguousarray(scale, dtype=np.float32)
+    rt = torch.from_numpy(r)
+    return tie_aware_parity(
+        lambda x: [net(x, rt)], model, ["saliency"], patches, extra={"scale": r}
+    )
 
 
 def export_saliency(
@@ -75,13 +89,20 @@ def export_saliency(
     tmp = out.with_name(out.name + ".tmp")
     example = torch.randn(2, cfg.n, 3)
     example = example / example.norm(dim=-1).amax(dim=1, keepdim=True)[..., None]
+    inputs, names, axes = (example,), ["points"], {"points": {0: "batch"}, "saliency": {0: "batch"}}
+    if net.scale:  # the patch radii in the cloud's unit-sphere frame, (B,)
+        inputs, names, axes = (
+            (example, torch.full((2,), 0.1)),
+            [*names, "scale"],
+            {**axes, "scale": {0: "batch"}},
+        )
     torch.onnx.export(
         net,
-        (example,),
+        inputs,
         str(tmp),
-        input_names=["points"],
+        input_names=names,
         output_names=["saliency"],
-        dynamic_axes={"points": {0: "batch"}, "saliency": {0: "batch"}},
+        dynamic_axes=axes,
         opset_version=OPSET,
         dynamo=False,
     )
@@ -102,7 +123,12 @@ def export_saliency(
         "normalization": "patch frame: centre at the seed, farthest patch point at distance 1",
         "opset": OPSET,
         "model_config": asdict(cfg),
-        "head": {"context": net.context, "widths": list(net.widths), "features": net.features},
+        "head": {
+            "context": net.context,
+            "widths": list(net.widths),
+            "features": net.features,
+            "scale": net.scale,
+        },
         "training_config": train_cfg,
         "parameters": sum(p.numel() for p in net.parameters()),
         "training_steps": state.get("step"),

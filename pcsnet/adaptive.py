@@ -191,10 +191,16 @@ class SaliencyModel:
         k = max(1, min(k_train, len(pts) // n, len(pts)))
         seeds = fps_seeds(pts, k, seed)
         labels = voronoi_assign(pts, pts[seeds])
-        batch, _, index = extract_patches(pts, pts[seeds], labels, n, seed)
+        batch, frames, index = extract_patches(pts, pts[seeds], labels, n, seed)
+        # a network with a "scale" input also sees each patch's radius (unit-sphere frame)
+        radii = np.array([f.scale for f in frames], dtype=np.float32)
+        scaled = any(i.name == "scale" for i in sess.get_inputs())
         ys = []
         for lo in range(0, k, SALIENCY_BATCH):
-            ys.append(sess.run(None, {"points": batch[lo : lo + SALIENCY_BATCH]})[0])
+            feed = {"points": batch[lo : lo + SALIENCY_BATCH]}
+            if scaled:
+                feed["scale"] = radii[lo : lo + SALIENCY_BATCH]
+            ys.append(sess.run(None, feed)[0])
         y = np.concatenate(ys).astype(np.float64).reshape(-1)
         flat = index.reshape(-1)
         total = np.bincount(flat, weights=y, minlength=len(pts))

@@ -136,6 +136,43 @@ def saliency_model(tmp_path_factory):
     return out, ckpt, meta, summary
 
 
+@pytest.fixture(scope="module")
+def scaled_saliency_model(tmp_path_factory):
+    """A smoke saliency network with the patch-radius input ([head] scale), exported."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from model_export.saliency_export import export_saliency
+    from training.saliency_train import load_saliency_config, train_saliency
+
+    tmp = tmp_path_factory.mktemp("sal_scale")
+    cfg = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
+    cfg.run.out_dir = str(tmp / "ck")
+    cfg.run.cache_dir = str(tmp / "cache")
+    cfg.head.context, cfg.head.scale = True, True
+    train_saliency(cfg, quiet=True)
+    out = tmp / "saliency.onnx"
+    meta = export_saliency(tmp / "ck" / "smoke_saliency" / "last.pt", out)
+    return out, meta
+
+
+def test_scaled_saliency_export_feeds_the_patch_radii(scaled_saliency_model, box):
+    import onnxruntime as ort
+
+    from model_export.saliency_export import torus_patches
+
+    out, meta = scaled_saliency_model
+    assert max(meta["parity_max_abs"].values()) <= 1e-4 and meta["head"]["scale"] is True
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["points", "scale"]
+    n = int(meta["n"])
+    x = torus_patches(n, 2, seed=1)
+    near = sess.run(None, {"points": x, "scale": np.full(2, 0.05, np.float32)})[0]
+    far = sess.run(None, {"points": x, "scale": np.full(2, 0.2, np.float32)})[0]
+    assert near.shape == (2, n) and not np.allclose(near, far)
+    s = adaptive.predict_saliency(box[0][:6000], out, seed=0, threads=1)
+    assert s.shape == (6000,) and np.isfinite(s).all() and (s >= 0).all()
+
+
 def test_saliency_training_logs_and_reports_metrics(saliency_model):
     _, ckpt, _, summary = saliency_model
     lines = (ckpt.parent / "log.csv").read_text().splitlines()

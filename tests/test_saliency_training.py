@@ -61,6 +61,22 @@ def test_context_head_sees_the_whole_patch():
         SaliencyNet(TINY, features=False)
 
 
+def test_scale_head_sees_the_patch_radius():
+    torch.manual_seed(0)
+    net = SaliencyNet(TINY, context=True, features=False, scale=True).eval()
+    assert net.saliency[0].in_features == 3 + 1
+    x = torch.rand(3, TINY.n, 3)
+    with torch.no_grad():
+        small, large = net(x, torch.full((3,), 0.05)), net(x, torch.full((3,), 0.2))
+        mixed = net(x, torch.tensor([0.05, 0.2, 0.05]))
+    assert not torch.allclose(small, large)
+    # each patch sees its own radius only
+    torch.testing.assert_close(mixed[[0, 2]], small[[0, 2]])
+    torch.testing.assert_close(mixed[1], large[1])
+    with pytest.raises(ValueError, match="patch radii"):
+        net(x)
+
+
 def test_head_section_of_the_config(tmp_path):
     base = (ROOT / "training/configs/smoke_saliency.toml").read_text()
     plain = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
@@ -69,10 +85,12 @@ def test_head_section_of_the_config(tmp_path):
     cfg_file.write_text(base + "\n[head]\ncontext = true\nwidths = [0.25, 0.5]\n")
     cfg = load_saliency_config(cfg_file)
     assert cfg.head.context and cfg.head.widths == [0.25, 0.5]
-    assert cfg.to_dict()["head"] == {"context": True, "widths": [0.25, 0.5], "features": True}
+    want = {"context": True, "widths": [0.25, 0.5], "features": True, "scale": False}
+    assert cfg.to_dict()["head"] == want
     cfg_file.write_text(base + "\n[head]\nwidths = [0.5]\nfeatures = false\n")
     bare = load_saliency_config(cfg_file)
-    assert bare.to_dict()["head"] == {"context": False, "widths": [0.5], "features": False}
+    want = {"context": False, "widths": [0.5], "features": False, "scale": False}
+    assert bare.to_dict()["head"] == want
     cfg_file.write_text(base + "\n[head]\nwide = true\n")
     with pytest.raises(ValueError, match="HeadConfig"):
         load_saliency_config(cfg_file)
@@ -141,7 +159,7 @@ def test_saliency_training_resumes_where_it_stopped(tmp_path, monkeypatch):
         train_saliency(config("cut"), quiet=True)
     state = torch.load(tmp_path / "ck/cut/last.pt", weights_only=False)
     assert state["step"] == 4 and state["format"] == FORMAT
-    assert state["head"] == {"context": True, "widths": [0.5], "features": True}
+    assert state["head"] == {"context": True, "widths": [0.5], "features": True, "scale": False}
     monkeypatch.setattr(st, "augment", real_augment)
     resumed = train_saliency(config("cut"), resume=True, quiet=True)
     a = torch.load(tmp_path / "ck/whole/last.pt", weights_only=False)["model"]
@@ -173,7 +191,8 @@ def test_export_of_a_context_head_keeps_parity_and_records_it(tmp_path):
     loaded, _ = load_saliency_checkpoint(ckpt)
     assert loaded.context and loaded.widths == (0.25, 0.5)
     meta = export_saliency(ckpt, tmp_path / "sal.onnx")
-    assert max(meta["parity_max_abs"].values()) <= 1e-4 and meta["head"] == head
+    # a head written before the scale input existed loads without it
+    assert max(meta["parity_max_abs"].values()) <= 1e-4 and meta["head"] == {**head, "scale": False}
     x = (torch.rand(3, TINY.n, 3) * 2 - 1).numpy()
     sess = ort.InferenceSession(str(tmp_path / "sal.onnx"), providers=["CPUExecutionProvider"])
     assert sess.run(None, {"points": x})[0].shape == (3, TINY.n)

@@ -50,6 +50,7 @@ from training.train import (
 )
 
 TARGET = "log1p(s_hat / s_ref)"
+SCALE_REF = 0.1  # patch radius (unit-sphere frame) about which the scale input is centred
 
 
 def invariants(cov: torch.Tensor) -> torch.Tensor:
@@ -85,7 +86,10 @@ class SaliencyNet(nn.Module):
     invariants (context then adds the patch's invariants alone). The coarse ŝ is mostly a
     property of the patch (its 20-neighbour plane fits on 5K points span about a patch),
     which the per-point features of f (16 neighbours of 512, under noise of up to a fifth of
-    the patch radius) do not carry.
+    the patch radius) do not carry. ``scale``: the MLP also sees log(r / ``SCALE_REF``), r the
+    patch's radius in the cloud's unit-sphere frame (``forward``'s ``scale : (B,)``), which
+    the patch frame divides out: ŝ is measured in unit-sphere units and a patch's extent on
+    the surface tells how coarse its curvature is.
     """
 
     def __init__(
@@ -94,6 +98,7 @@ class SaliencyNet(nn.Module):
         context: bool = False,
         widths: tuple[float, ...] = (),
         features: bool = True,
+        scale: bool = False,
     ) -> None:
         super().__init__()
         if not features and not (context or widths):
@@ -102,13 +107,16 @@ class SaliencyNet(nn.Module):
         self.context = context
         self.widths = tuple(float(w) for w in widths)
         self.features = features
+        self.scale = scale
         self.f = FeatureExtractor(cfg) if features else None
         c = self.f.out_channels if features else 0
-        extra = (2 * c + 3 if context else 0) + 3 * len(self.widths)
+        extra = (2 * c + 3 if context else 0) + 3 * len(self.widths) + (1 if scale else 0)
         self.saliency = mlp([c + extra, 128, 128, 64, 1])
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
         n, dtype = points.shape[1], points.dtype
+        if self.scale and scale is None:
+            raise ValueError("this saliency network needs the patch radii (scale)")
         parts = []
         # the invariants in float64: det C of a thin patch cancels most float32 digits
         pts = points.double()
@@ -122,16 +130,21 @@ class SaliencyNet(nn.Module):
             parts.append(torch.cat(glob, dim=-1).unsqueeze(1).expand(-1, n, -1))
         for w in self.widths:
             parts.append(invariants(local_moments(pts, pts, w)[1]).to(dtype))
+        if self.scale:
+            lr = torch.log(torch.clamp(scale.to(dtype), min=1e-9) / SCALE_REF)
+            parts.append(lr[:, None, None].expand(-1, n, 1))
         return self.saliency(torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]).squeeze(-1)
 
 
 @dataclass
 class HeadConfig:
-    """The saliency head: ``context``, ``widths`` and ``features`` as in :class:`SaliencyNet`."""
+    """The saliency head: ``context``, ``widths``, ``features`` and ``scale`` as in
+    :class:`SaliencyNet`."""
 
     context: bool = False
     widths: list[float] = field(default_factory=list)
     features: bool = True
+    scale: bool = False
 
 
 @dataclass
@@ -193,6 +206,7 @@ class SaliencyValidator:
         sigma = cfg.data.val_noise / np.maximum(val.scale, 1e-9)
         noise = rng.normal(size=val.clean.shape) * sigma[:, None, None]
         self.noisy = (val.clean + noise).astype(np.float32)
+        self.scale = val.scale.astype(np.float32)
         self.y = normalize_target(val.saliency, s_ref)
         self.truth = val.saliency.astype(np.float64)
         # the patch-local geometric ŝ is a reference only for the full-resolution target: a
@@ -217,7 +231,12 @@ class SaliencyValidator:
         with torch.no_grad():
             pred = np.concatenate(
                 [
-                    net(torch.from_numpy(self.noisy[lo : lo + 64]).to(device)).cpu().numpy()
+                    net(
+                        torch.from_numpy(self.noisy[lo : lo + 64]).to(device),
+                        torch.from_numpy(self.scale[lo : lo + 64]).to(device),
+                    )
+                    .cpu()
+                    .numpy()
                     for lo in range(0, len(self.noisy), 64)
                 ]
             )
@@ -319,7 +338,8 @@ def train_saliency(
         noisy, _ = augment(train_set.clean[pick], train_set.scale[pick], cfg.data.noise_max, rng)
         x = torch.from_numpy(noisy).to(device)
         y = torch.from_numpy(targets[pick]).to(device)
-        loss = ((net(x) - y) ** 2).mean()
+        r = torch.from_numpy(train_set.scale[pick].astype(np.float32)).to(device)
+        loss = ((net(x, r) - y) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
