@@ -236,6 +236,11 @@ def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
         f"{ref.get('mse_constant_train_mean', float('nan')):.4e} |",
         f"| val Spearman ρ, predicted vs geometric ŝ, all val points | "
         f"{final['val_spearman']:.4f} |",
+        *(
+            [f"| val Spearman ρ, mean over meshes | {final['val_spearman_mesh']:.4f} |"]
+            if "val_spearman_mesh" in final
+            else []
+        ),
         f"| val Spearman ρ, mean over patches | {final['val_spearman_patch']:.4f} |",
         *(
             [

@@ -77,6 +77,28 @@ def test_scale_head_sees_the_patch_radius():
         net(x)
 
 
+def test_validator_ranks_within_each_mesh():
+    from training.data import PatchSet
+    from training.saliency_train import SaliencyConfig, SaliencyValidator
+
+    rng = np.random.default_rng(0)
+    val = PatchSet(
+        clean=rng.normal(size=(4, 16, 3)).astype(np.float32),
+        scale=np.full(4, 0.1, np.float32),
+        center=np.zeros((4, 3), np.float32),
+        mesh_id=np.array([0, 0, 1, 1], np.int32),
+        saliency=rng.random((4, 16)).astype(np.float32),
+        names=["a", "b"],
+    )
+    cfg = SaliencyConfig()
+    cfg.data.saliency_points = 5000  # a coarse target: no patch-local reference to compute
+    v = SaliencyValidator(cfg, val, 0.5)
+    # every point of the second mesh ranked below the first: right within each mesh only
+    m = v.score(v.truth + np.where(v.mesh_id == 0, 0.0, -10.0)[:, None])
+    assert m["spearman_mesh"] == pytest.approx(1.0) and m["spearman"] < 0.9
+    assert m["spearman_patch"] == pytest.approx(1.0)
+
+
 def test_head_section_of_the_config(tmp_path):
     base = (ROOT / "training/configs/smoke_saliency.toml").read_text()
     plain = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")

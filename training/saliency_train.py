@@ -199,7 +199,9 @@ def reference_saliency(val: PatchSet, noisy: np.ndarray) -> np.ndarray:
 
 
 class SaliencyValidator:
-    """Fixed-seed noisy val patches; MSE of y and Spearman of predicted vs geometric ŝ."""
+    """Fixed-seed noisy val patches; MSE of y and Spearman of predicted vs geometric ŝ: over
+    all val points, within each mesh (the mean over meshes: what adaptive mode needs, the
+    ranking inside one cloud) and within each patch."""
 
     def __init__(self, cfg: SaliencyConfig, val: PatchSet, s_ref: float) -> None:
         rng = np.random.default_rng(12345)
@@ -209,6 +211,7 @@ class SaliencyValidator:
         self.scale = val.scale.astype(np.float32)
         self.y = normalize_target(val.saliency, s_ref)
         self.truth = val.saliency.astype(np.float64)
+        self.mesh_id = val.mesh_id
         # the patch-local geometric ŝ is a reference only for the full-resolution target: a
         # coarse target (data.saliency_points) spans more than a patch's few subsample points
         self.reference = {}
@@ -220,9 +223,14 @@ class SaliencyValidator:
     def score(self, pred: np.ndarray) -> dict[str, float]:
         """Metrics of predicted ``y : (P, n)``."""
         per_patch = [_spearman(p, t) for p, t in zip(pred, self.truth, strict=True)]
+        meshes = np.unique(self.mesh_id)
+        per_mesh = [
+            _spearman(pred[self.mesh_id == m], self.truth[self.mesh_id == m]) for m in meshes
+        ]
         return {
             "mse": float(((pred - self.y) ** 2).mean()),
             "spearman": _spearman(pred, self.truth),
+            "spearman_mesh": float(np.nanmean(per_mesh)),
             "spearman_patch": float(np.nanmean(per_patch)),
         }
 
@@ -363,7 +371,8 @@ def train_saliency(
                 pbar.write(
                     f"epoch {row['epoch']} step {step}: train mse {row['train_mse']:.3e} "
                     f"val mse {metrics['mse']:.3e} spearman {metrics['spearman']:.3f} "
-                    f"(per patch {metrics['spearman_patch']:.3f})"
+                    f"(per mesh {metrics['spearman_mesh']:.3f}, "
+                    f"per patch {metrics['spearman_patch']:.3f})"
                 )
         clock.checkpoint(ckpt, snapshot, final=step == rc.steps)
     if pbar is not None:
