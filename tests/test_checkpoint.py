@@ -86,8 +86,17 @@ def test_version_0_fields_left_out_are_written_out():
     assert out["config"]["loss"]["gamma"] == 2.0 and out["config"]["loss"]["uni_two_sided"] is False
     assert out["config"]["data"]["patching"] == "fps" and "head" not in out["config"]
     saliency = migrate({"kind": "saliency", "head": {"widths": [0.5]}, "config": {"run": {}}})
-    assert saliency["head"] == {"context": False, "widths": [0.5], "features": True}
+    want = {"context": False, "widths": [0.5], "features": True, "scale": False}
+    assert saliency["head"] == want
     assert saliency["config"]["head"] == asdict(HeadConfig())
+
+
+def test_version_2_saliency_heads_get_no_scale_input():
+    head = {"context": True, "widths": [0.5], "features": False}
+    state = {"format": 2, "kind": "saliency", "head": dict(head), "config": {"head": dict(head)}}
+    out = migrate(state)
+    assert out["head"] == out["config"]["head"] == {**head, "scale": False}
+    assert "head" not in migrate({"format": 2, "model_config": {"n": 64}})
 
 
 def test_version_1_loses_the_unused_saliency_head():

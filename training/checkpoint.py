@@ -14,6 +14,7 @@ Versions:
 - 2: the model config has no ``saliency_head`` (a saliency regressor on the PCS-Net
   features that no model used; the saliency network is its own model,
   :class:`training.saliency_train.SaliencyNet`).
+- 3: the saliency head has ``scale`` (the patch radius as an input), False before.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-FORMAT = 2
+FORMAT = 3
 
 # What a version-0 checkpoint left out of each config section, and the value it meant
 V0_LEFT_OUT: dict[str, dict] = {
@@ -84,8 +85,18 @@ def _v1_to_v2(state: dict) -> dict:
     return state
 
 
+def _v2_to_v3(state: dict) -> dict:
+    """Write ``scale = False`` into a saliency checkpoint's head (in ``head`` and in
+    ``config``'s head section): the heads written before it had no scale input."""
+    if state.get("kind") == "saliency":
+        for head in (state.get("head"), (state.get("config") or {}).get("head")):
+            if head is not None:
+                head.setdefault("scale", False)
+    return state
+
+
 # MIGRATIONS[v] brings a version-v checkpoint to version v + 1
-MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1, _v1_to_v2]
+MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3]
 assert len(MIGRATIONS) == FORMAT
 
 
