@@ -101,6 +101,15 @@ def pgfit_relax(q, cloud):
 
 
 @variant
+def smooth_net_pgfit_relax(q, cloud):
+    """The network on the input moved onto the projection's fits of itself (as jet smoothing
+    moves it), then the shipped stages against the noisy input."""
+    smooth = project_auto(cloud, cloud)[0]
+    q2 = simplify(smooth, SimplifyParams(points=len(q), project="none", relax=0)).points
+    return pgfit_relax(q2, cloud)
+
+
+@variant
 def pgfit_relax_half(q, cloud):
     out, _, fits = project_auto(q, cloud, with_fits=True)
     return relax(out, iterations=30, surfaces=fits.surfaces(), max_shift=0.5)
