@@ -6,7 +6,9 @@ noise σ = 1% of the radius. The truth is the coarse geometric saliency of the *
 Predictors, all from the noisy cloud alone:
 
 - ``network``: the saliency network through ``pcsnet.adaptive.predict_saliency``;
-- ``geometric-5k``: the same coarse geometric ŝ computed on the noisy cloud;
+- ``geometric-5k``: the same coarse geometric ŝ computed on the noisy cloud, one subsample;
+- ``geometric-5k-mean``: its mean over ``SALIENCY_DRAWS`` subsamples (adaptive mode's
+  default source, ``pcsnet.pipeline``);
 - ``geometric-full``: Eq. 14-15 on the whole noisy cloud (the paper's scale).
 
 Reports Spearman ρ of each against the truth, per mesh and on average, and the seconds each
@@ -28,6 +30,7 @@ import numpy as np
 
 from pcsnet.bench import DEFAULT_DATA, manifest_meshes
 from pcsnet.io import read_mesh
+from pcsnet.pipeline import SALIENCY_DRAWS
 from pcsnet.saliency import coarse_saliency, saliency
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
@@ -42,7 +45,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-PREDICTORS = ("network", "geometric-5k", "geometric-full")
+PREDICTORS = ("network", "geometric-5k", "geometric-5k-mean", "geometric-full")
 
 
 def evaluate(
@@ -65,6 +68,8 @@ def evaluate(
                 pred = predict_saliency(unit, model, seed=0, threads=1)
             elif name == "geometric-5k":
                 pred = coarse_saliency(noisy, SUBSAMPLE, seed=0)
+            elif name == "geometric-5k-mean":
+                pred = coarse_saliency(noisy, SUBSAMPLE, seed=0, draws=SALIENCY_DRAWS)
             else:
                 pred = saliency(noisy)
             row[f"{name}_seconds"] = time.perf_counter() - t

@@ -56,6 +56,10 @@ if TYPE_CHECKING:
 Progress = Callable[[str, float], None]
 MIN_POINTS = 32
 SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's saliency_points)
+# subsamples the geometric ŝ is averaged over: on val (σ = 1%, Spearman ρ against the clean
+# coarse ŝ, bench/saliency_eval.py) one gives 0.479, the mean of 8 0.640, at 0.07 s per
+# subsample per 150K points
+SALIENCY_DRAWS = 8
 
 
 # Default oversampling per mode (val-split figures: experiments/results-history.md). Uniform:
@@ -348,7 +352,7 @@ def _saliency(
     else:
         from pcsnet.saliency import coarse_saliency
 
-        sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed)
+        sal = coarse_saliency(unit, SALIENCY_POINTS, seed=params.seed, draws=SALIENCY_DRAWS)
     seconds = time.perf_counter() - t
     info = {"source": params.saliency, "mean": float(sal.mean()), "max": float(sal.max())}
     return sal, StageRecord("saliency", seconds, {"saliency": info})

@@ -56,32 +56,45 @@ def saliency(points: np.ndarray, k: int = 20, h: float = 0.01) -> np.ndarray:
 
 
 def coarse_saliency(
-    points: np.ndarray, sub: int, k: int = 20, h_factor: float = 2.0, seed: int = 0
+    points: np.ndarray,
+    sub: int,
+    k: int = 20,
+    h_factor: float = 2.0,
+    seed: int = 0,
+    draws: int = 1,
 ) -> np.ndarray:
     """ŝ at the scale of a ``sub``-point subsample, ``(N,) float64``: Eq. 14-15 on ``sub``
     random points of ``points : (N, 3)`` (in the cloud's unit-sphere frame, h = ``h_factor``
     × their mean nearest-neighbour spacing), each point taking the value of its nearest
-    subsample point. With ``sub`` ≥ N it is :func:`saliency` with h from the spacing.
+    subsample point; with ``draws`` > 1, the mean of that over ``draws`` independent
+    subsamples (the first is the one ``draws`` = 1 takes). With ``sub`` ≥ N it is
+    :func:`saliency` with h from the spacing.
 
     At the full 150K resolution ŝ lives at the scale of the point spacing (~0.5% of the
     radius), where 1% noise hides it; on a 5K subsample it measures detail at ~3% of the
-    radius, which survives that noise (docs/results.md, adaptive mode)."""
+    radius, which survives that noise (docs/results.md, adaptive mode). Which points a
+    subsample holds moves each plane fit by about as much as the noise does; the mean over
+    draws keeps the scale and averages that out."""
     from scipy.spatial import cKDTree
 
     pts = unit_sphere_frame(points).forward(as_points(points))
     if sub <= k:
         raise ValueError(f"sub must exceed k={k}, got {sub}")
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
     if sub >= len(pts):
-        q, idx = pts, None
-    else:
-        idx = np.sort(np.random.default_rng(seed).choice(len(pts), sub, replace=False))
-        q = pts[idx]
-    tree = cKDTree(q)
-    spacing = float(np.mean(tree.query(q, k=2)[0][:, 1]))
-    s = smooth_saliency(q, plane_distance(q, k), k, h_factor * spacing)
-    if idx is None:
-        return s
-    return s[tree.query(pts, k=1, workers=-1)[1]]
+        tree = cKDTree(pts)
+        spacing = float(np.mean(tree.query(pts, k=2)[0][:, 1]))
+        return smooth_saliency(pts, plane_distance(pts, k), k, h_factor * spacing)
+    rng = np.random.default_rng(seed)
+    total = np.zeros(len(pts))
+    for _ in range(draws):
+        q = pts[np.sort(rng.choice(len(pts), sub, replace=False))]
+        tree = cKDTree(q)
+        spacing = float(np.mean(tree.query(q, k=2)[0][:, 1]))
+        s = smooth_saliency(q, plane_distance(q, k), k, h_factor * spacing)
+        total += s[tree.query(pts, k=1, workers=-1)[1]]
+    return total / draws
 
 
 def plane_distance_naive(points: np.ndarray, k: int = 20) -> np.ndarray:

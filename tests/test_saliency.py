@@ -68,3 +68,23 @@ def test_coarse_saliency_finds_box_edges_under_noise():
     assert full.shape == (3000,) and len(np.unique(full)) > 2000
     with pytest.raises(ValueError, match="sub must exceed"):
         saliency.coarse_saliency(pts, 10)
+
+
+def test_coarse_saliency_draws_average_out_the_subsample():
+    rng = np.random.default_rng(0)
+    mesh = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    pts = sample_surface(mesh.vertices, mesh.faces, 30000, seed=0)[0]
+    noisy = pts + rng.normal(0.0, 0.01, pts.shape)
+    one = saliency.coarse_saliency(noisy, 2000, seed=0)
+    np.testing.assert_array_equal(saliency.coarse_saliency(noisy, 2000, seed=0, draws=1), one)
+    eight = saliency.coarse_saliency(noisy, 2000, seed=0, draws=8)
+    # a reference from 32 other subsamples: the mean over 8 draws is much nearer to it
+    ref = saliency.coarse_saliency(noisy, 2000, seed=1, draws=32)
+    r1, r8 = (
+        np.corrcoef(np.argsort(np.argsort(x)), np.argsort(np.argsort(ref)))[0, 1]
+        for x in (one, eight)
+    )
+    assert r8 > r1 + 0.05, (r1, r8)
+    assert eight.min() >= 0.0 and eight.shape == one.shape
+    with pytest.raises(ValueError, match="draws"):
+        saliency.coarse_saliency(noisy, 2000, draws=0)
