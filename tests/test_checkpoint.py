@@ -91,11 +91,13 @@ def test_version_0_fields_left_out_are_written_out():
     assert saliency["config"]["head"] == asdict(HeadConfig())
 
 
-def test_version_2_saliency_heads_get_no_scale_input():
+def test_version_2_saliency_heads_get_no_scale_input_and_targets_one_draw():
     head = {"context": True, "widths": [0.5], "features": False}
-    state = {"format": 2, "kind": "saliency", "head": dict(head), "config": {"head": dict(head)}}
+    config = {"head": dict(head), "data": {"saliency_points": 5000}}
+    state = {"format": 2, "kind": "saliency", "head": dict(head), "config": config}
     out = migrate(state)
     assert out["head"] == out["config"]["head"] == {**head, "scale": False}
+    assert out["config"]["data"] == {"saliency_points": 5000, "saliency_draws": 1}
     assert "head" not in migrate({"format": 2, "model_config": {"n": 64}})
 
 

@@ -14,7 +14,8 @@ Versions:
 - 2: the model config has no ``saliency_head`` (a saliency regressor on the PCS-Net
   features that no model used; the saliency network is its own model,
   :class:`training.saliency_train.SaliencyNet`).
-- 3: the saliency head has ``scale`` (the patch radius as an input), False before.
+- 3: the saliency head has ``scale`` (the patch radius as an input), False before; the data
+  config has ``saliency_draws`` (subsamples the coarse ŝ target is averaged over), 1 before.
 """
 
 from __future__ import annotations
@@ -87,7 +88,11 @@ def _v1_to_v2(state: dict) -> dict:
 
 def _v2_to_v3(state: dict) -> dict:
     """Write ``scale = False`` into a saliency checkpoint's head (in ``head`` and in
-    ``config``'s head section): the heads written before it had no scale input."""
+    ``config``'s head section): the heads written before it had no scale input; and
+    ``saliency_draws = 1`` into ``config``'s data section: one subsample before."""
+    data = (state.get("config") or {}).get("data")
+    if data is not None:
+        data.setdefault("saliency_draws", 1)
     if state.get("kind") == "saliency":
         for head in (state.get("head"), (state.get("config") or {}).get("head")):
             if head is not None:

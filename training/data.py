@@ -47,6 +47,9 @@ class DataConfig:
     # S > 0 on S random points of it (pcsnet.saliency.coarse_saliency), coarse enough to
     # survive the training noise
     saliency_points: int = 0
+    # with saliency_points: ŝ averaged over this many independent subsamples (the mean the
+    # single subsample's ŝ scatters about: pcsnet.saliency.coarse_saliency's draws)
+    saliency_draws: int = 1
 
     def __post_init__(self) -> None:
         if self.patching not in PATCHINGS:
@@ -56,7 +59,7 @@ class DataConfig:
 PATCHINGS = ("fps", "adaptive")
 # fields added after the first caches were cut: they enter the cache key only when they
 # differ from these values, so that the caches cut before them keep their keys
-_KEYED_WHEN_SET = {"patching": "fps", "saliency_points": 0}
+_KEYED_WHEN_SET = {"patching": "fps", "saliency_points": 0, "saliency_draws": 1}
 
 
 @dataclass
@@ -134,7 +137,7 @@ def mesh_patches(
     sal = None
     if cfg.with_saliency or adaptive:
         sal = (
-            coarse_saliency(pts, cfg.saliency_points, seed=seed)
+            coarse_saliency(pts, cfg.saliency_points, seed=seed, draws=cfg.saliency_draws)
             if cfg.saliency_points
             else saliency(pts)
         )
