@@ -82,18 +82,16 @@ def coarse_saliency(
         raise ValueError(f"sub must exceed k={k}, got {sub}")
     if draws < 1:
         raise ValueError(f"draws must be >= 1, got {draws}")
-    if sub >= len(pts):
-        tree = cKDTree(pts)
-        spacing = float(np.mean(tree.query(pts, k=2)[0][:, 1]))
-        return smooth_saliency(pts, plane_distance(pts, k), k, h_factor * spacing)
+    whole = sub >= len(pts)  # every point: one draw, nothing to carry
+    draws = 1 if whole else draws
     rng = np.random.default_rng(seed)
     total = np.zeros(len(pts))
     for _ in range(draws):
-        q = pts[np.sort(rng.choice(len(pts), sub, replace=False))]
+        q = pts if whole else pts[np.sort(rng.choice(len(pts), sub, replace=False))]
         tree = cKDTree(q)
         spacing = float(np.mean(tree.query(q, k=2)[0][:, 1]))
         s = smooth_saliency(q, plane_distance(q, k), k, h_factor * spacing)
-        total += s[tree.query(pts, k=1, workers=-1)[1]]
+        total += s if whole else s[tree.query(pts, k=1, workers=-1)[1]]
     return total / draws
 
 

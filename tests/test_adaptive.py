@@ -3,7 +3,7 @@ export and prediction, and the adaptive training config."""
 
 import hashlib
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -236,11 +236,16 @@ def test_uniform_config_cache_key_is_unchanged():
     from training.train import load_config
 
     cfg = load_config(ROOT / "training/configs/uniform.toml")
-    legacy = {k: v for k, v in asdict(cfg.data).items() if k not in ("patching", "saliency_points")}
+    added = ("patching", "saliency_points", "saliency_draws")
+    legacy = {k: v for k, v in asdict(cfg.data).items() if k not in added}
     blob = json.dumps(
         {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True
     )
     assert cache_key(cfg.data, "train", "h") == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    drawn = replace(cfg.data, saliency_points=5000)
+    assert cache_key(replace(drawn, saliency_draws=8), "train", "h") != cache_key(
+        drawn, "train", "h"
+    )
     ada = load_config(ROOT / "training/configs/adaptive.toml")
     assert ada.data.patching == "adaptive" and ada.loss.saliency_weighted
     assert cache_key(ada.data, "train", "h") != cache_key(cfg.data, "train", "h")

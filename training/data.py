@@ -47,8 +47,8 @@ class DataConfig:
     # S > 0 on S random points of it (pcsnet.saliency.coarse_saliency), coarse enough to
     # survive the training noise
     saliency_points: int = 0
-    # with saliency_points: ŝ averaged over this many independent subsamples (the mean the
-    # single subsample's ŝ scatters about: pcsnet.saliency.coarse_saliency's draws)
+    # with saliency_points: the mean ŝ over this many independent subsamples
+    # (pcsnet.saliency.coarse_saliency's draws)
     saliency_draws: int = 1
 
     def __post_init__(self) -> None:

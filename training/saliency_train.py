@@ -88,8 +88,7 @@ class SaliencyNet(nn.Module):
     which the per-point features of f (16 neighbours of 512, under noise of up to a fifth of
     the patch radius) do not carry. ``scale``: the MLP also sees log(r / ``SCALE_REF``), r the
     patch's radius in the cloud's unit-sphere frame (``forward``'s ``scale : (B,)``), which
-    the patch frame divides out: ŝ is measured in unit-sphere units and a patch's extent on
-    the surface tells how coarse its curvature is.
+    the patch frame divides out while ŝ is measured in unit-sphere units.
     """
 
     def __init__(
