@@ -3,8 +3,11 @@
 Every output point takes the attributes (colour, intensity, classification and any other
 scalar field) of its nearest input point, so that a class or a colour is always one that
 exists in the input, never a blend. Each output point also gets an oriented unit normal:
-the nearest input point's normal when the input has normals, otherwise the normal of the
-plane fitted to its 16 nearest input points (PCA), oriented consistently by propagation
+the nearest input point's normal when the input has normals; otherwise the normal of the
+surface the projection stage fitted at the point (pcsnet.project: a quadratic over a support
+that grows with the noise), or where there is none, the normal of the plane fitted to its 16
+nearest input points (PCA, which noise of a fraction of that support tilts); oriented
+consistently by propagation
 along a minimum spanning tree of the outputs' kNN graph (Hoppe et al. 1992), each
 connected part turned to face away from the cloud's centre (or, for a flat tile, up along
 its thinnest axis). The points themselves are never moved.
@@ -36,7 +39,8 @@ class Carried:
 
     normals: np.ndarray
     attributes: dict[str, np.ndarray] = field(default_factory=dict)
-    normal_source: str = "input"  # "input" (nearest input normal) or "estimated" (PCA)
+    # "input" (nearest input normal), "fitted" (the projection's fits) or "estimated" (PCA)
+    normal_source: str = "input"
 
     def names(self) -> list[str]:
         """The attribute names with "normals" last, as listed to the user."""
@@ -78,9 +82,7 @@ class AttributeMap:
         extent = float(np.percentile(finite, 95)) if len(finite) else 1.0
         self.extent = extent if np.isfinite(extent) and extent > 0 else 1.0
         self.source = self._frame(source)
-        # sliding-midpoint splits: built in about 60% of the time of median splits at 10M
-        # points, queried as fast
-        self.tree = cKDTree(self.source, balanced_tree=False)
+        self._tree: cKDTree | None = None
         bulk = self.source[np.abs(self.source).max(axis=1) <= 1.0]
         bulk = bulk if len(bulk) > 3 else self.source
         self.centre = bulk.mean(axis=0)
@@ -92,21 +94,40 @@ class AttributeMap:
             up = axes[:, 0]
             self.up = up if up[np.argmax(np.abs(up))] > 0 else -up  # e.g. +z for a terrain tile
 
+    @property
+    def tree(self) -> cKDTree:
+        """Search tree of the input, built on first use (a run with fitted normals and no
+        scalar fields needs none): sliding-midpoint splits, built in about 60% of the time
+        of median splits at 10M points and queried as fast."""
+        if self._tree is None:
+            self._tree = cKDTree(self.source, balanced_tree=False)
+        return self._tree
+
     def _frame(self, points: np.ndarray) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):
             return np.clip((points - self.origin) / self.extent, -1e100, 1e100)
 
-    def at(self, points: np.ndarray, workers: int = -1) -> Carried:
-        """Attributes at ``points : (M, 3)``: nearest input point's fields, oriented normals."""
+    def at(
+        self, points: np.ndarray, workers: int = -1, fitted: np.ndarray | None = None
+    ) -> Carried:
+        """Attributes at ``points : (M, 3)``: nearest input point's fields, oriented normals.
+        ``fitted : (M, 3)``: unoriented normals of surfaces fitted at the points, used (and
+        oriented) when the input has none."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ParameterError(f"points must be (M, 3), got {pts.shape}")
+        if fitted is not None and np.shape(fitted) != pts.shape:
+            raise ParameterError(f"fitted normals must be {pts.shape}, got {np.shape(fitted)}")
         pts = self._frame(pts)
         k = min(NORMAL_NEIGHBOURS, len(self.source))
         if self.normals is not None:
             nearest = self.tree.query(pts, k=1, workers=workers)[1]
             normals = _unit(self.normals[nearest].astype(np.float64))
             source = "input"
+        elif fitted is not None:
+            nearest = self.tree.query(pts, k=1, workers=workers)[1] if self.attributes else None
+            normals = self._orient(pts, _unit(np.asarray(fitted, dtype=np.float64)), workers)
+            source = "fitted"
         else:
             idx = self.tree.query(pts, k=k, workers=workers)[1].reshape(len(pts), k)
             nearest = idx[:, 0]
@@ -182,10 +203,12 @@ def for_outputs(
     mesh_vertices: np.ndarray | None,
     mode: str,
     formats: list[tuple[str, bool]],
+    fitted: np.ndarray | None = None,
 ) -> tuple[Carried | None, Carried | None, str]:
     """What the outputs of one run carry: (for the points, for the mesh vertices, the line
     naming what was kept and dropped). ``formats`` lists each output written as
-    (extension, is_mesh); a field one of them cannot hold is listed as dropped.
+    (extension, is_mesh); a field one of them cannot hold is listed as dropped. ``fitted``:
+    the run's fitted normals at the points (:attr:`pcsnet.pipeline.Result.normals`).
 
     Mesh vertices take the values of their nearest output point (Co3Ne and ball pivoting
     keep the points as vertices, so these are the points' own values).
@@ -197,7 +220,7 @@ def for_outputs(
     present = [*attributes, *(["normals"] if normals is not None else [])]
     if mode == "drop":
         return None, None, describe([], present, "attributes=drop")
-    carried = AttributeMap(cloud_points, attributes, normals).at(points)
+    carried = AttributeMap(cloud_points, attributes, normals).at(points, fitted=fitted)
     on_mesh = None
     if mesh_vertices is not None:
         on_mesh = subset(carried, cKDTree(points).query(mesh_vertices, k=1, workers=-1)[1])
@@ -229,6 +252,7 @@ def write_outputs(cloud, result, mode: str, out: Path, mesh_out: Path | None = N
         result.mesh_vertices if mesh_out is not None else None,
         mode,
         formats,
+        getattr(result, "normals", None),
     )
     result.timings["attributes"] = time.perf_counter() - t
     result.meta["attributes"] = line

@@ -174,13 +174,16 @@ class SimplifyParams:
 @dataclass
 class Result:
     """Simplified points (M, 3) float64 in the input frame, optional mesh faces (F, 3) int64
-    indexing ``mesh_vertices``, seconds per stage and everything needed to reproduce it."""
+    indexing ``mesh_vertices``, seconds per stage and everything needed to reproduce it;
+    ``normals`` (M, 3) float64: unit normals, unoriented, of the surfaces the projection
+    stage fitted at the points (None when it did not run)."""
 
     points: np.ndarray
     faces: np.ndarray | None = None
     mesh_vertices: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    normals: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -256,8 +259,9 @@ def simplify(
         meta.update(stage.meta)
 
     # stages are reported in the order of pcsnet.options.STAGES
+    normals = None
     if params.method == "pcsnet":
-        out, stages, run_meta = _network(unit, m_target, params, report, simplifier)
+        out, normals, stages, run_meta = _network(unit, m_target, params, report, simplifier)
         for stage in stages:
             record(stage)
         meta.update(run_meta)
@@ -267,11 +271,13 @@ def simplify(
         record(stage)
         if params.project == "jet":  # the network's runs in _network
             report("project", 0.0)
-            out, _, stage = _project(out, unit, params)
+            out, fits, stage = _project(out, unit, params)
+            normals = None if fits is None else fits.normals_at(out)
             record(stage)
     if len(out) != m_target:  # every path promises exactly M; a miss is a bug, not an input error
         raise RuntimeError(f"produced {len(out)} points instead of {m_target}")
-    result = Result(points=frame.inverse(out), timings=timings, meta=meta)
+    # the unit-sphere frame only moves and scales: the normals carry over
+    result = Result(points=frame.inverse(out), timings=timings, meta=meta, normals=normals)
     if params.mesh:
         report("mesh", 0.0)
         result.mesh_vertices, result.faces, stage = _mesh(out, frame, m_target, params)
@@ -385,10 +391,11 @@ def _network(
     params: SimplifyParams,
     report: Progress,
     simplifier: Simplifier,
-) -> tuple[np.ndarray, list[StageRecord], dict[str, Any]]:
-    """PCS-Net path in the unit-sphere frame: exactly ``m_target`` points, the records of its
-    stages in the order they ran, and the run's description (patches, model, merge counts)
-    for ``Result.meta``."""
+) -> tuple[np.ndarray, np.ndarray | None, list[StageRecord], dict[str, Any]]:
+    """PCS-Net path in the unit-sphere frame: exactly ``m_target`` points, the normals of the
+    projection's fits at them (None without the projection), the records of its stages in
+    the order they ran, and the run's description (patches, model, merge counts) for
+    ``Result.meta``."""
     from pcsnet.runtime import run_lanes
 
     stages: list[StageRecord] = []
@@ -454,7 +461,8 @@ def _network(
         "oversample": params.oversampling(),
         **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
     }
-    return merged, stages, run_meta
+    normals = None if fits is None else fits.normals_at(merged)
+    return merged, normals, stages, run_meta
 
 
 def _relax(

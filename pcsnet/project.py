@@ -237,6 +237,19 @@ class Fits:
         the points on."""
         return self.centroid, self.tangents, self.normal, self.coef
 
+    def normals_at(self, points: np.ndarray) -> np.ndarray:
+        """Unit normals ``(M, 3)`` of each fit's height field at ``points : (M, 3)`` (taken
+        at their tangential coordinates; signs as the fits' frames have them)."""
+        q = np.asarray(points, dtype=np.float64)
+        rel = q - self.centroid
+        u = (rel * self.tangents[:, 0]).sum(axis=1)
+        v = (rel * self.tangents[:, 1]).sum(axis=1)
+        a, b, c, d, e = self.coef[:, :5].T
+        # the surface point + h·n has tangents t_u + h_u·n and t_v + h_v·n
+        hu, hv = 2.0 * a * u + b * v + d, b * u + 2.0 * c * v + e
+        n = self.normal - hu[:, None] * self.tangents[:, 0] - hv[:, None] * self.tangents[:, 1]
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
     def apply(self, points: np.ndarray) -> np.ndarray:
         """``points : (M, 3)`` moved along each fit's normal onto it, their tangential
         coordinates kept; a move longer than the fit's reach goes to the fit's plane instead,

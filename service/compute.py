@@ -271,6 +271,7 @@ def _carried(outcome: Outcome, req: SimplifyRequest, cloud: PointCloud | None) -
         res.mesh_vertices if mesh else None,
         req.attributes,
         [(req.format, mesh)],
+        res.normals,
     )
     outcome.attributes = line
     outcome.timings["attributes"] = time.perf_counter() - t

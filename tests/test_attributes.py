@@ -104,6 +104,44 @@ def test_estimated_normals_are_oriented():
     assert np.all(flat.normals[:, 2] > 0.9)  # a terrain tile: up
 
 
+def test_fitted_normals_are_oriented_and_used_without_input_normals():
+    pts = _sphere(20000)
+    out = _sphere(1500, seed=5)
+    rng = np.random.default_rng(3)
+    flipped = out * rng.choice([-1.0, 1.0], size=(len(out), 1))  # unoriented, as fits give
+    carried = AttributeMap(pts, {"c": np.arange(20000)}).at(out, fitted=flipped)
+    assert carried.normal_source == "fitted"
+    np.testing.assert_allclose(carried.normals, out, atol=1e-6)  # the fits' own, outward
+    brute = np.argmin(((out[:, None] - pts[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_array_equal(carried.attributes["c"], brute)
+    given = -pts  # input normals still win over fitted ones
+    assert AttributeMap(pts, {}, given).at(out, fitted=flipped).normal_source == "input"
+    with pytest.raises(ValueError, match="fitted normals"):
+        AttributeMap(pts).at(out, fitted=flipped[:10])
+
+
+def test_pipeline_normals_come_from_the_fits_and_beat_pca_under_noise():
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    rng = np.random.default_rng(4)
+    noisy = _sphere(40000, seed=4) + rng.normal(0.0, 0.01, (40000, 3))
+    res = simplify(noisy, SimplifyParams(points=4000, relax=5))
+    truth = res.points / np.linalg.norm(res.points, axis=1, keepdims=True)
+
+    def error(n):
+        return np.degrees(np.arccos(np.clip(np.abs((n * truth).sum(axis=1)), 0, 1))).mean()
+
+    fitted = AttributeMap(noisy).at(res.points, fitted=res.normals)
+    pca = AttributeMap(noisy).at(res.points)
+    assert error(fitted.normals) < 0.5 * error(pca.normals), (
+        error(fitted.normals),
+        error(pca.normals),
+    )
+    assert np.all((fitted.normals * truth).sum(axis=1) > 0)  # outward
+    none = simplify(noisy, SimplifyParams(points=4000, relax=0, project="none"))
+    assert none.normals is None
+
+
 def test_input_normals_win_and_drop_drops():
     pts = _sphere(3000)
     given = -pts  # inward on purpose: the input's own orientation is kept
