@@ -252,7 +252,7 @@ def write_outputs(cloud, result, mode: str, out: Path, mesh_out: Path | None = N
         result.mesh_vertices if mesh_out is not None else None,
         mode,
         formats,
-        getattr(result, "normals", None),
+        result.normals,
     )
     result.timings["attributes"] = time.perf_counter() - t
     result.meta["attributes"] = line

@@ -237,13 +237,16 @@ class Fits:
         the points on."""
         return self.centroid, self.tangents, self.normal, self.coef
 
+    def _uv(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``points`` as float64 and their tangential coordinates u, v in each fit's frame."""
+        q = np.asarray(points, dtype=np.float64)
+        rel = q - self.centroid
+        return q, (rel * self.tangents[:, 0]).sum(axis=1), (rel * self.tangents[:, 1]).sum(axis=1)
+
     def normals_at(self, points: np.ndarray) -> np.ndarray:
         """Unit normals ``(M, 3)`` of each fit's height field at ``points : (M, 3)`` (taken
         at their tangential coordinates; signs as the fits' frames have them)."""
-        q = np.asarray(points, dtype=np.float64)
-        rel = q - self.centroid
-        u = (rel * self.tangents[:, 0]).sum(axis=1)
-        v = (rel * self.tangents[:, 1]).sum(axis=1)
+        _, u, v = self._uv(points)
         a, b, c, d, e = self.coef[:, :5].T
         # the surface point + h·n has tangents t_u + h_u·n and t_v + h_v·n
         hu, hv = 2.0 * a * u + b * v + d, b * u + 2.0 * c * v + e
@@ -255,10 +258,7 @@ class Fits:
         coordinates kept; a move longer than the fit's reach goes to the fit's plane instead,
         and a point whose plane is farther than that stays: a quadratic extrapolated past its
         support (a point beside a thin part, all its neighbours on one side) can fly off."""
-        q = np.asarray(points, dtype=np.float64)
-        rel = q - self.centroid
-        u = (rel * self.tangents[:, 0]).sum(axis=1)
-        v = (rel * self.tangents[:, 1]).sum(axis=1)
+        q, u, v = self._uv(points)
         basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)
         height = (basis * self.coef).sum(axis=1)
         foot = self.centroid + u[:, None] * self.tangents[:, 0] + v[:, None] * self.tangents[:, 1]

@@ -118,41 +118,35 @@ def test_adaptive_cells_give_salient_seeds_small_cells(box):
 # --- saliency network: smoke training, export, prediction ----------------------------------
 
 
-@pytest.fixture(scope="module")
-def saliency_model(tmp_path_factory):
+def _smoke_saliency(tmp_path_factory, name: str, **head):
+    """Train the smoke saliency config (``head``: [head] fields to set) and export it:
+    (onnx path, checkpoint, export metadata, training summary)."""
     pytest.importorskip("torch")
     pytest.importorskip("onnxruntime")
     from model_export.saliency_export import export_saliency
     from training.saliency_train import load_saliency_config, train_saliency
 
-    tmp = tmp_path_factory.mktemp("sal")
+    tmp = tmp_path_factory.mktemp(name)
     cfg = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
     cfg.run.out_dir = str(tmp / "ck")
     cfg.run.cache_dir = str(tmp / "cache")
+    for key, value in head.items():
+        setattr(cfg.head, key, value)
     summary = train_saliency(cfg, quiet=True)
     ckpt = tmp / "ck" / "smoke_saliency" / "last.pt"
     out = tmp / "saliency.onnx"
-    meta = export_saliency(ckpt, out)
-    return out, ckpt, meta, summary
+    return out, ckpt, export_saliency(ckpt, out), summary
+
+
+@pytest.fixture(scope="module")
+def saliency_model(tmp_path_factory):
+    return _smoke_saliency(tmp_path_factory, "sal")
 
 
 @pytest.fixture(scope="module")
 def scaled_saliency_model(tmp_path_factory):
     """A smoke saliency network with the patch-radius input ([head] scale), exported."""
-    pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
-    from model_export.saliency_export import export_saliency
-    from training.saliency_train import load_saliency_config, train_saliency
-
-    tmp = tmp_path_factory.mktemp("sal_scale")
-    cfg = load_saliency_config(ROOT / "training/configs/smoke_saliency.toml")
-    cfg.run.out_dir = str(tmp / "ck")
-    cfg.run.cache_dir = str(tmp / "cache")
-    cfg.head.context, cfg.head.scale = True, True
-    train_saliency(cfg, quiet=True)
-    out = tmp / "saliency.onnx"
-    meta = export_saliency(tmp / "ck" / "smoke_saliency" / "last.pt", out)
-    return out, meta
+    return _smoke_saliency(tmp_path_factory, "sal_scale", context=True, scale=True)
 
 
 def test_scaled_saliency_export_feeds_the_patch_radii(scaled_saliency_model, box):
@@ -160,7 +154,7 @@ def test_scaled_saliency_export_feeds_the_patch_radii(scaled_saliency_model, box
 
     from model_export.saliency_export import torus_patches
 
-    out, meta = scaled_saliency_model
+    out, _, meta, _ = scaled_saliency_model
     assert max(meta["parity_max_abs"].values()) <= 1e-4 and meta["head"]["scale"] is True
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["points", "scale"]
