@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, triu
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
@@ -30,6 +30,7 @@ ATTRIBUTE_MODES = ("keep", "drop")
 NORMAL_NEIGHBOURS = 16  # input points in each output point's fitted plane
 ORIENT_NEIGHBOURS = 8  # outputs linked to each other in the orientation graph
 FLAT_RATIO = 0.1  # thinnest / widest spread below which a cloud is a flat tile (oriented up)
+STATS_POINTS = 200_000  # points of the input the frame and the centre are taken on (at most)
 
 
 @dataclass
@@ -73,18 +74,25 @@ class AttributeMap:
             raise ParameterError(f"normals must be ({n}, 3), got {np.asarray(normals).shape}")
         self.attributes = attrs
         self.normals = None if normals is None else np.asarray(normals, dtype=np.float32)
+        self.size = n
+        # the frame and the orientation's centre are statistics of the bulk of the cloud,
+        # taken on every k-th point of a large one (deterministic; at 10M points the full
+        # median and covariance cost seconds and move nothing)
+        sample = source[:: max(1, n // STATS_POINTS)]
         # lookups run in a frame set by the bulk of the cloud (median centre, 95th-percentile
         # extent), clipped so that squared distances stay finite at any input scale
-        self.origin = np.median(source, axis=0)
+        self.origin = np.median(sample, axis=0)
         with np.errstate(over="ignore", invalid="ignore"):
-            radius = np.abs(source - self.origin).max(axis=1)  # no squares: no overflow
+            radius = np.abs(sample - self.origin).max(axis=1)  # no squares: no overflow
         finite = radius[np.isfinite(radius)]
         extent = float(np.percentile(finite, 95)) if len(finite) else 1.0
         self.extent = extent if np.isfinite(extent) and extent > 0 else 1.0
-        self.source = self._frame(source)
+        self._raw = source
+        self._source: np.ndarray | None = None
         self._tree: cKDTree | None = None
-        bulk = self.source[np.abs(self.source).max(axis=1) <= 1.0]
-        bulk = bulk if len(bulk) > 3 else self.source
+        framed = self._frame(sample)
+        bulk = framed[np.abs(framed).max(axis=1) <= 1.0]
+        bulk = bulk if len(bulk) > 3 else framed
         self.centre = bulk.mean(axis=0)
         spread, axes = np.linalg.eigh(
             np.cov((bulk - self.centre).T) if len(bulk) > 3 else np.eye(3)
@@ -93,6 +101,13 @@ class AttributeMap:
         if spread[-1] > 0 and np.sqrt(max(spread[0], 0) / spread[-1]) < FLAT_RATIO:
             up = axes[:, 0]
             self.up = up if up[np.argmax(np.abs(up))] > 0 else -up  # e.g. +z for a terrain tile
+
+    @property
+    def source(self) -> np.ndarray:
+        """The input points in the lookup frame, ``(N, 3)``, made on first use."""
+        if self._source is None:
+            self._source = self._frame(self._raw)
+        return self._source
 
     @property
     def tree(self) -> cKDTree:
@@ -119,7 +134,7 @@ class AttributeMap:
         if fitted is not None and np.shape(fitted) != pts.shape:
             raise ParameterError(f"fitted normals must be {pts.shape}, got {np.shape(fitted)}")
         pts = self._frame(pts)
-        k = min(NORMAL_NEIGHBOURS, len(self.source))
+        k = min(NORMAL_NEIGHBOURS, self.size)
         if self.normals is not None:
             nearest = self.tree.query(pts, k=1, workers=workers)[1]
             normals = _unit(self.normals[nearest].astype(np.float64))
@@ -141,18 +156,26 @@ class AttributeMap:
         m = len(pts)
         if m > 1:
             k = min(ORIENT_NEIGHBOURS + 1, m)
-            _, idx = cKDTree(pts).query(pts, k=k, workers=workers)
+            # queried in the search tree's leaf order, where neighbouring queries walk the
+            # same nodes (several times faster than the points' own order on large clouds)
+            search = cKDTree(pts, balanced_tree=False)
+            leaf = search.indices
+            idx = np.empty((m, k), dtype=np.intp)
+            idx[leaf] = search.query(pts[leaf], k=k, workers=workers)[1]
             rows = np.repeat(np.arange(m), k - 1)
             cols = idx[:, 1:].reshape(-1)
             # weight 1 - |cos|: the tree follows the smoothest changes of direction
-            dots = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
+            dots = np.abs((normals[idx[:, 1:]] * normals[:, None, :]).sum(axis=2)).reshape(-1)
             graph = coo_matrix((1.0 - dots + 1e-9, (rows, cols)), shape=(m, m)).tocsr()
-            tree = minimum_spanning_tree(graph + graph.T)
+            # the tree of the symmetric graph, each edge once (the upper triangle)
+            tree = minimum_spanning_tree(triu(graph + graph.T, format="csr"))
             tree = tree + tree.T
             n_parts, part = connected_components(tree, directed=False)
+            flip = np.zeros(m, dtype=bool)
             for root in np.unique(part, return_index=True)[1]:
                 order, pred = breadth_first_order(tree, int(root), directed=False)
-                _propagate(normals, order, pred)
+                flip[order] = _flips(normals, order, pred)
+            normals[flip] = -normals[flip]
         else:
             part, n_parts = np.zeros(m, dtype=np.int64), 1
         # each connected part as a whole faces away from the centre (or up, for a tile)
@@ -162,12 +185,25 @@ class AttributeMap:
         return normals * np.where(votes[part] < 0, -1.0, 1.0)[:, None]
 
 
-def _propagate(normals: np.ndarray, order: np.ndarray, pred: np.ndarray) -> None:
-    """Flip each node to agree with its tree parent, parents before children (BFS order)."""
-    for node in order[1:]:
-        parent = pred[node]
-        if normals[node] @ normals[parent] < 0:
-            normals[node] = -normals[node]
+def _flips(normals: np.ndarray, order: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Which of the tree's nodes ``order`` (BFS order from its root, ``pred`` the parents)
+    flip so that each agrees with its parent once the parent has flipped: a node flips when
+    an odd number of the edges on its path to the root join disagreeing normals. The parity
+    is summed by pointer jumping (each step doubles the path covered): log₂(depth) vector
+    steps instead of a loop over the nodes. Returns ``(len(order),) bool``."""
+    slot = np.empty(len(pred), dtype=np.int64)
+    slot[order] = np.arange(len(order))
+    up = slot[pred[order[1:]]]  # parent slot of each non-root node, in BFS order
+    parent = np.concatenate([[0], up])
+    dots = np.einsum("ij,ij->i", normals[order[1:]], normals[order[up]])
+    odd = np.concatenate([[False], dots < 0])
+    # jump[i]: the ancestor 2^s steps up (the root stays at itself); odd[i]: the parity of
+    # the disagreeing edges between i and jump[i]
+    jump = parent
+    while (jump != 0).any():
+        odd = odd ^ odd[jump]
+        jump = jump[jump]
+    return odd
 
 
 def _pca_normals(neighbourhoods: np.ndarray) -> np.ndarray:

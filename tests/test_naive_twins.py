@@ -194,3 +194,36 @@ def test_merge_equals_its_twin_in_adaptive_mode(seed, k):
     np.testing.assert_array_equal(
         fast, merge_patches_naive(unit, cand, owner, seeds, 120, params, radii)
     )
+
+
+# --- normal orientation along a spanning tree -----------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_orientation_flips_equal_the_parent_by_parent_loop(seed):
+    """The flips found by pointer jumping are those of flipping each node to agree with its
+    (already flipped) parent, in BFS order, one node at a time."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+    from scipy.spatial import cKDTree
+
+    from pcsnet.attributes import _flips
+
+    rng = np.random.default_rng(seed)
+    pts = rng.random((1500, 3))
+    idx = cKDTree(pts).query(pts, k=6)[1]
+    rows, cols = np.repeat(np.arange(len(pts)), 5), idx[:, 1:].ravel()
+    graph = coo_matrix((rng.random(len(rows)) + 0.01, (rows, cols)), shape=(1500, 1500))
+    tree = minimum_spanning_tree(graph.tocsr())
+    tree = tree + tree.T
+    order, pred = breadth_first_order(tree, int(rng.integers(1500)), directed=False)
+    normals = rng.normal(size=(1500, 3))
+    loop = normals.copy()
+    for node in order[1:]:
+        if loop[node] @ loop[pred[node]] < 0:
+            loop[node] = -loop[node]
+    flip = np.zeros(1500, dtype=bool)
+    flip[order] = _flips(normals, order, pred)
+    jumped = np.where(flip[:, None], -normals, normals)
+    np.testing.assert_array_equal(jumped[order], loop[order])
+    assert 0 < flip.sum() < len(order)  # the case flips some nodes, not all
