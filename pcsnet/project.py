@@ -232,6 +232,10 @@ class Fits:
             out[f.name] = np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a)
         return Fits(**out)
 
+    def take(self, rows: np.ndarray) -> Fits:
+        """The fits of ``rows`` (an index array), in that order."""
+        return Fits(**{f.name: _rows(getattr(self, f.name), rows) for f in fields(self)})
+
     def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
         the points on."""
@@ -268,6 +272,10 @@ class Fits:
         stay = far & (np.linalg.norm(foot - q, axis=1) > self.reach)
         moved[stay] = q[stay]
         return moved
+
+
+def _rows(a: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
+    return None if a is None else a[rows]
 
 
 def fit_at(
@@ -498,7 +506,13 @@ def project_auto(
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
     args = (surf, noise, k, guard_k, workers, blend)
-    out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(pts, *args, trees=trees)
+    # the points are worked on in the leaf order of a search tree of theirs: consecutive
+    # neighbour searches then walk the same part of the input's tree (twice as fast as a
+    # scattered order at 96 neighbours). Each point's result does not depend on the order;
+    # the results are put back in the points' own order at the end
+    order = surface_tree(pts).indices if len(pts) > 1 else np.arange(len(pts))
+    start = pts[order]
+    out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(start, *args, trees=trees)
     if meta["blend_scale"] > REPASS_SCALE:
         meta["first_blend_scale"] = meta["blend_scale"]
         fits = None  # freed before the second pass makes its own
@@ -506,6 +520,10 @@ def project_auto(
             out, *args, second=True
         )
         meta["passes"] = 2
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    out = out[back]
+    fits = None if fits is None else fits.take(back)
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
         raise RuntimeError("projection produced non-finite points")
