@@ -232,9 +232,13 @@ class Fits:
             out[f.name] = np.where(mask.reshape(-1, *[1] * (a.ndim - 1)), b, a)
         return Fits(**out)
 
-    def take(self, rows: np.ndarray) -> Fits:
-        """The fits of ``rows`` (an index array), in that order."""
-        return Fits(**{f.name: _rows(getattr(self, f.name), rows) for f in fields(self)})
+    def reorder(self, rows: np.ndarray) -> None:
+        """Puts the fits of ``rows`` (a permutation) in that order, in place, one array at a
+        time (a copy of every array at once would hold twice the fits of a large cloud)."""
+        for f in fields(self):
+            a = getattr(self, f.name)
+            if a is not None:
+                a[...] = a[rows]
 
     def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
@@ -272,10 +276,6 @@ class Fits:
         stay = far & (np.linalg.norm(foot - q, axis=1) > self.reach)
         moved[stay] = q[stay]
         return moved
-
-
-def _rows(a: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
-    return None if a is None else a[rows]
 
 
 def fit_at(
@@ -523,7 +523,8 @@ def project_auto(
     back = np.empty_like(order)
     back[order] = np.arange(len(order))
     out = out[back]
-    fits = None if fits is None else fits.take(back)
+    if fits is not None:
+        fits.reorder(back)
     meta["median_shift"] = float(np.median(np.linalg.norm(out - pts, axis=1)))
     if not np.isfinite(out).all():
         raise RuntimeError("projection produced non-finite points")
