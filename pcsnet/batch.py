@@ -187,7 +187,7 @@ def _simplify_file(
     item.output.parent.mkdir(parents=True, exist_ok=True)
     n = count_points(item.source)
     if n is not None and n > tile_threshold:
-        return _simplify_tiled_file(item, params, n, max_points, tile_points)
+        return _simplify_tiled_file(item, params, attributes, n, max_points, tile_points)
     cloud = read_points(item.source, max_points=max_points, min_points=1)
     result = simplify(cloud.points, params)
     write_outputs(cloud, result, attributes, item.output, item.mesh)
@@ -195,11 +195,18 @@ def _simplify_file(
 
 
 def _simplify_tiled_file(
-    item: BatchItem, params: SimplifyParams, n: int, max_points: int, tile_points: int
+    item: BatchItem,
+    params: SimplifyParams,
+    attributes: str,
+    n: int,
+    max_points: int,
+    tile_points: int,
 ) -> tuple[int, int, dict[str, Any]]:
     """The tiled path, on the Ray this task runs in (or in this process without one); the
-    output holds the points only (x y z)."""
-    from pcsnet.io import write_points
+    output holds the points and their fitted normals where its format can (no scalar
+    fields)."""
+    from pcsnet.attributes import describe
+    from pcsnet.io import attribute_support, write_points
     from pcsnet.tiles import simplify_tiled
 
     if params.mesh:
@@ -212,7 +219,16 @@ def _simplify_tiled_file(
         ray = None
     on_ray = ray if ray is not None and ray.is_initialized() else None
     result = simplify_tiled(item.source, params, tile_points=tile_points, ray=on_ray)
-    write_points(item.output, result.points)
+    normals = result.normals
+    scalars = [f for f in result.fields if f != "normals"]
+    if attributes == "drop":
+        normals = None
+        result.meta["attributes"] = describe([], ["normals", *scalars], "attributes=drop")
+    elif "normals" not in attribute_support(item.output.suffix, ["normals"]):
+        normals = None
+        why = f"not held by {item.output.suffix.lstrip('.')}"
+        result.meta["attributes"] = describe([], ["normals", *scalars], why)
+    write_points(item.output, result.points, normals=normals)
     result.meta["timings"] = result.timings
     return result.meta["input_points"], len(result.points), result.meta
 

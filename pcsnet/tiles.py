@@ -18,6 +18,11 @@ overlap margin, each tile a task, read from the file by range, stitched to exact
    then :func:`mend_seams`: two independent samplings cut at a face leave pairs closer than
    anywhere inside a tile; one of each such pair is replaced by the input point near the
    faces farthest from every output, which keeps the count.
+6. Normals: each tile's outputs carry the normal of the surface the projection fitted at
+   them (PCA of 16 input points for the points a tile or the seam repair adds from the
+   input); the stitched normals are oriented over the whole output as the single-process
+   path orients them. The input's other fields are named (``TiledResult.fields``, and the
+   ``attributes`` line of the meta) but not carried.
 
 No task holds the whole cloud: chunks are read by range (NPY and binary PLY by memory map,
 LAS/LAZ by laspy's seek), and each tile task holds only its own core and margin. With Ray
@@ -37,6 +42,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcsnet.attributes import describe
 from pcsnet.errors import InputError
 from pcsnet.pipeline import MIN_POINTS, SimplifyParams
 from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greedy_fill
@@ -65,6 +71,16 @@ class RangeSource:
     def read(self, start: int, stop: int) -> np.ndarray:
         raise NotImplementedError
 
+    def fields(self, start: int, stop: int) -> list[str]:
+        """Names of the per-point fields besides x, y, z that the points of the range use
+        (a field the format has and every one of them leaves at zero does not count;
+        normals count as "normals"), as the whole-file reader names them."""
+        return []
+
+    def read_fields(self, start: int, stop: int) -> tuple[np.ndarray, list[str]]:
+        """:meth:`read` and :meth:`fields` of one range."""
+        return self.read(start, stop), self.fields(start, stop)
+
 
 class _NpySource(RangeSource):
     def __init__(self, path: Path) -> None:
@@ -79,6 +95,9 @@ class _NpySource(RangeSource):
 
     def read(self, start: int, stop: int) -> np.ndarray:
         return np.asarray(self.array[start:stop, :3], dtype=np.float64)
+
+    def fields(self, start: int, stop: int) -> list[str]:
+        return []  # the whole-file reader takes the first three columns only
 
 
 class _PlySource(RangeSource):
@@ -116,6 +135,10 @@ class _PlySource(RangeSource):
         rec = self.records[start:stop]
         return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
 
+    def fields(self, start: int, stop: int) -> list[str]:
+        rec = self.records[start:stop]
+        return _used(rec.dtype.names or (), lambda name: rec[name])
+
 
 def _ply_dtype(element, endian: str) -> np.dtype:
     return np.dtype([(p.name, endian + p.code) for p in element.props])
@@ -130,10 +153,46 @@ class _LasSource(RangeSource):
             self.n = int(reader.header.point_count)
 
     def read(self, start: int, stop: int) -> np.ndarray:
+        return self._xyz(self._records(start, stop))
+
+    def fields(self, start: int, stop: int) -> list[str]:
+        return self._used(self._records(start, stop))
+
+    def read_fields(self, start: int, stop: int) -> tuple[np.ndarray, list[str]]:
+        pts = self._records(start, stop)  # one decoding of the range for both
+        return self._xyz(pts), self._used(pts)
+
+    @staticmethod
+    def _xyz(pts) -> np.ndarray:
+        return np.stack([pts.x, pts.y, pts.z], axis=1).astype(np.float64)
+
+    @staticmethod
+    def _used(pts) -> list[str]:
+        return _used(pts.point_format.dimension_names, lambda name: np.asarray(pts[name]))
+
+    def _records(self, start: int, stop: int):
         with self.laspy.open(self.path) as reader:
             reader.seek(start)
-            pts = reader.read_points(stop - start)
-        return np.stack([pts.x, pts.y, pts.z], axis=1).astype(np.float64)
+            return reader.read_points(stop - start)
+
+
+_XYZ = {"x", "y", "z", "X", "Y", "Z"}
+_NORMAL_FIELDS = {"nx", "ny", "nz"}
+
+
+def _used(names, values) -> list[str]:
+    """Of the field ``names`` besides x, y, z, those whose ``values(name)`` are 1-D numbers
+    not all zero; "nx", "ny", "nz" together are "normals"."""
+    used = []
+    for name in names:
+        if name in _XYZ:
+            continue
+        v = values(name)
+        if v.ndim == 1 and v.dtype.kind in "biuf" and v.size and v.any():
+            used.append(name)
+    if _NORMAL_FIELDS <= set(used):
+        used = [n for n in used if n not in _NORMAL_FIELDS] + ["normals"]
+    return used
 
 
 def open_source(path: str | Path) -> RangeSource:
@@ -272,13 +331,15 @@ def apportion(counts: np.ndarray, m: int) -> np.ndarray:
 
 
 def _sample_chunk(path: str, start: int, stop: int, k: int, seed: int):
-    """Bounds ``(lo, hi)`` of a chunk's finite points and ``k`` of them at random."""
-    pts = _finite(open_source(path).read(start, stop))
+    """Bounds ``(lo, hi)`` of a chunk's finite points, ``k`` of them at random and the names
+    of the fields besides x, y, z its points use."""
+    pts, used = open_source(path).read_fields(start, stop)
+    pts = _finite(pts)
     if len(pts) == 0:
-        return np.full(3, np.inf), np.full(3, -np.inf), pts
+        return np.full(3, np.inf), np.full(3, -np.inf), pts, used
     rng = np.random.default_rng([seed, start])
     pick = rng.choice(len(pts), min(k, len(pts)), replace=False)
-    return pts.min(axis=0), pts.max(axis=0), pts[np.sort(pick)]
+    return pts.min(axis=0), pts.max(axis=0), pts[np.sort(pick)], used
 
 
 GRID_CELLS = 16_000_000  # largest cell grid over the tiles' cut planes core_tiles builds
@@ -346,17 +407,34 @@ def _simplify_tile(
     lo, hi, share: int, record: dict[str, Any], spacing: float, pool_cap: int, *pieces
 ):
     """``share`` points ``(share, 3)`` float64 inside the core [lo, hi) of a tile whose
-    core-plus-margin points are the concatenated ``pieces``, its core input points within
-    SEAM_POOL·``spacing`` of the inner faces (at most ``pool_cap`` of them, for the seam
-    repair), the median nearest-neighbour spacing of its outputs and the task's peak RSS
-    (MiB)."""
-    kept, core_pts, seed = _tile_points(lo, hi, share, record, pieces)
+    core-plus-margin points are the concatenated ``pieces`` and their unoriented unit
+    normals ``(share, 3)``, its core input points within SEAM_POOL·``spacing`` of the inner
+    faces (at most ``pool_cap`` of them, for the seam repair) and theirs (PCA within the
+    pool), the median
+    nearest-neighbour spacing of its outputs and the task's peak RSS (MiB)."""
+    kept, normals, pts, core_pts, seed = _tile_points(lo, hi, share, record, pieces)
     near = _face_distance(core_pts, lo, hi) < SEAM_POOL * spacing
     pool = core_pts[near]
     if len(pool) > pool_cap:
         pool = pool[np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))]
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
-    return kept, pool, float(gap), peak_rss_mb()
+    # the pool's normals from the pool itself (a slab of input points along the faces): no
+    # search tree of the whole tile for the few that the seam repair takes in
+    return kept, normals, pool, _plane_normals(pool, pool), float(gap), peak_rss_mb()
+
+
+def _plane_normals(cloud: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Unoriented unit normals ``(len(at), 3)``: the least axis of the
+    ``NORMAL_NEIGHBOURS`` points of ``cloud`` nearest each row of ``at`` (PCA)."""
+    from pcsnet.attributes import NORMAL_NEIGHBOURS, _pca_normals
+
+    if len(at) == 0:
+        return np.empty((0, 3))
+    k = min(NORMAL_NEIGHBOURS, len(cloud))
+    if k < 3:
+        return np.tile([0.0, 0.0, 1.0], (len(at), 1))
+    idx = cKDTree(cloud).query(at, k=k, workers=1)[1].reshape(len(at), k)
+    return _pca_normals(cloud[idx])
 
 
 def peak_rss_mb() -> float:
@@ -374,7 +452,10 @@ def _face_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nda
 
 
 def _tile_points(lo, hi, share: int, record: dict[str, Any], pieces):
-    """The tile's ``share`` output points, its core input points and the seed."""
+    """The tile's ``share`` output points and their unoriented normals (the projection's
+    fits at them, or PCA of the tile's input points where there are none: points added from
+    the input, runs without the projection), the tile's points, its core points and the
+    seed."""
     from pcsnet.pipeline import simplify
 
     pts = np.concatenate(pieces) if pieces else np.empty((0, 3))
@@ -382,24 +463,31 @@ def _tile_points(lo, hi, share: int, record: dict[str, Any], pieces):
     core_pts = pts[core]
     seed = int(record.get("seed", 0))
     if share == 0:
-        return np.empty((0, 3)), core_pts, seed
+        return np.empty((0, 3)), np.empty((0, 3)), pts, core_pts, seed
     wanted = int(round(share * len(pts) / max(1, len(core_pts))))
     wanted = min(wanted, len(pts) - 1)
     if wanted < 16 or len(pts) < 2 * MIN_POINTS:  # too few for patches: FPS of the core
-        return core_pts[np.sort(farthest_point_sampling(core_pts, share, seed))], core_pts, seed
+        kept = core_pts[np.sort(farthest_point_sampling(core_pts, share, seed))]
+        return kept, _plane_normals(pts, kept), pts, core_pts, seed
     fields = SimplifyParams.__dataclass_fields__
     params = SimplifyParams(**{k: v for k, v in record.items() if k in fields})
     params.points, params.ratio, params.mesh = wanted, None, False
-    out = simplify(pts, params).points
-    kept = out[inside(out, lo, hi)]
+    result = simplify(pts, params)
+    out = result.points
+    fitted = result.normals if result.normals is not None else _plane_normals(pts, out)
+    own = inside(out, lo, hi)
+    kept, normals = out[own], fitted[own]
     if len(kept) > share:
-        kept = kept[eliminate(kept, share)]
+        keep = eliminate(kept, share)
+        kept, normals = kept[keep], normals[keep]
     elif len(kept) < share:
         pool = core_pts
         if len(pool) > FILL_POOL:
             pool = pool[np.random.default_rng(seed).choice(len(pool), FILL_POOL, replace=False)]
-        kept = np.concatenate([kept, pool[greedy_fill(out, pool, share - len(kept))]])
-    return kept, core_pts, seed
+        added = pool[greedy_fill(out, pool, share - len(kept))]
+        kept = np.concatenate([kept, added])
+        normals = np.concatenate([normals, _plane_normals(pts, added)])
+    return kept, np.asarray(normals, dtype=np.float64), pts, core_pts, seed
 
 
 def mend_seams(
@@ -410,9 +498,20 @@ def mend_seams(
     many points of ``pool : (P, 3)`` (input points near the faces) come in, each the pool
     point farthest from every output near the faces (greedy farthest insertion).
     ``points : (M, 3)``, ``owner : (M,)`` their tiles. Returns the points and the count
-    replaced."""
+    replaced (the kept points first, in order, then the pool's; :func:`seam_repair`)."""
+    keep, added = seam_repair(points, owner, plan, pool, spacing)
+    return np.concatenate([points[keep], pool[added]]), len(added)
+
+
+def seam_repair(
+    points: np.ndarray, owner: np.ndarray, plan: TilePlan, pool: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`mend_seams` does, as the mask ``(M,) bool`` of the points that stay and
+    the indices into ``pool`` of those that come in (as many as go)."""
+    everyone = np.ones(len(points), dtype=bool)
+    none = np.empty(0, dtype=np.int64)
     if len(plan) < 2 or not spacing > 0:
-        return points, 0
+        return everyone, none
     dist = np.full(len(points), np.inf)
     for t in range(len(plan)):
         own = owner == t
@@ -428,10 +527,9 @@ def mend_seams(
             drop[b if (owner[b], b) > (owner[a], a) else a] = True
     count = int(drop.sum())
     if count == 0 or len(pool) < count:
-        return points, 0
+        return everyone, none
     context = points[(dist < 2 * SEAM_POOL * spacing) & ~drop]
-    added = pool[greedy_fill(context, pool, count)]
-    return np.concatenate([points[~drop], added]), count
+    return ~drop, np.asarray(greedy_fill(context, pool, count), dtype=np.int64)
 
 
 # --------------------------------------------------------------------------- driver
@@ -439,12 +537,17 @@ def mend_seams(
 
 @dataclass
 class TiledResult:
-    """Exactly M points ``(M, 3)`` float64 in the file's frame, and how they were made."""
+    """Exactly M points ``(M, 3)`` float64 in the file's frame, their normals, and how they
+    were made."""
 
     points: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     plan: TilePlan | None = None
+    # oriented unit normals (M, 3) float32 of the surfaces fitted at the points
+    normals: np.ndarray | None = None
+    # the input's fields besides x, y, z (names as the whole-file reader gives them)
+    fields: list[str] = field(default_factory=list)
 
 
 class _InProcess:
@@ -501,6 +604,7 @@ def simplify_tiled(
         )
     )
     sample = np.concatenate([s[2] for s in sampled])
+    fields = sorted({name for s in sampled for name in s[3]})
     if len(sample) < 2:
         raise InputError(f"{Path(path).name}: fewer than 2 finite points")
     timings["sample"] = time.perf_counter() - t0
@@ -539,14 +643,20 @@ def simplify_tiled(
     timings["tiles"] = time.perf_counter() - t
     t = time.perf_counter()
     points = np.concatenate([o[0] for o in outs])
+    normals = np.concatenate([o[1] for o in outs])
     owner = np.repeat(np.arange(tiles), [len(o[0]) for o in outs])
-    gaps = [o[2] for o in outs if np.isfinite(o[2])]
-    points, replaced = mend_seams(
-        points, owner, plan, np.concatenate([o[1] for o in outs]), float(np.median(gaps or [0]))
-    )
+    gaps = [o[4] for o in outs if np.isfinite(o[4])]
+    pool = np.concatenate([o[2] for o in outs])
+    keep, added = seam_repair(points, owner, plan, pool, float(np.median(gaps or [0])))
+    points = np.concatenate([points[keep], pool[added]])
+    normals = np.concatenate([normals[keep], np.concatenate([o[3] for o in outs])[added]])
+    replaced = len(added)
     timings["seams"] = time.perf_counter() - t
     if len(points) != m:  # every tile returns its share exactly: a miss is a bug
         raise RuntimeError(f"tiles produced {len(points)} points instead of {m}")
+    t = time.perf_counter()
+    normals = _oriented(sample, points, normals)
+    timings["normals"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     meta = {
         "tiled": True,
@@ -558,8 +668,24 @@ def simplify_tiled(
         "tile_core_points": [int(c) for c in counts],
         "tile_shares": [int(s) for s in shares],
         "seam_points_replaced": replaced,
-        "tile_peak_rss_mb": [round(o[3], 1) for o in outs],
+        "tile_peak_rss_mb": [round(o[5], 1) for o in outs],
         "tile_plan": plan.to_json(),
         "seed": params.seed,
     }
-    return TiledResult(points, meta, timings, plan)
+    meta["attributes"] = describe(
+        ["normals (fitted)"],
+        [f for f in fields if f != "normals"],
+        "the tiled path carries no scalar fields",
+    )
+    return TiledResult(points, meta, timings, plan, normals, fields)
+
+
+def _oriented(sample: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The tiles' unoriented ``normals`` at ``points`` oriented over the whole output as
+    the single-process path orients them (:class:`pcsnet.attributes.AttributeMap`: along a
+    spanning tree of the outputs, each connected part facing away from the cloud's centre,
+    or up for a flat cloud), the centre and the flatness taken from the ``sample`` of the
+    input: ``(M, 3) float32``."""
+    from pcsnet.attributes import AttributeMap
+
+    return AttributeMap(sample).at(points, fitted=normals).normals

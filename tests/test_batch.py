@@ -169,10 +169,10 @@ def _sheet(path: Path, n: int = 24000) -> Path:
     return path
 
 
-def _tiled_here(path: Path, points: int) -> np.ndarray:
+def _tiled_result(path: Path, points: int):
     """The tiled path in this process, as the batch's tile flags below ask for it."""
     params = SimplifyParams(points=points, relax=5, threads=1)
-    return simplify_tiled(path, params, tile_points=8000).points
+    return simplify_tiled(path, params, tile_points=8000)
 
 
 TILE_FLAGS = ["--tile-threshold", "10000", "--tile-points", "8000"]
@@ -185,9 +185,13 @@ def test_large_file_takes_the_tiled_path_on_local_ray(tmp_path: Path, local_ray)
     assert main([*args, "--quiet", *TILE_FLAGS]) == 0
     side = json.loads((out / "sheet.ply.json").read_text())
     assert side["meta"]["tiled"] and side["meta"]["tiles"] == 3
-    got = read_points(out / "sheet.ply").points
-    assert got.shape == (2400, 3)
-    np.testing.assert_array_equal(got, _tiled_here(source, 2400))
+    got = read_points(out / "sheet.ply")
+    assert got.points.shape == (2400, 3)
+    here = _tiled_result(source, 2400)
+    np.testing.assert_array_equal(got.points, here.points)
+    # the normals fitted in the tiles, oriented over the whole output, are in the file
+    np.testing.assert_array_equal(got.normals, here.normals)
+    assert side["meta"]["attributes"] == "attributes kept: normals (fitted); dropped: none"
 
 
 def _free_port() -> int:
@@ -283,7 +287,9 @@ def test_batch_on_two_node_cluster(tmp_path: Path, torus, two_node_cluster) -> N
     side = json.loads((out / "sheet.ply.json").read_text())
     assert side["meta"]["tiles"] == 3
     assert json.loads((out / REPORT_NAME).read_text())["address"] == "cluster"
-    np.testing.assert_array_equal(read_points(out / "sheet.ply").points, _tiled_here(big, 2400))
+    got, here = read_points(out / "sheet.ply"), _tiled_result(big, 2400)
+    np.testing.assert_array_equal(got.points, here.points)
+    np.testing.assert_array_equal(got.normals, here.normals)
 
 
 def test_simplify_on_ray_is_simplify(torus, local_ray) -> None:

@@ -128,12 +128,19 @@ def test_laz_by_tiles_reads_chunks_by_seek(tmp_path: Path) -> None:
     pytest.importorskip("laspy")
     pytest.importorskip("lazrs")
     path = tmp_path / "sheet.laz"
-    write_points(path, wavy_sheet(12000, seed=4) * 100.0)
+    fields = {
+        "classification": np.full(12000, 2, dtype=np.uint8),
+        "intensity": np.arange(12000, dtype=np.uint16),
+    }
+    write_points(path, wavy_sheet(12000, seed=4) * 100.0, attributes=fields)
     params = SimplifyParams(points=1200, relax=5, threads=1)
     result = simplify_tiled(path, params, tile_points=6000, chunk_points=5000)
     assert result.meta["tiles"] == 2 and result.meta["chunks"] == 3
     assert result.points.shape == (1200, 3)
     assert len(np.unique(result.points, axis=0)) == 1200
+    # the fields the file uses, as the whole-file reader names them (the point format's
+    # other fields, all zero, are none of them)
+    assert result.fields == sorted(read_points(path).attributes) == ["classification", "intensity"]
 
 
 @pytest.mark.parametrize("n_tiles", [1, 2, 7, 40])
@@ -170,3 +177,39 @@ def test_core_tiles_without_the_grid_gives_the_same_owners(monkeypatch) -> None:
     with_grid = core_tiles(points, plan.lo, plan.hi)
     monkeypatch.setattr(tiles, "GRID_CELLS", 0)
     np.testing.assert_array_equal(core_tiles(points, plan.lo, plan.hi), with_grid)
+
+
+def _sphere(n: int, seed: int = 0) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def test_tiled_normals_are_fitted_and_face_out_across_tiles(tmp_path: Path) -> None:
+    """Each tile's outputs carry the normal of the surface fitted at them; oriented over the
+    whole output, every one faces out of the sphere, whichever tile it came from."""
+    path = tmp_path / "sphere.npy"
+    np.save(path, _sphere(40000))
+    result = simplify_tiled(path, SimplifyParams(points=4000, threads=1), tile_points=10000)
+    assert result.meta["tiles"] == 4 and result.normals.shape == (4000, 3)
+    assert result.normals.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(result.normals, axis=1), 1.0, atol=1e-5)
+    radial = result.points / np.linalg.norm(result.points, axis=1, keepdims=True)
+    cos = (result.normals * radial).sum(axis=1)
+    assert cos.min() > 0  # outward everywhere: one orientation over all the tiles
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).mean() < 2.0
+    assert result.fields == []
+    assert result.meta["attributes"] == "attributes kept: normals (fitted); dropped: none"
+
+
+def test_tiled_path_names_the_fields_it_does_not_carry(tmp_path: Path) -> None:
+    path = tmp_path / "sheet.ply"
+    pts = wavy_sheet(20000, seed=3)
+    fields = {"intensity": np.arange(20000, dtype=np.uint16), "unused": np.zeros(20000)}
+    write_points(path, pts, attributes=fields)
+    result = simplify_tiled(path, SimplifyParams(points=2000, threads=1), tile_points=8000)
+    assert result.fields == ["intensity"]  # a field left at zero everywhere is not one
+    assert result.meta["attributes"] == (
+        "attributes kept: normals (fitted); dropped: intensity "
+        "(the tiled path carries no scalar fields)"
+    )
+    assert np.abs(result.normals[:, 2]).min() > 0.8  # the sheet is nearly flat
