@@ -203,8 +203,8 @@ def _simplify_tiled_file(
     tile_points: int,
 ) -> tuple[int, int, dict[str, Any]]:
     """The tiled path, on the Ray this task runs in (or in this process without one); the
-    output holds the points and their fitted normals where its format can (no scalar
-    fields)."""
+    output holds the points with the input's fields and normals carried, where its format
+    can hold them."""
     from pcsnet.attributes import describe
     from pcsnet.io import attribute_support, write_points
     from pcsnet.tiles import simplify_tiled
@@ -218,17 +218,20 @@ def _simplify_tiled_file(
     except ImportError:
         ray = None
     on_ray = ray if ray is not None and ray.is_initialized() else None
-    result = simplify_tiled(item.source, params, tile_points=tile_points, ray=on_ray)
-    normals = result.normals
-    scalars = [f for f in result.fields if f != "normals"]
-    if attributes == "drop":
-        normals = None
-        result.meta["attributes"] = describe([], ["normals", *scalars], "attributes=drop")
-    elif "normals" not in attribute_support(item.output.suffix, ["normals"]):
-        normals = None
-        why = f"not held by {item.output.suffix.lstrip('.')}"
-        result.meta["attributes"] = describe([], ["normals", *scalars], why)
-    write_points(item.output, result.points, normals=normals)
+    keep = attributes == "keep"
+    result = simplify_tiled(item.source, params, tile_points=tile_points, ray=on_ray, carry=keep)
+    names = [*result.attributes, "normals"]
+    held = attribute_support(item.output.suffix, names) if keep else []
+    normals = result.normals if "normals" in held else None
+    fields = {k: v for k, v in result.attributes.items() if k in held}
+    if held != names:
+        present = [*[f for f in result.fields if f != "normals"], "normals"]
+        given = "input" if "normals" in result.fields else "fitted"
+        shown = [f"normals ({given})" if n == "normals" else n for n in held]
+        why = "attributes=drop" if not keep else f"not held by {item.output.suffix.lstrip('.')}"
+        result.meta["attributes"] = describe(shown, [n for n in present if n not in held], why)
+    las = result.las_header if item.output.suffix.lower() in (".las", ".laz") else None
+    write_points(item.output, result.points, normals=normals, attributes=fields, las_header=las)
     result.meta["timings"] = result.timings
     return result.meta["input_points"], len(result.points), result.meta
 

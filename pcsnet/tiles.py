@@ -18,11 +18,12 @@ overlap margin, each tile a task, read from the file by range, stitched to exact
    then :func:`mend_seams`: two independent samplings cut at a face leave pairs closer than
    anywhere inside a tile; one of each such pair is replaced by the input point near the
    faces farthest from every output, which keeps the count.
-6. Normals: each tile's outputs carry the normal of the surface the projection fitted at
-   them (PCA of 16 input points for the points a tile or the seam repair adds from the
-   input); the stitched normals are oriented over the whole output as the single-process
-   path orients them. The input's other fields are named (``TiledResult.fields``, and the
-   ``attributes`` line of the meta) but not carried.
+6. Attributes: the input's fields (colour, intensity, classification, any other) travel
+   with the points through the partition, and each output takes those of its nearest input
+   point in its tile, as in one process. Where the input has no normals, each tile's
+   outputs carry the normal of the surface the projection fitted at them (PCA of 16 input
+   points for the points a tile or the seam repair adds from the input), oriented over the
+   whole stitched output as the single-process path orients them.
 
 No task holds the whole cloud: chunks are read by range (NPY and binary PLY by memory map,
 LAS/LAZ by laspy's seek), and each tile task holds only its own core and margin. With Ray
@@ -80,6 +81,22 @@ class RangeSource:
     def read_fields(self, start: int, stop: int) -> tuple[np.ndarray, list[str]]:
         """:meth:`read` and :meth:`fields` of one range."""
         return self.read(start, stop), self.fields(start, stop)
+
+    def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
+        """``(k, 3 + len(names)) float64``: x y z of the range's points and their fields
+        ``names`` (every numeric field of LAS and PLY is held exactly by a float64)."""
+        if names:
+            raise InputError(f"this format has no fields {names}")
+        return self.read(start, stop)
+
+    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
+        """The stored type of each of the fields ``names``."""
+        return {}
+
+    def las_header(self) -> bytes | None:
+        """For LAS/LAZ, the header an output of this file is written from
+        (:attr:`pcsnet.io.PointCloud.las_header`); None otherwise."""
+        return None
 
 
 class _NpySource(RangeSource):
@@ -139,6 +156,14 @@ class _PlySource(RangeSource):
         rec = self.records[start:stop]
         return _used(rec.dtype.names or (), lambda name: rec[name])
 
+    def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
+        rec = self.records[start:stop]
+        columns = [rec[c] for c in ("x", "y", "z", *names)]
+        return np.stack(columns, axis=1).astype(np.float64)
+
+    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
+        return {n: self.records.dtype[n] for n in names}
+
 
 def _ply_dtype(element, endian: str) -> np.dtype:
     return np.dtype([(p.name, endian + p.code) for p in element.props])
@@ -161,6 +186,29 @@ class _LasSource(RangeSource):
     def read_fields(self, start: int, stop: int) -> tuple[np.ndarray, list[str]]:
         pts = self._records(start, stop)  # one decoding of the range for both
         return self._xyz(pts), self._used(pts)
+
+    def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
+        pts = self._records(start, stop)
+        columns = [pts.x, pts.y, pts.z, *(np.asarray(pts[n]) for n in names)]
+        return np.stack(columns, axis=1).astype(np.float64)
+
+    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
+        pts = self._records(0, min(self.n, 1))
+        out = {}
+        for n in names:
+            dtype = np.asarray(pts[n]).dtype
+            out[n] = np.dtype(np.uint8) if dtype.kind == "b" else dtype
+        return out
+
+    def las_header(self) -> bytes | None:
+        from pcsnet.io._las import _template
+
+        with self.laspy.open(self.path) as reader:
+            header = self.laspy.LasData(reader.header)
+            evlrs = reader.evlrs
+        if evlrs:
+            header.evlrs = evlrs
+        return _template(self.laspy, header)
 
     @staticmethod
     def _xyz(pts) -> np.ndarray:
@@ -375,12 +423,17 @@ def core_tiles(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray
 
 
 def partition(
-    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float
+    points: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    margin: float,
+    values: np.ndarray | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """The points ``(N, 3)`` in each tile's core-plus-margin box [lo − margin, hi + margin)
-    (T arrays, in the points' order) and the count of points in each core ``(T,)``. A point
-    can only be in the padded box of a tile that meets the core holding it, so each tile
-    tests the points of those cores only."""
+    (T arrays, in the points' order; with ``values : (N, C)``, their rows of it instead) and
+    the count of points in each core ``(T,)``. A point can only be in the padded box of a
+    tile that meets the core holding it, so each tile tests the points of those cores only."""
+    values = points if values is None else values
     owner = core_tiles(points, lo, hi)
     counts = np.bincount(owner, minlength=len(lo))
     order = np.argsort(owner, kind="stable")
@@ -392,14 +445,19 @@ def partition(
         near = np.flatnonzero(meets[t])
         rows = np.concatenate([order[starts[n] : starts[n + 1]] for n in near])
         rows = np.sort(rows[inside(points[rows], lo[t], hi[t], margin)])
-        pieces.append(points[rows])
+        pieces.append(values[rows])
     return pieces, counts
 
 
-def _partition_chunk(path: str, start: int, stop: int, lo, hi, margin: float):
-    """The chunk's points in each tile's core-plus-margin box (T arrays), then its core
-    counts ``(T,)``: T + 1 values."""
-    pieces, counts = partition(_finite(open_source(path).read(start, stop)), lo, hi, margin)
+def _partition_chunk(
+    path: str, start: int, stop: int, lo, hi, margin: float, names: tuple[str, ...] = ()
+):
+    """The chunk's points in each tile's core-plus-margin box (T arrays of x y z and the
+    fields ``names``, :meth:`RangeSource.table`), then its core counts ``(T,)``: T + 1
+    values."""
+    table = open_source(path).table(start, stop, list(names))
+    table = table[np.isfinite(table[:, :3]).all(axis=1)]
+    pieces, counts = partition(table[:, :3], lo, hi, margin, table)
     return (*pieces, counts)
 
 
@@ -410,17 +468,26 @@ def _simplify_tile(
     core-plus-margin points are the concatenated ``pieces`` and their unoriented unit
     normals ``(share, 3)``, its core input points within SEAM_POOL·``spacing`` of the inner
     faces (at most ``pool_cap`` of them, for the seam repair) and theirs (PCA within the
-    pool), the median
-    nearest-neighbour spacing of its outputs and the task's peak RSS (MiB)."""
-    kept, normals, pts, core_pts, seed = _tile_points(lo, hi, share, record, pieces)
+    pool), the median nearest-neighbour spacing of its outputs, the task's peak RSS (MiB),
+    and the fields (the pieces' columns after x y z) of the outputs (their nearest input
+    point's) and of the pool points."""
+    table = np.concatenate(pieces) if pieces else np.empty((0, 3))
+    kept, normals, pts, core_pts, seed = _tile_points(lo, hi, share, record, table[:, :3])
+    core_fields = table[inside(pts, lo, hi), 3:]
     near = _face_distance(core_pts, lo, hi) < SEAM_POOL * spacing
-    pool = core_pts[near]
+    pool, pool_fields = core_pts[near], core_fields[near]
     if len(pool) > pool_cap:
-        pool = pool[np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))]
+        pick = np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))
+        pool, pool_fields = pool[pick], pool_fields[pick]
+    fields = np.empty((len(kept), table.shape[1] - 3))
+    if fields.size:  # each output takes its nearest input point's
+        fields = table[cKDTree(pts).query(kept, k=1, workers=1)[1], 3:]
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
     # the pool's normals from the pool itself (a slab of input points along the faces): no
     # search tree of the whole tile for the few that the seam repair takes in
-    return kept, normals, pool, _plane_normals(pool, pool), float(gap), peak_rss_mb()
+    pool_normals = _plane_normals(pool, pool)
+    rss = peak_rss_mb()
+    return kept, normals, pool, pool_normals, float(gap), rss, fields, pool_fields
 
 
 def _plane_normals(cloud: np.ndarray, at: np.ndarray) -> np.ndarray:
@@ -451,14 +518,13 @@ def _face_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nda
     return np.concatenate([points - lo, hi - points], axis=1).min(axis=1)
 
 
-def _tile_points(lo, hi, share: int, record: dict[str, Any], pieces):
+def _tile_points(lo, hi, share: int, record: dict[str, Any], pts: np.ndarray):
     """The tile's ``share`` output points and their unoriented normals (the projection's
     fits at them, or PCA of the tile's input points where there are none: points added from
     the input, runs without the projection), the tile's points, its core points and the
     seed."""
     from pcsnet.pipeline import simplify
 
-    pts = np.concatenate(pieces) if pieces else np.empty((0, 3))
     core = inside(pts, lo, hi)
     core_pts = pts[core]
     seed = int(record.get("seed", 0))
@@ -548,6 +614,10 @@ class TiledResult:
     normals: np.ndarray | None = None
     # the input's fields besides x, y, z (names as the whole-file reader gives them)
     fields: list[str] = field(default_factory=list)
+    # the input's scalar fields at the points: each point's nearest input point's values
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+    # for a LAS/LAZ input carried to LAS/LAZ, the header the output is written from
+    las_header: bytes | None = None
 
 
 class _InProcess:
@@ -581,10 +651,13 @@ def simplify_tiled(
     tile_points: int = TILE_POINTS,
     chunk_points: int = CHUNK_POINTS,
     ray=None,
+    carry: bool = True,
 ) -> TiledResult:
     """Simplify the cloud in ``path`` (.npy, binary .ply, .las, .laz) to exactly
     M = ``params.target(N)`` points by tiles (see the module's description); ``ray``: the
-    connected ray module to run the tasks on, or None to run them in this process."""
+    connected ray module to run the tasks on, or None to run them in this process;
+    ``carry``: the input's fields travel with the points and each output takes those of its
+    nearest input point (False: x y z and the fitted normals only)."""
     params.check()
     if tile_points < 1 or chunk_points < 1:
         raise ValueError("tile_points and chunk_points must be at least 1")
@@ -615,9 +688,14 @@ def simplify_tiled(
     plan = plan_tiles(sample, max(1, math.ceil(n / tile_points)), spacing)
     t = time.perf_counter()
     tiles = len(plan)
+    # the columns that travel after x y z: the fields the file uses (its normals as nx ny nz)
+    columns = [f for f in fields if f != "normals"]
+    if "normals" in fields:
+        columns += sorted(_NORMAL_FIELDS)
+    columns = columns if carry else []
     parts = run.map(
         _partition_chunk,
-        [(name, a, b, plan.lo, plan.hi, plan.margin) for a, b in chunks],
+        [(name, a, b, plan.lo, plan.hi, plan.margin, tuple(columns)) for a, b in chunks],
         returns=tiles + 1,
     )
     counts = np.sum(run.get([p[tiles] for p in parts]), axis=0)
@@ -650,12 +728,25 @@ def simplify_tiled(
     keep, added = seam_repair(points, owner, plan, pool, float(np.median(gaps or [0])))
     points = np.concatenate([points[keep], pool[added]])
     normals = np.concatenate([normals[keep], np.concatenate([o[3] for o in outs])[added]])
+    table = np.concatenate(
+        [np.concatenate([o[6] for o in outs])[keep], np.concatenate([o[7] for o in outs])[added]]
+    )
     replaced = len(added)
     timings["seams"] = time.perf_counter() - t
     if len(points) != m:  # every tile returns its share exactly: a miss is a bug
         raise RuntimeError(f"tiles produced {len(points)} points instead of {m}")
     t = time.perf_counter()
-    normals = _oriented(sample, points, normals)
+    source = open_source(name)
+    types = source.dtypes(columns)
+    carried = {c: table[:, i].astype(types[c]) for i, c in enumerate(columns)}
+    if carry and "normals" in fields:  # the nearest input point's own normal, as one process
+        given = np.stack([carried.pop(c) for c in sorted(_NORMAL_FIELDS)], axis=1)
+        norm = np.linalg.norm(given, axis=1, keepdims=True)
+        normals = (given / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        normal_source = "input"
+    else:
+        normals = _oriented(sample, points, normals)
+        normal_source = "fitted"
     timings["normals"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     meta = {
@@ -672,12 +763,11 @@ def simplify_tiled(
         "tile_plan": plan.to_json(),
         "seed": params.seed,
     }
-    meta["attributes"] = describe(
-        ["normals (fitted)"],
-        [f for f in fields if f != "normals"],
-        "the tiled path carries no scalar fields",
-    )
-    return TiledResult(points, meta, timings, plan, normals, fields)
+    kept = [*carried, f"normals ({normal_source})"]
+    dropped = [] if carry else [f for f in fields if f != "normals"]
+    meta["attributes"] = describe(kept, dropped, "attributes=drop")
+    header = source.las_header() if carried else None
+    return TiledResult(points, meta, timings, plan, normals, fields, carried, header)
 
 
 def _oriented(sample: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from pcsnet.batch import (
     REPORT_NAME,
@@ -192,6 +193,38 @@ def test_large_file_takes_the_tiled_path_on_local_ray(tmp_path: Path, local_ray)
     # the normals fitted in the tiles, oriented over the whole output, are in the file
     np.testing.assert_array_equal(got.normals, here.normals)
     assert side["meta"]["attributes"] == "attributes kept: normals (fitted); dropped: none"
+
+
+def test_tiled_laz_keeps_its_fields_and_header_on_local_ray(tmp_path: Path, local_ray) -> None:
+    """A LAZ file above the tile threshold comes out as LAZ with its classification and
+    intensity carried (each point's nearest input point's) and the input's scale kept."""
+    pytest.importorskip("lazrs")
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(0.0, 100.0, (24000, 2))
+    pts = np.c_[xy, 5.0 * np.sin(0.06 * xy[:, 0])]
+    fields = {
+        "classification": rng.integers(1, 7, 24000).astype(np.uint8),
+        "intensity": rng.integers(1, 60000, 24000).astype(np.uint16),
+    }
+    source = tmp_path / "survey.laz"
+    write_points(source, pts, attributes=fields)
+    out = tmp_path / "out"
+    args = ["batch", str(source), "-o", str(out), "--points", "2400", "--relax", "5"]
+    assert main([*args, "--format", "laz", "--quiet", *TILE_FLAGS]) == 0
+    side = json.loads((out / "survey.laz.json").read_text())
+    assert side["meta"]["tiled"]
+    assert side["meta"]["attributes"] == (
+        "attributes kept: classification, intensity, normals (fitted); dropped: none"
+    )
+    got, whole = read_points(out / "survey.laz"), read_points(source)
+    assert got.points.shape == (2400, 3) and got.normals is not None
+    nearest = cKDTree(whole.points).query(got.points, k=1)[1]
+    for name in fields:
+        np.testing.assert_array_equal(got.attributes[name], whole.attributes[name][nearest])
+    import laspy
+
+    with laspy.open(source) as a, laspy.open(out / "survey.laz") as b:
+        np.testing.assert_array_equal(a.header.scales, b.header.scales)
 
 
 def _free_port() -> int:

@@ -139,8 +139,13 @@ def test_laz_by_tiles_reads_chunks_by_seek(tmp_path: Path) -> None:
     assert result.points.shape == (1200, 3)
     assert len(np.unique(result.points, axis=0)) == 1200
     # the fields the file uses, as the whole-file reader names them (the point format's
-    # other fields, all zero, are none of them)
-    assert result.fields == sorted(read_points(path).attributes) == ["classification", "intensity"]
+    # other fields, all zero, are none of them), each output with its nearest input point's
+    whole = read_points(path)
+    assert result.fields == sorted(whole.attributes) == ["classification", "intensity"]
+    nearest = cKDTree(whole.points).query(result.points, k=1)[1]
+    for name in ("classification", "intensity"):
+        np.testing.assert_array_equal(result.attributes[name], whole.attributes[name][nearest])
+    assert result.las_header is not None
 
 
 @pytest.mark.parametrize("n_tiles", [1, 2, 7, 40])
@@ -201,15 +206,28 @@ def test_tiled_normals_are_fitted_and_face_out_across_tiles(tmp_path: Path) -> N
     assert result.meta["attributes"] == "attributes kept: normals (fitted); dropped: none"
 
 
-def test_tiled_path_names_the_fields_it_does_not_carry(tmp_path: Path) -> None:
+def test_tiled_path_carries_the_nearest_input_points_fields(tmp_path: Path) -> None:
+    """Each output takes the fields of its nearest input point, in their stored type; a
+    field left at zero everywhere is none; without ``carry`` the fields are named as
+    dropped."""
     path = tmp_path / "sheet.ply"
     pts = wavy_sheet(20000, seed=3)
     fields = {"intensity": np.arange(20000, dtype=np.uint16), "unused": np.zeros(20000)}
     write_points(path, pts, attributes=fields)
-    result = simplify_tiled(path, SimplifyParams(points=2000, threads=1), tile_points=8000)
-    assert result.fields == ["intensity"]  # a field left at zero everywhere is not one
-    assert result.meta["attributes"] == (
-        "attributes kept: normals (fitted); dropped: intensity "
-        "(the tiled path carries no scalar fields)"
+    params = SimplifyParams(points=2000, threads=1)
+    result = simplify_tiled(path, params, tile_points=8000)
+    assert result.meta["tiles"] == 3 and result.fields == ["intensity"]
+    assert list(result.attributes) == ["intensity"]
+    got = result.attributes["intensity"]
+    assert got.dtype == np.uint16 and len(got) == 2000
+    np.testing.assert_array_equal(got, cKDTree(pts).query(result.points, k=1)[1])
+    assert (
+        result.meta["attributes"] == "attributes kept: intensity, normals (fitted); dropped: none"
     )
     assert np.abs(result.normals[:, 2]).min() > 0.8  # the sheet is nearly flat
+    bare = simplify_tiled(path, params, tile_points=8000, carry=False)
+    np.testing.assert_array_equal(bare.points, result.points)
+    assert bare.attributes == {}
+    assert bare.meta["attributes"] == (
+        "attributes kept: normals (fitted); dropped: intensity (attributes=drop)"
+    )
