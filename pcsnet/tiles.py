@@ -603,14 +603,15 @@ def seam_repair(
 
 @dataclass
 class TiledResult:
-    """Exactly M points ``(M, 3)`` float64 in the file's frame, their normals, and how they
-    were made."""
+    """Exactly M points ``(M, 3)`` float64 in the file's frame, their normals and fields,
+    and how they were made."""
 
     points: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     plan: TilePlan | None = None
-    # oriented unit normals (M, 3) float32 of the surfaces fitted at the points
+    # oriented unit normals (M, 3) float32: the nearest input point's where the input has
+    # normals, else those of the surfaces fitted at the points
     normals: np.ndarray | None = None
     # the input's fields besides x, y, z (names as the whole-file reader gives them)
     fields: list[str] = field(default_factory=list)
