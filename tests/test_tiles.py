@@ -231,3 +231,17 @@ def test_tiled_path_carries_the_nearest_input_points_fields(tmp_path: Path) -> N
     assert bare.meta["attributes"] == (
         "attributes kept: normals (fitted); dropped: intensity (attributes=drop)"
     )
+
+
+def test_tiled_path_keeps_the_inputs_own_normals(tmp_path: Path) -> None:
+    """An input with normals gives each output its nearest input point's, as in one
+    process, not a fitted one."""
+    path = tmp_path / "sphere.ply"
+    pts = _sphere(30000, seed=2)
+    given = np.roll(pts, 1, axis=1)  # normals unlike any fitted one: the test can tell
+    write_points(path, pts, normals=given)
+    result = simplify_tiled(path, SimplifyParams(points=3000, threads=1), tile_points=10000)
+    assert result.fields == ["normals"] and result.attributes == {}
+    nearest = cKDTree(pts).query(result.points, k=1)[1]
+    np.testing.assert_allclose(result.normals, given[nearest], atol=1e-6)
+    assert result.meta["attributes"] == "attributes kept: normals (input); dropped: none"
