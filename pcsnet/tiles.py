@@ -19,8 +19,9 @@ overlap margin, each tile a task, read from the file by range, stitched to exact
    anywhere inside a tile; one of each such pair is replaced by the input point near the
    faces farthest from every output, which keeps the count.
 6. Attributes: the input's fields (colour, intensity, classification, any other) travel
-   with the points through the partition, and each output takes those of its nearest input
-   point in its tile, as in one process. Where the input has no normals, each tile's
+   with the points through the partition, in their stored types (record arrays no larger
+   than the file's own records), and each output takes those of its nearest input point in
+   its tile, as in one process. Where the input has no normals, each tile's
    outputs carry the normal of the surface the projection fitted at them (PCA of 16 input
    points for the points a tile or the seam repair adds from the input), oriented over the
    whole stitched output as the single-process path orients them.
@@ -83,15 +84,12 @@ class RangeSource:
         return self.read(start, stop), self.fields(start, stop)
 
     def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
-        """``(k, 3 + len(names)) float64``: x y z of the range's points and their fields
-        ``names`` (every numeric field of LAS and PLY is held exactly by a float64)."""
+        """The range's points as a record array ``(k,)``: fields x, y, z (float64), then
+        ``names`` in their stored types (booleans as uint8), so that what travels to the
+        tiles is no larger than the file's own records."""
         if names:
             raise InputError(f"this format has no fields {names}")
-        return self.read(start, stop)
-
-    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
-        """The stored type of each of the fields ``names``."""
-        return {}
+        return _records(self.read(start, stop), {})
 
     def las_header(self) -> bytes | None:
         """For LAS/LAZ, the header an output of this file is written from
@@ -158,11 +156,7 @@ class _PlySource(RangeSource):
 
     def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
         rec = self.records[start:stop]
-        columns = [rec[c] for c in ("x", "y", "z", *names)]
-        return np.stack(columns, axis=1).astype(np.float64)
-
-    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
-        return {n: self.records.dtype[n] for n in names}
+        return _records(self.read(start, stop), {n: rec[n] for n in names})
 
 
 def _ply_dtype(element, endian: str) -> np.dtype:
@@ -189,16 +183,7 @@ class _LasSource(RangeSource):
 
     def table(self, start: int, stop: int, names: list[str]) -> np.ndarray:
         pts = self._records(start, stop)
-        columns = [pts.x, pts.y, pts.z, *(np.asarray(pts[n]) for n in names)]
-        return np.stack(columns, axis=1).astype(np.float64)
-
-    def dtypes(self, names: list[str]) -> dict[str, np.dtype]:
-        pts = self._records(0, min(self.n, 1))
-        out = {}
-        for n in names:
-            dtype = np.asarray(pts[n]).dtype
-            out[n] = np.dtype(np.uint8) if dtype.kind == "b" else dtype
-        return out
+        return _records(self._xyz(pts), {n: np.asarray(pts[n]) for n in names})
 
     def las_header(self) -> bytes | None:
         from pcsnet.io._las import _template
@@ -222,6 +207,31 @@ class _LasSource(RangeSource):
         with self.laspy.open(self.path) as reader:
             reader.seek(start)
             return reader.read_points(stop - start)
+
+
+def _records(xyz: np.ndarray, fields: dict[str, np.ndarray]) -> np.ndarray:
+    """A record array of ``xyz : (k, 3)`` as x, y, z float64 and ``fields`` in their own
+    types (booleans as uint8)."""
+    types = {n: np.uint8 if v.dtype.kind == "b" else v.dtype for n, v in fields.items()}
+    out = np.empty(len(xyz), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), *types.items()])
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    for n, v in fields.items():
+        out[n] = v
+    return out
+
+
+def _xyz(table: np.ndarray) -> np.ndarray:
+    """``(k, 3) float64`` of a record array of :func:`_records`."""
+    return np.stack([table["x"], table["y"], table["z"]], axis=1)
+
+
+def _take(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The rows of ``table``'s fields after x, y, z, as a record array of those fields."""
+    names = list(table.dtype.names[3:])
+    out = np.empty(len(rows), dtype=[(n, table.dtype[n]) for n in names])
+    for n in names:
+        out[n] = table[n][rows]
+    return out
 
 
 _XYZ = {"x", "y", "z", "X", "Y", "Z"}
@@ -456,8 +466,9 @@ def _partition_chunk(
     fields ``names``, :meth:`RangeSource.table`), then its core counts ``(T,)``: T + 1
     values."""
     table = open_source(path).table(start, stop, list(names))
-    table = table[np.isfinite(table[:, :3]).all(axis=1)]
-    pieces, counts = partition(table[:, :3], lo, hi, margin, table)
+    xyz = _xyz(table)
+    finite = np.isfinite(xyz).all(axis=1)
+    pieces, counts = partition(xyz[finite], lo, hi, margin, table[finite])
     return (*pieces, counts)
 
 
@@ -471,17 +482,18 @@ def _simplify_tile(
     pool), the median nearest-neighbour spacing of its outputs, the task's peak RSS (MiB),
     and the fields (the pieces' columns after x y z) of the outputs (their nearest input
     point's) and of the pool points."""
-    table = np.concatenate(pieces) if pieces else np.empty((0, 3))
-    kept, normals, pts, core_pts, seed = _tile_points(lo, hi, share, record, table[:, :3])
-    core_fields = table[inside(pts, lo, hi), 3:]
+    table = np.concatenate(pieces) if pieces else _records(np.empty((0, 3)), {})
+    kept, normals, pts, core_pts, seed = _tile_points(lo, hi, share, record, _xyz(table))
+    core_rows = np.flatnonzero(inside(pts, lo, hi))
     near = _face_distance(core_pts, lo, hi) < SEAM_POOL * spacing
-    pool, pool_fields = core_pts[near], core_fields[near]
+    pool, pool_rows = core_pts[near], core_rows[near]
     if len(pool) > pool_cap:
         pick = np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))
-        pool, pool_fields = pool[pick], pool_fields[pick]
-    fields = np.empty((len(kept), table.shape[1] - 3))
-    if fields.size:  # each output takes its nearest input point's
-        fields = table[cKDTree(pts).query(kept, k=1, workers=1)[1], 3:]
+        pool, pool_rows = pool[pick], pool_rows[pick]
+    pool_fields = _take(table, pool_rows)
+    fields = _take(table, np.zeros(len(kept), dtype=np.int64))
+    if len(table.dtype.names) > 3 and len(kept):  # each output takes its nearest input's
+        fields = _take(table, cKDTree(pts).query(kept, k=1, workers=1)[1])
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
     # the pool's normals from the pool itself (a slab of input points along the faces): no
     # search tree of the whole tile for the few that the seam repair takes in
@@ -738,8 +750,7 @@ def simplify_tiled(
         raise RuntimeError(f"tiles produced {len(points)} points instead of {m}")
     t = time.perf_counter()
     source = open_source(name)
-    types = source.dtypes(columns)
-    carried = {c: table[:, i].astype(types[c]) for i, c in enumerate(columns)}
+    carried = {c: np.ascontiguousarray(table[c]) for c in columns}
     if carry and "normals" in fields:  # the nearest input point's own normal, as one process
         given = np.stack([carried.pop(c) for c in sorted(_NORMAL_FIELDS)], axis=1)
         norm = np.linalg.norm(given, axis=1, keepdims=True)
