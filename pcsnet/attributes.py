@@ -249,8 +249,6 @@ def for_outputs(
     Mesh vertices take the values of their nearest output point (Co3Ne and ball pivoting
     keep the points as vertices, so these are the points' own values).
     """
-    from pcsnet.io import attribute_support
-
     if mode not in ATTRIBUTE_MODES:
         raise ParameterError(f"attributes must be keep or drop, got {mode!r}")
     present = [*attributes, *(["normals"] if normals is not None else [])]
@@ -260,12 +258,20 @@ def for_outputs(
     on_mesh = None
     if mesh_vertices is not None:
         on_mesh = subset(carried, cKDTree(points).query(mesh_vertices, k=1, workers=-1)[1])
+    return carried, on_mesh, carried_line(carried, formats)
+
+
+def carried_line(carried: Carried, formats: list[tuple[str, bool]]) -> str:
+    """The line naming which of ``carried``'s fields every output of ``formats`` ((extension,
+    is_mesh) pairs) holds, and which none of them can."""
+    from pcsnet.io import attribute_support
+
     names = carried.names()
     kept = [n for n in names if all(n in attribute_support(f, names, mesh=m) for f, m in formats)]
     dropped = [n for n in names if n not in kept]
     shown = [f"normals ({carried.normal_source})" if n == "normals" else n for n in kept]
     exts = ", ".join(sorted({f.lstrip(".") for f, m in formats}))
-    return carried, on_mesh, describe(shown, dropped, f"not held by {exts}")
+    return describe(shown, dropped, f"not held by {exts}")
 
 
 def write_outputs(cloud, result, mode: str, out: Path, mesh_out: Path | None = None) -> str:

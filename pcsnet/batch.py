@@ -205,8 +205,8 @@ def _simplify_tiled_file(
     """The tiled path, on the Ray this task runs in (or in this process without one); the
     output holds the points with the input's fields and normals carried, where its format
     can hold them."""
-    from pcsnet.attributes import describe
-    from pcsnet.io import attribute_support, write_points
+    from pcsnet.attributes import Carried, carried_line, describe, select
+    from pcsnet.io import write_points
     from pcsnet.tiles import simplify_tiled
 
     if params.mesh:
@@ -220,16 +220,14 @@ def _simplify_tiled_file(
     on_ray = ray if ray is not None and ray.is_initialized() else None
     keep = attributes == "keep"
     result = simplify_tiled(item.source, params, tile_points=tile_points, ray=on_ray, carry=keep)
-    names = [*result.attributes, "normals"]
-    held = attribute_support(item.output.suffix, names) if keep else []
-    normals = result.normals if "normals" in held else None
-    fields = {k: v for k, v in result.attributes.items() if k in held}
-    if held != names:
+    normals, fields = None, None
+    if keep:  # the line names what this output's format holds, as for one process
+        carried = Carried(result.normals, result.attributes, result.normal_source)
+        result.meta["attributes"] = carried_line(carried, [(item.output.suffix.lower(), False)])
+        normals, fields = select(carried, carried.names())
+    else:
         present = [*[f for f in result.fields if f != "normals"], "normals"]
-        given = "input" if "normals" in result.fields else "fitted"
-        shown = [f"normals ({given})" if n == "normals" else n for n in held]
-        why = "attributes=drop" if not keep else f"not held by {item.output.suffix.lstrip('.')}"
-        result.meta["attributes"] = describe(shown, [n for n in present if n not in held], why)
+        result.meta["attributes"] = describe([], present, "attributes=drop")
     las = result.las_header if item.output.suffix.lower() in (".las", ".laz") else None
     write_points(item.output, result.points, normals=normals, attributes=fields, las_header=las)
     result.meta["timings"] = result.timings

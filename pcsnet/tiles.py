@@ -491,9 +491,10 @@ def _simplify_tile(
         pick = np.sort(np.random.default_rng(seed).choice(len(pool), pool_cap, False))
         pool, pool_rows = pool[pick], pool_rows[pick]
     pool_fields = _take(table, pool_rows)
-    fields = _take(table, np.zeros(len(kept), dtype=np.int64))
+    nearest = np.zeros(len(kept), dtype=np.int64)  # no fields: no rows need looking up
     if len(table.dtype.names) > 3 and len(kept):  # each output takes its nearest input's
-        fields = _take(table, cKDTree(pts).query(kept, k=1, workers=1)[1])
+        nearest = cKDTree(pts).query(kept, k=1, workers=1)[1]
+    fields = _take(table, nearest)
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
     # the pool's normals from the pool itself (a slab of input points along the faces): no
     # search tree of the whole tile for the few that the seam repair takes in
@@ -631,6 +632,8 @@ class TiledResult:
     attributes: dict[str, np.ndarray] = field(default_factory=dict)
     # for a LAS/LAZ input carried to LAS/LAZ, the header the output is written from
     las_header: bytes | None = None
+    # where the normals come from: "input" or "fitted" (pcsnet.attributes.Carried's names)
+    normal_source: str = "fitted"
 
 
 class _InProcess:
@@ -678,7 +681,8 @@ def simplify_tiled(
     timings: dict[str, float] = {}
     run = _OnRay(ray) if ray is not None else _InProcess()
     name = str(Path(path).resolve())
-    n = open_source(name).n
+    source = open_source(name)
+    n = source.n
     if n < MIN_POINTS:
         raise InputError(f"{Path(path).name}: need at least {MIN_POINTS} points, got {n}")
     chunks = [(a, min(n, a + chunk_points)) for a in range(0, n, chunk_points)]
@@ -749,12 +753,12 @@ def simplify_tiled(
     if len(points) != m:  # every tile returns its share exactly: a miss is a bug
         raise RuntimeError(f"tiles produced {len(points)} points instead of {m}")
     t = time.perf_counter()
-    source = open_source(name)
     carried = {c: np.ascontiguousarray(table[c]) for c in columns}
     if carry and "normals" in fields:  # the nearest input point's own normal, as one process
+        from pcsnet.attributes import _unit
+
         given = np.stack([carried.pop(c) for c in sorted(_NORMAL_FIELDS)], axis=1)
-        norm = np.linalg.norm(given, axis=1, keepdims=True)
-        normals = (given / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        normals = _unit(given.astype(np.float64)).astype(np.float32)
         normal_source = "input"
     else:
         normals = _oriented(sample, points, normals)
@@ -779,7 +783,7 @@ def simplify_tiled(
     dropped = [] if carry else [f for f in fields if f != "normals"]
     meta["attributes"] = describe(kept, dropped, "attributes=drop")
     header = source.las_header() if carried else None
-    return TiledResult(points, meta, timings, plan, normals, fields, carried, header)
+    return TiledResult(points, meta, timings, plan, normals, fields, carried, header, normal_source)
 
 
 def _oriented(sample: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:

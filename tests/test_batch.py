@@ -225,6 +225,8 @@ def test_tiled_laz_keeps_its_fields_and_header_on_local_ray(tmp_path: Path, loca
 
     with laspy.open(source) as a, laspy.open(out / "survey.laz") as b:
         np.testing.assert_array_equal(a.header.scales, b.header.scales)
+        # the output's own extent would give other offsets: these are the input header's
+        np.testing.assert_array_equal(a.header.offsets, b.header.offsets)
 
 
 def _free_port() -> int:
