@@ -14,6 +14,7 @@ Inputs above ``tile_threshold`` points go through the tiled path (:mod:`pcsnet.t
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -414,6 +415,12 @@ def add_arguments(b) -> None:
     b.add_argument("--mesh", choices=MESH_FORMATS, help="also write <stem>-mesh.<ext>")
     b.add_argument("--model", help="ONNX model (default: the shipped uniform model)")
     b.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
+    b.add_argument(
+        "--rim-hold",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the relaxation holds points at the rim of the input's support (default: on)",
+    )
     b.add_argument("--seed", type=int, default=0)
     b.add_argument(
         "--address",
@@ -460,6 +467,7 @@ def cmd_batch(args) -> int:
         mesh=args.mesh is not None,
         model=str(Path(args.model).resolve()) if args.model else None,
         relax=args.relax,
+        rim_hold=args.rim_hold,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

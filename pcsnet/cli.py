@@ -73,6 +73,13 @@ def _parser() -> argparse.ArgumentParser:
         help="iterations of tangential relaxation after the network (0: its raw output)",
     )
     s.add_argument(
+        "--rim-hold",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the relaxation holds points at the rim of the input's support (open boundaries, "
+        "scan edges) from moving outwards (default: on)",
+    )
+    s.add_argument(
         "--project",
         choices=PROJECT,
         default="auto",
@@ -237,6 +244,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         mode=args.mode,
         saliency=args.saliency,
         relax=args.relax,
+        rim_hold=args.rim_hold,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

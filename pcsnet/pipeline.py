@@ -101,6 +101,10 @@ class SimplifyParams:
     # 30: triangle quality at WLOP's level with p2f lower, on the val split
     # (experiments/results-history.md)
     relax: int = 30
+    # the relaxation's rim hold (pcsnet.relax, ``edge``): on the projection's fits, a point
+    # at the rim of the input's support (an open boundary, a scan's occlusion edge) is not
+    # pushed past it; False lets every point move up to a spacing in any direction
+    rim_hold: bool = True
     # patches = ceil(oversample·M / m); the merge removes the surplus. 0 picks the mode's
     # default (OVERSAMPLE)
     oversample: float = 0.0
@@ -457,6 +461,7 @@ def _network(
         "providers": model.meta.get("providers"),
         "merge": stats,
         "relax_iterations": params.relax,
+        "rim_hold": params.rim_hold,
         **({"refined": bool(refined)} if refinable else {}),
         "oversample": params.oversampling(),
         **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
@@ -474,7 +479,7 @@ def _relax(
 ) -> tuple[np.ndarray, StageRecord]:
     """Tangential relaxation (pcsnet.relax) of the merged points, on the projection's fits
     when there are any; adaptive mode (``radii`` given) keeps each patch's wanted spacing."""
-    from pcsnet.relax import relax
+    from pcsnet.relax import EDGE, relax
 
     t = time.perf_counter()
     scale = None
@@ -483,7 +488,12 @@ def _relax(
         scale = radii[cell] / float(np.median(radii))
     surfaces = fits.surfaces() if fits is not None else None
     merged = relax(
-        merged, iterations=params.relax, scale=scale, workers=params.threads, surfaces=surfaces
+        merged,
+        iterations=params.relax,
+        scale=scale,
+        workers=params.threads,
+        surfaces=surfaces,
+        edge=EDGE if params.rim_hold else None,
     )
     return merged, StageRecord("relax", time.perf_counter() - t)
 

@@ -240,10 +240,10 @@ class Fits:
             if a is not None:
                 a[...] = a[rows]
 
-    def surfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(centroid, tangents, normal, coef): the surfaces :func:`pcsnet.relax.relax` keeps
-        the points on."""
-        return self.centroid, self.tangents, self.normal, self.coef
+    def surfaces(self) -> tuple[np.ndarray, ...]:
+        """(centroid, tangents, normal, coef, reach): the surfaces :func:`pcsnet.relax.relax`
+        keeps the points on, and their supports' radii."""
+        return self.centroid, self.tangents, self.normal, self.coef, self.reach
 
     def _uv(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``points`` as float64 and their tangential coordinates u, v in each fit's frame."""

@@ -27,6 +27,7 @@ _REFRESH = 3  # iterations between neighbour searches
 _CANDIDATES = 3  # neighbour candidates per point, in multiples of ``neighbours``
 _MIN_ROWS_PER_LANE = 4096  # below this a worker thread costs more than it saves
 _BLOCK = 8192  # rows per step block: its (rows, k) temporaries stay in the cache
+EDGE = (0.15, 0.3)  # rim measures between which a point's outward move is cut (relax)
 
 
 def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, workers: int):
@@ -88,7 +89,8 @@ def relax(
     scale: np.ndarray | None = None,
     max_shift: float = 1.0,
     workers: int = 0,
-    surfaces: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+    surfaces: tuple[np.ndarray, ...] | None = None,
+    edge: tuple[float, float] | None = EDGE,
 ) -> np.ndarray:
     """Relaxed copy ``(M, 3) float64`` of ``points : (M, 3)``.
 
@@ -99,10 +101,22 @@ def relax(
     the wanted relative spacing of each point (adaptive mode): distances are measured in
     units of it, so dense regions stay dense. ``workers``: threads for the iterations (0: one
     per core); the result does not depend on it. ``surfaces``: (centroid ``(M, 3)``,
-    tangents ``(M, 2, 3)``, normal ``(M, 3)``, coefficients ``(M, 6)``), one height field
-    per point that it is kept on instead of the fit to its ``surface_k`` neighbours in the
-    cloud (:class:`pcsnet.project.Fits` of the input: the points stay on the input's
-    surface). Deterministic; ``iterations = 0`` returns a copy.
+    tangents ``(M, 2, 3)``, normal ``(M, 3)``, coefficients ``(M, 6)``, reach ``(M,)``), one
+    height field per point that it is kept on instead of the fit to its ``surface_k``
+    neighbours in the cloud, and the radius of its support
+    (:meth:`pcsnet.project.Fits.surfaces` of the input: the points stay on the input's
+    surface).
+
+    ``edge`` (lo, hi): points at the rim of their support (an open boundary, a scan's
+    occlusion edge, the end of a thin part) are held from moving outwards. A point's rim
+    measure is the tangential distance from its start to its surface's centroid over the
+    support's radius: about 0.05 inside a surface, 0.3–0.45 at a boundary, where every
+    neighbour lies on one side. The outward part of its move (away from the centroid) is
+    allowed max_shift spacings below ``lo``, none above ``hi``, linearly between: the push
+    of one-sided neighbours would otherwise carry a rim point past the surface's end, where
+    its quadratic is extrapolated. The hold needs ``surfaces`` (their supports are the
+    input's; the cloud's own fits say nothing of where the input ends); None turns it off.
+    Deterministic; ``iterations = 0`` returns a copy.
     """
     base = as_points(points).astype(np.float64)
     m = len(base)
@@ -116,8 +130,8 @@ def relax(
     if surfaces is not None:
         surfaces = tuple(np.asarray(a, dtype=np.float64) for a in surfaces)
         shapes = [a.shape for a in surfaces]
-        if shapes != [(m, 3), (m, 2, 3), (m, 3), (m, 6)]:
-            raise ValueError(f"surfaces must hold one height field per point ({m})")
+        if shapes != [(m, 3), (m, 2, 3), (m, 3), (m, 6), (m,)]:
+            raise ValueError(f"surfaces must hold one height field and reach per point ({m})")
     # the rows run in the leaf order of a KD-tree, where a point's neighbours sit near it in
     # memory: the per-iteration gathers of neighbour rows then hit the cache. A row's
     # arithmetic does not depend on where it sits (its neighbours and their order do not),
@@ -139,6 +153,7 @@ def relax(
             pool,
             lanes,
             surfaces,
+            edge,
         )
     out = np.empty_like(moved)
     out[order] = moved
@@ -146,7 +161,18 @@ def relax(
 
 
 def _relax(
-    base, iterations, step, neighbours, surface_k, scale, s, max_shift, pool, lanes, surfaces
+    base,
+    iterations,
+    step,
+    neighbours,
+    surface_k,
+    scale,
+    s,
+    max_shift,
+    pool,
+    lanes,
+    surfaces,
+    edge,
 ):
     """The body of :func:`relax`, its row blocks run by ``lanes`` threads of ``pool``."""
     m = len(base)
@@ -156,7 +182,7 @@ def _relax(
 
     tree = cKDTree(base)
     if surfaces is not None:
-        centroid, tangents, normal, coef = surfaces
+        centroid, tangents, normal, coef, reach = surfaces
     else:
         # fitted in chunks, one per lane at least: the (chunk, k, 6) design matrices stay
         # ~100 MB at any cloud size
@@ -170,6 +196,19 @@ def _relax(
         centroid, tangents, normal, coef = (
             np.concatenate([part[i] for part in parts]) for i in range(4)
         )
+    # the rim hold: the outward direction (centroid to start, in the tangent plane) and the
+    # share of the shift limit a point may spend along it
+    outward = free = None
+    if edge is not None and surfaces is not None:
+        rel = base - centroid
+        rel -= (rel * normal).sum(axis=1, keepdims=True) * normal
+        dist = np.sqrt((rel * rel).sum(axis=1))
+        rim = dist / np.maximum(reach, 1e-300)
+        lo, hi = edge
+        free = np.clip((hi - rim) / max(hi - lo, 1e-12), 0.0, 1.0)
+        held = free < 1.0
+        outward = np.zeros_like(rel)
+        outward[held] = rel[held] / np.maximum(dist[held, None], 1e-300)
     # the loop works on coordinate rows (3, M) and (M, k) tables: numpy is several times
     # faster on them than on (M, k, 3) arrays with a trailing axis of 3
     # no point ends more than max_shift spacings from its start, so its neighbours stay
@@ -193,6 +232,8 @@ def _relax(
     t0, t1, nrm = (a.T.astype(ftype) for a in (tangents[:, 0], tangents[:, 1], normal))
     cf = coef.T.astype(ftype)
     start = (base - origin).T.astype(ftype)
+    if outward is not None:
+        outward, free = outward.T.astype(ftype), free.astype(ftype)
     s = s.astype(ftype)
     # the rows are cut into blocks of about _BLOCK rows, shared out among the workers; a
     # block's step reads every row's position of the last iteration and writes its own rows
@@ -236,13 +277,18 @@ def _relax(
         n_r, c_r, a_r, b_r, f_r = nrm[:, r], c0[:, r], t0[:, r], t1[:, r], cf[:, r]
         push -= (push * n_r).sum(axis=0) * n_r
         moved = p[:, r] + (step * h) * s[r] * push - c_r
+        if first:
+            limit[r] = max_shift * h * s[r]  # in the spacing of the first iteration
+        if outward is not None:
+            # a rim point's outward travel from its start, cut to its share of the limit
+            g_r = outward[:, r]
+            excess = ((moved + c_r - start[:, r]) * g_r).sum(axis=0) - free[r] * limit[r]
+            moved -= np.maximum(excess, 0.0) * g_r
         u = (moved * a_r).sum(axis=0)
         v = (moved * b_r).sum(axis=0)
         height = f_r[0] * u * u + f_r[1] * u * v + f_r[2] * v * v + f_r[3] * u + f_r[4] * v
         height += f_r[5]
         q = c_r + u * a_r + v * b_r + height * n_r
-        if first:
-            limit[r] = max_shift * h * s[r]  # in the spacing of the first iteration
         # no point wanders more than max_shift spacings from where it started: relaxation
         # evens out the spacing locally, it must not drain thin parts or round off ends
         shift = q - start[:, r]

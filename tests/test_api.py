@@ -208,3 +208,27 @@ def test_cli_projection_switch_reaches_the_pipeline(tmp_path, torus):
     assert not np.array_equal(outs["auto"], outs["none"])
     want = pcsnet.simplify(torus(4000, seed=5), points=400)
     np.testing.assert_allclose(outs["auto"], want.points, atol=1e-9)
+
+
+def test_cli_rim_hold_switch_reaches_the_pipeline(tmp_path):
+    """On an open patch, ``--no-rim-hold`` lets the relaxation push rim points outwards, so
+    its output differs from the default's; each equals the library call with that setting."""
+    from pcsnet.cli import main
+
+    rng = np.random.default_rng(2)
+    r, t = np.sqrt(rng.random(6000)), rng.random(6000) * 2 * np.pi
+    x, y = r * np.cos(t), r * np.sin(t)
+    cloud = np.c_[x, y, 0.3 * (x * x + y * y)]
+    src = tmp_path / "in.ply"
+    pcsnet.write(src, cloud)
+    outs = {}
+    for flag in ("--rim-hold", "--no-rim-hold"):
+        out = tmp_path / f"{flag}.ply"
+        assert main(["simplify", str(src), "-o", str(out), "--points", "600", flag, "--quiet"]) == 0
+        outs[flag] = pcsnet.read(out).points
+    assert not np.array_equal(outs["--rim-hold"], outs["--no-rim-hold"])
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    for flag, hold in (("--rim-hold", True), ("--no-rim-hold", False)):
+        want = simplify(cloud, SimplifyParams(points=600, rim_hold=hold))
+        np.testing.assert_allclose(outs[flag], want.points, atol=1e-9)

@@ -78,3 +78,36 @@ def test_relax_result_does_not_depend_on_the_worker_count():
         np.testing.assert_array_equal(one, relax(pts, iterations=4, scale=sc, workers=2))
         np.testing.assert_array_equal(one, relax(pts, iterations=4, scale=sc, workers=3))
         assert not np.array_equal(one, pts)
+
+
+def test_relax_holds_rim_points_inside_the_input():
+    """On the fits of an open patch of input (a paraboloid over the unit disk), the points at
+    the rim are not pushed past it; inside, the spacing still evens out."""
+    from pcsnet.project import fit_at
+
+    rng = np.random.default_rng(3)
+
+    def patch(n):
+        r, t = np.sqrt(rng.random(n)), rng.random(n) * 2 * np.pi
+        x, y = r * np.cos(t), r * np.sin(t)
+        return np.c_[x, y, 0.3 * (x * x + y * y)]
+
+    surface, start = patch(30000), patch(2000)
+    fits = fit_at(start, surface, 48)
+    moved = fits.apply(start)
+    spacing = np.median(cKDTree(moved).query(moved, k=2)[0][:, 1])
+    free = relax(moved, iterations=30, surfaces=fits.surfaces(), edge=None)
+    held = relax(moved, iterations=30, surfaces=fits.surfaces())
+
+    def outside(p):  # how far past the disk's rim, in spacings
+        return np.maximum(np.hypot(p[:, 0], p[:, 1]) - 1.0, 0.0) / spacing
+
+    assert outside(moved).max() == 0.0
+    assert outside(free).max() > 0.5  # the one-sided push carries rim points out
+    assert outside(held).max() < 0.5 * outside(free).max()
+    assert (outside(held) > 0.1).sum() < 0.25 * (outside(free) > 0.1).sum()
+    inner = np.hypot(moved[:, 0], moved[:, 1]) < 0.8
+    cv = [spacing_cv(p[inner]) for p in (moved, free, held)]
+    assert cv[2] < 0.7 * cv[0] and cv[2] < 1.1 * cv[1]
+    # without the input's fits there is no hold
+    np.testing.assert_array_equal(relax(moved, iterations=5), relax(moved, iterations=5, edge=None))

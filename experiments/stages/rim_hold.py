@@ -1,0 +1,78 @@
+"""The relaxation's rim hold (``pcsnet.relax``, ``edge``) on the val meshes: the shipped
+projection, then 30 relaxation steps on its fits with the hold off or at several ramps, on
+i.i.d. noisy clouds and on scan-like clouds (``pcsnet.scanner``), each meshed with Co3Ne.
+
+.venv/bin/python experiments/stages/rim_hold.py --noise 0 0.01 0.02 --scan 0.005 0.01 \
+    --variants off e15 e10 e20 --out experiments/rows/rim-hold-val.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from variants import CACHE, DATA, val_clouds  # noqa: E402
+
+from pcsnet.bench import manifest_meshes  # noqa: E402
+from pcsnet.io import read_mesh  # noqa: E402
+from pcsnet.mesh import reconstruct  # noqa: E402
+from pcsnet.metrics import evaluate  # noqa: E402
+from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
+from pcsnet.project import project_auto  # noqa: E402
+from pcsnet.relax import relax  # noqa: E402
+from pcsnet.sampling import unit_sphere_frame  # noqa: E402
+from pcsnet.scanner import ScanParams, scan  # noqa: E402
+
+EDGES = {"off": None, "e10": (0.1, 0.2), "e15": (0.15, 0.3), "e20": (0.2, 0.35)}
+KEYS = ("p2f", "chamfer", "hausdorff", "G", "pct_under_30", "components", "holes")
+
+
+def scan_clouds(noises, n=150_000, m=15000):
+    """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)."""
+    CACHE.mkdir(exist_ok=True)
+    for fi, f in enumerate(manifest_meshes(DATA, "val")):
+        v, fc = read_mesh(f)
+        v = unit_sphere_frame(v).forward(v)
+        for noise in noises:
+            cloud = scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0]
+            cached = CACHE / f"{f.stem}-scan{noise:g}.npy"
+            if cached.exists():
+                q = np.load(cached)
+            else:
+                q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
+                np.save(cached, q)
+            yield f.stem, v, fc, cloud, noise, q
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--noise", nargs="*", type=float, default=[0.0, 0.01, 0.02])
+    ap.add_argument("--scan", nargs="*", type=float, default=[0.005, 0.01])
+    ap.add_argument("--variants", nargs="+", default=["off", "e15"])
+    ap.add_argument("--out", default="/tmp/rim-hold-val.json")
+    a = ap.parse_args()
+    rows = []
+    sources = [("iid", val_clouds([], a.noise)), ("scan", scan_clouds(a.scan))]
+    for kind, clouds in sources:
+        for name, v, fc, cloud, noise, q in clouds:
+            out, _, fits = project_auto(q, cloud, with_fits=True)
+            for variant in a.variants:
+                o = relax(out, iterations=30, surfaces=fits.surfaces(), edge=EDGES[variant])
+                mr = reconstruct(o)
+                ev = evaluate(o, mr.vertices, mr.faces, v, fc)
+                row = {"mesh": name, "input": kind, "noise": noise, "variant": variant}
+                row.update({k: float(ev[k]) for k in KEYS})
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    Path(a.out).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
