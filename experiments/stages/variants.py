@@ -116,6 +116,13 @@ def pgfit_relax_half(q, cloud):
 
 
 @variant
+def pgfit_relax_free(q, cloud):
+    """The shipped stages without the relaxation's rim hold."""
+    out, _, fits = project_auto(q, cloud, with_fits=True)
+    return relax(out, iterations=30, surfaces=fits.surfaces(), edge=None)
+
+
+@variant
 def pgfit_relax_noblend(q, cloud):
     out, _, fits = project_auto(q, cloud, with_fits=True, blend=False)
     return relax(out, iterations=30, surfaces=fits.surfaces())
