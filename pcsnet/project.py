@@ -184,9 +184,11 @@ def estimate_noise(
 
 
 def surface_tree(points: np.ndarray) -> cKDTree:
-    """A ``cKDTree`` of ``points``, split at sliding midpoints rather than medians: built in
-    about 60% of the time at 10M points, its exact nearest-neighbour queries as fast."""
-    return cKDTree(points, balanced_tree=False)
+    """A ``cKDTree`` of ``points``, split at sliding midpoints rather than medians and
+    without shrinking each node's box to its points: at 10M points on a surface the build
+    takes 4.6 s against 7.6 s with shrunk boxes (and about 60% of a median-split build's
+    time), its exact nearest-neighbour queries as fast."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
@@ -585,7 +587,7 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False, tr
 def _neighbour_means(points: np.ndarray, values: np.ndarray, workers: int) -> np.ndarray:
     """Mean ``(M, C)`` of ``values : (M, C)`` over each point's ``BLEND_NEIGHBOURS`` nearest
     points (itself included), searched in chunks so the neighbour lists stay small."""
-    tree = cKDTree(points)
+    tree = surface_tree(points)
     k = min(BLEND_NEIGHBOURS, len(points))
     out = np.empty_like(values)
     for lo in range(0, len(points), 16 * _CHUNK):

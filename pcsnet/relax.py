@@ -180,7 +180,7 @@ def _relax(
     def run(fn, items) -> list:
         return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
 
-    tree = cKDTree(base)
+    tree = cKDTree(base, balanced_tree=False, compact_nodes=False)  # a quick build
     if surfaces is not None:
         centroid, tangents, normal, coef, reach = surfaces
     else:
