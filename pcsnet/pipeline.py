@@ -46,6 +46,7 @@ from pcsnet.sampling import (
     eliminate,
     exact_count,
     scaled_trim,
+    search_tree,
     unit_sphere_frame,
 )
 
@@ -529,7 +530,7 @@ def merge_patches(
         stats["outside_own_cell"] = int((~inside).sum())
         cand, owner = cand[inside], owner[inside]
     if len(cand) > 1:
-        spacing = float(np.median(cKDTree(cand).query(cand, k=2)[0][:, 1]))
+        spacing = float(np.median(search_tree(cand).query(cand, k=2)[0][:, 1]))
         tol = 0.25 * spacing * (1.0 if rel is None else min(1.0, float(rel.min())))
         keep = dedupe(cand, tol=tol)
         stats["near_duplicates"] = int(len(cand) - len(keep))

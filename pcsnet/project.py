@@ -26,7 +26,7 @@ from itertools import repeat
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcsnet.sampling import as_points
+from pcsnet.sampling import as_points, search_tree
 
 GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
 GUARD_DIVISOR = 4  # that fit's support: the large one's over this
@@ -184,11 +184,8 @@ def estimate_noise(
 
 
 def surface_tree(points: np.ndarray) -> cKDTree:
-    """A ``cKDTree`` of ``points``, split at sliding midpoints rather than medians and
-    without shrinking each node's box to its points: at 10M points on a surface the build
-    takes 4.6 s against 7.6 s with shrunk boxes (and about 60% of a median-split build's
-    time), its exact nearest-neighbour queries as fast."""
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+    """:func:`pcsnet.sampling.search_tree` of ``points``: quick to build at any size."""
+    return search_tree(points)
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ from functools import partial
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcsnet.sampling import as_points
+from pcsnet.sampling import as_points, search_tree
 
 _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
@@ -136,7 +136,7 @@ def relax(
     # memory: the per-iteration gathers of neighbour rows then hit the cache. A row's
     # arithmetic does not depend on where it sits (its neighbours and their order do not),
     # so neither does the result
-    order = cKDTree(base, balanced_tree=False, compact_nodes=False).indices
+    order = search_tree(base).indices
     if surfaces is not None:
         surfaces = tuple(a[order] for a in surfaces)
     lanes = max(1, min(workers or os.cpu_count() or 1, m // _MIN_ROWS_PER_LANE))
@@ -180,7 +180,7 @@ def _relax(
     def run(fn, items) -> list:
         return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
 
-    tree = cKDTree(base, balanced_tree=False, compact_nodes=False)  # a quick build
+    tree = search_tree(base)
     if surfaces is not None:
         centroid, tangents, normal, coef, reach = surfaces
     else:
