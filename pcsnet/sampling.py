@@ -251,7 +251,9 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
 
 
-def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
+def eliminate(
+    candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=None
+) -> np.ndarray:
     """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept by weighted sample
     elimination (Yuksel 2015): every point carries the weight Σ_j (1 − d_ij / 2r)^alpha over
     its neighbours closer than 2r (r: the spacing m points would have, estimated from the
@@ -262,7 +264,10 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
     takes only local maxima among the heaviest surplus points, which the greedy removes too.
     Where FPS trimming keeps the points that cover the holes and lets
     the surplus fall anywhere, this takes the surplus out where the points crowd; it evens a
-    merged set whose patches came out at slightly different densities. Deterministic."""
+    merged set whose patches came out at slightly different densities. ``pair_weights``,
+    when given, is called with the candidate indices ``(i, j)`` of every pair within 2r and
+    returns a factor per pair ``(P,)`` that scales its contribution to both weights.
+    Deterministic."""
     cand = as_points(candidates, "candidates")
     c = len(cand)
     if not 0 < m <= c:
@@ -289,6 +294,8 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0) -> np.ndarray:
         gap2 += (x[a] - x[b]) ** 2
     wv = (1.0 - np.sqrt(gap2) / (2 * r)) ** alpha
     del gap2
+    if pair_weights is not None:
+        wv *= pair_weights(ident[a], ident[b])
     a_later = ident[a] > ident[b]
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)

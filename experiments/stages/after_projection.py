@@ -25,10 +25,8 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import val_clouds  # noqa: E402
+from variants import mesh_row, val_clouds  # noqa: E402
 
-from pcsnet.mesh import reconstruct  # noqa: E402
-from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
 
@@ -72,10 +70,7 @@ def main():
             if variant.startswith("repair-"):
                 out, moved = repair(out, fits, cloud, float(variant.split("-")[1]))
             o = relax(out, surfaces=fits.surfaces(), **RELAX.get(variant, RELAX["i30"]))
-            mr = reconstruct(o)
-            ev = evaluate(o, mr.vertices, mr.faces, v, fc)
-            row = {"mesh": name, "noise": noise, "variant": variant, "moved": moved}
-            row.update({k: float(ev[k]) for k in KEYS})
+            row = mesh_row(o, v, fc, KEYS, mesh=name, noise=noise, variant=variant, moved=moved)
             rows.append(row)
             print(json.dumps(row), flush=True)
     Path(a.out).write_text(json.dumps(rows, indent=1))

@@ -22,14 +22,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from variants import val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
 from pcsnet import patches as P  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.pipeline import Patches, StageRecord  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
 
 SLACK = 0.25
 STATE: dict = {}
@@ -74,22 +75,15 @@ def main() -> None:
     ap.add_argument("--noise", nargs="+", type=float, default=[0.0, 0.01])
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    files = bench.manifest_meshes(bench.DEFAULT_DATA, "val")
     rows = []
     for label in ("pcsnet", "pcsnet[cells by area]"):
         if label != "pcsnet":
             install()
-        for noise in args.noise:
-            for fi, f in enumerate(files):
-                v, fc = read_mesh(f)
-                v = unit_sphere_frame(v).forward(v)
-                clean, _ = sample_surface(v, fc, 150_000, seed=fi)
-                rng = np.random.default_rng(1000 + fi)
-                cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
-                pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
-                ev = evaluate(pts, mv, mf, v, fc, seed=0)
-                rows.append({"mesh": f.stem, "noise": noise, "method": label, **ev})
-                print(label, noise, f.stem, ev["components"], ev["holes"], flush=True)
+        for f, v, fc, cloud, noise in val_inputs(args.noise):
+            pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
+            ev = evaluate(pts, mv, mf, v, fc, seed=0)
+            rows.append({"mesh": f.stem, "noise": noise, "method": label, **ev})
+            print(label, noise, f.stem, ev["components"], ev["holes"], flush=True)
     args.out.write_text(json.dumps(rows, indent=0, default=float))
 
 

@@ -18,12 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import CACHE, DATA, val_clouds  # noqa: E402
+from variants import CACHE, DATA, mesh_row, val_clouds  # noqa: E402
 
 from pcsnet.bench import manifest_meshes  # noqa: E402
 from pcsnet.io import read_mesh  # noqa: E402
-from pcsnet.mesh import reconstruct  # noqa: E402
-from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
@@ -65,10 +63,7 @@ def main():
             out, _, fits = project_auto(q, cloud, with_fits=True)
             for variant in a.variants:
                 o = relax(out, iterations=30, surfaces=fits.surfaces(), edge=EDGES[variant])
-                mr = reconstruct(o)
-                ev = evaluate(o, mr.vertices, mr.faces, v, fc)
-                row = {"mesh": name, "input": kind, "noise": noise, "variant": variant}
-                row.update({k: float(ev[k]) for k in KEYS})
+                row = mesh_row(o, v, fc, KEYS, mesh=name, input=kind, noise=noise, variant=variant)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     Path(a.out).write_text(json.dumps(rows, indent=1))

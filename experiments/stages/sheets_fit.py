@@ -16,12 +16,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import cell_repeats  # noqa: E402
+from variants import val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
@@ -31,10 +31,9 @@ from pcsnet.feature_metrics import (  # noqa: E402
     thin_region,
     thin_share,
 )
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
-from pcsnet.sampling import as_points, sample_surface, unit_sphere_frame  # noqa: E402
+from pcsnet.sampling import eliminate  # noqa: E402
 
 ELEVATION = (0.4, 0.7)  # sine of a pair's rise above the nearer fit plane: ramp to "across"
 PARALLEL = (0.8, 0.95)  # |n_a · n_b|: ramp to "parallel sheets"
@@ -57,49 +56,10 @@ def across(points, normals, a, b):
 def eliminate_fits(candidates, m, alpha=8.0):
     """pcsnet.sampling.eliminate with each pair's weight times :func:`across` of the
     candidates projected onto fits of the input (``STATE["unit"]``)."""
-    cand = as_points(candidates, "candidates")
-    c = len(cand)
-    if m == c:
-        return np.arange(c, dtype=np.int64)
-    moved, _, fits = project_auto(cand, STATE["unit"], with_fits=True)
-    tree = cKDTree(cand)
-    ident = tree.indices.astype(np.int64)
-    ordered = cand[ident]
-    spacing = float(np.median(tree.query(ordered, k=2, workers=-1)[0][:, 1]))
-    r = max(spacing * np.sqrt(c / m), 1e-12)
-    pairs = tree.query_pairs(2 * r, output_type="ndarray")
-    slot = np.empty(c, dtype=np.int64)
-    slot[ident] = np.arange(c)
-    a, b = slot[pairs[:, 0]], slot[pairs[:, 1]]
-    gap2 = np.zeros(len(a))
-    for x in ordered.T.copy():
-        gap2 += (x[a] - x[b]) ** 2
-    wv = (1.0 - np.sqrt(gap2) / (2 * r)) ** alpha
-    wv *= across(moved[ident], fits.normal[ident], a, b)
-    a_later = ident[a] > ident[b]
-    w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
-    alive = np.ones(c, dtype=bool)
-    left = c
-    while left > m:
-        wa, wb = w[a], w[b]
-        a_wins = (wa > wb) | ((wa == wb) & a_later)
-        top = alive.copy()
-        top[np.where(a_wins, b, a)] = False
-        surplus = left - m
-        heavy = alive
-        if surplus < left:
-            wl = w[alive]
-            thr = np.partition(wl, left - surplus)[left - surplus]
-            tied = np.sort(ident[alive & (w == thr)])
-            thr_id = tied[len(tied) - (surplus - int((wl > thr).sum()))]
-            heavy = (w > thr) | ((w == thr) & (ident >= thr_id))
-        gone = np.flatnonzero(top & heavy)
-        alive[gone] = False
-        left -= len(gone)
-        keep = alive[a] & alive[b]
-        a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
-        w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
-    return np.sort(ident[alive])
+    moved, _, fits = project_auto(candidates, STATE["unit"], with_fits=True)
+    return eliminate(
+        candidates, m, alpha, pair_weights=lambda i, j: across(moved, fits.normal, i, j)
+    )
 
 
 def install_sheets() -> None:
@@ -122,23 +82,16 @@ def main() -> None:
         install_sheets()
     if args.variant == "cells+sheets":
         cell_repeats.install()
-    files = bench.manifest_meshes(bench.DEFAULT_DATA, "val")
     rows = []
-    for noise in args.noise:
-        for fi, f in enumerate(files):
-            v, fc = read_mesh(f)
-            v = unit_sphere_frame(v).forward(v)
-            clean, _ = sample_surface(v, fc, 150_000, seed=fi)
-            rng = np.random.default_rng(1000 + fi)
-            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
-            pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
-            ev = evaluate(pts, mv, mf, v, fc, seed=0)
-            h = nominal_spacing(v, fc, len(pts))
-            dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
-            ev["thin_share"] = float(thin_share(pts, dense, thin))
-            ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
-            rows.append({"mesh": f.stem, "noise": noise, "variant": args.variant, **ev})
-            print(json.dumps(rows[-1], default=float), flush=True)
+    for f, v, fc, cloud, noise in val_inputs(args.noise):
+        pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
+        ev = evaluate(pts, mv, mf, v, fc, seed=0)
+        h = nominal_spacing(v, fc, len(pts))
+        dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
+        ev["thin_share"] = float(thin_share(pts, dense, thin))
+        ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+        rows.append({"mesh": f.stem, "noise": noise, "variant": args.variant, **ev})
+        print(json.dumps(rows[-1], default=float), flush=True)
     args.out.write_text(json.dumps(rows, indent=0, default=float))
 
 

@@ -154,6 +154,32 @@ def pg_relax10(q, cloud):
     return relax(pg(q, cloud), iterations=10)
 
 
+def val_inputs(noises, n=150_000, meshes=()):
+    """(mesh file, GT vertices, faces, noisy cloud, σ) for the val meshes (those whose names
+    contain one of ``meshes``; all when empty), σ by σ: the clouds of pcsnet.bench.quality."""
+    files = [
+        (fi, f)
+        for fi, f in enumerate(manifest_meshes(DATA, "val"))
+        if not meshes or any(s in f.stem for s in meshes)
+    ]
+    for noise in noises:
+        for fi, f in files:
+            v, fc = read_mesh(f)
+            v = unit_sphere_frame(v).forward(v)
+            clean, _ = sample_surface(v, fc, n, seed=fi)
+            rng = np.random.default_rng(1000 + fi)
+            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+            yield f, v, fc, cloud, noise
+
+
+def mesh_row(points, v, fc, keys, **row) -> dict:
+    """``row`` with the ``keys`` of pcsnet.metrics.evaluate for ``points`` meshed with
+    Co3Ne against the GT (``v``, ``fc``)."""
+    mr = reconstruct(points)
+    ev = evaluate(points, mr.vertices, mr.faces, v, fc)
+    return {**row, **{k: float(ev[k]) for k in keys}}
+
+
 def val_clouds(meshes, noises, n=150_000, m=15000):
     """(mesh name, GT vertices, faces, noisy cloud, σ, the network's merged output) for the
     val meshes whose names contain one of ``meshes`` (all when empty), at each σ of
