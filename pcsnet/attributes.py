@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import ParameterError
-from pcsnet.project import surface_tree
+from pcsnet.sampling import search_tree
 
 ATTRIBUTE_MODES = ("keep", "drop")
 NORMAL_NEIGHBOURS = 16  # input points in each output point's fitted plane
@@ -113,10 +113,10 @@ class AttributeMap:
     @property
     def tree(self) -> cKDTree:
         """Search tree of the input, built on first use (a run with fitted normals and no
-        scalar fields needs none): :func:`pcsnet.project.surface_tree`'s, quick to build and
+        scalar fields needs none): :func:`pcsnet.sampling.search_tree`'s, quick to build and
         queried as fast as a median-split one."""
         if self._tree is None:
-            self._tree = surface_tree(self.source)
+            self._tree = search_tree(self.source)
         return self._tree
 
     def _frame(self, points: np.ndarray) -> np.ndarray:
@@ -159,7 +159,7 @@ class AttributeMap:
             k = min(ORIENT_NEIGHBOURS + 1, m)
             # queried in the search tree's leaf order, where neighbouring queries walk the
             # same nodes (several times faster than the points' own order on large clouds)
-            search = surface_tree(pts)
+            search = search_tree(pts)
             leaf = search.indices
             idx = np.empty((m, k), dtype=np.intp)
             idx[leaf] = search.query(pts[leaf], k=k, workers=workers)[1]

@@ -110,12 +110,13 @@ def relax(
     ``edge`` (lo, hi): points at the rim of their support (an open boundary, a scan's
     occlusion edge, the end of a thin part) are held from moving outwards. A point's rim
     measure is the tangential distance from its start to its surface's centroid over the
-    support's radius: about 0.05 inside a surface, 0.3–0.45 at a boundary, where every
-    neighbour lies on one side. The outward part of its move (away from the centroid) is
-    allowed max_shift spacings below ``lo``, none above ``hi``, linearly between: the push
-    of one-sided neighbours would otherwise carry a rim point past the surface's end, where
-    its quadratic is extrapolated. The hold needs ``surfaces`` (their supports are the
-    input's; the cloud's own fits say nothing of where the input ends); None turns it off.
+    support's radius: a median of 0.03–0.04 inside a surface (99th percentile 0.1–0.2), of
+    0.27–0.35 within a spacing of a boundary, where every neighbour lies on one side. The
+    outward part of its move (away from the centroid) is allowed max_shift spacings below
+    ``lo``, none above ``hi``, linearly between: the push of one-sided neighbours would
+    otherwise carry a rim point past the surface's end, where its quadratic is
+    extrapolated. The hold needs ``surfaces`` (their supports are the input's; the cloud's
+    own fits say nothing of where the input ends); None turns it off.
     Deterministic; ``iterations = 0`` returns a copy.
     """
     base = as_points(points).astype(np.float64)

@@ -251,9 +251,7 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
 
 
-def eliminate(
-    candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=None
-) -> np.ndarray:
+def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=None) -> np.ndarray:
     """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept by weighted sample
     elimination (Yuksel 2015): every point carries the weight Σ_j (1 − d_ij / 2r)^alpha over
     its neighbours closer than 2r (r: the spacing m points would have, estimated from the
