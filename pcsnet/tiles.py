@@ -47,7 +47,7 @@ from scipy.spatial import cKDTree
 from pcsnet.attributes import describe
 from pcsnet.errors import InputError
 from pcsnet.pipeline import MIN_POINTS, SimplifyParams
-from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greedy_fill
+from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greedy_fill, search_tree
 
 CHUNK_POINTS = 1_000_000  # points read by one range read
 SAMPLE_POINTS = 200_000  # sample of the whole cloud that places the tile boundaries
@@ -493,7 +493,7 @@ def _simplify_tile(
     pool_fields = _take(table, pool_rows)
     nearest = np.zeros(len(kept), dtype=np.int64)  # no fields: no rows need looking up
     if len(table.dtype.names) > 3 and len(kept):  # each output takes its nearest input's
-        nearest = cKDTree(pts).query(kept, k=1, workers=1)[1]
+        nearest = search_tree(pts).query(kept, k=1, workers=1)[1]
     fields = _take(table, nearest)
     gap = np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]) if len(kept) > 1 else np.nan
     # the pool's normals from the pool itself (a slab of input points along the faces): no
