@@ -421,6 +421,12 @@ def add_arguments(b) -> None:
         default=True,
         help="the relaxation holds points at the rim of the input's support (default: on)",
     )
+    b.add_argument(
+        "--relax-step",
+        type=float,
+        default=0.0,
+        help="relaxation step in median spacings (0: from the input's measured noise)",
+    )
     b.add_argument("--seed", type=int, default=0)
     b.add_argument(
         "--address",
@@ -468,6 +474,7 @@ def cmd_batch(args) -> int:
         model=str(Path(args.model).resolve()) if args.model else None,
         relax=args.relax,
         rim_hold=args.rim_hold,
+        relax_step=args.relax_step,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

@@ -80,6 +80,13 @@ def _parser() -> argparse.ArgumentParser:
         "scan edges) from moving outwards (default: on)",
     )
     s.add_argument(
+        "--relax-step",
+        type=float,
+        default=0.0,
+        help="relaxation step in median spacings (0: from the input's measured noise, 0.35 "
+        "on clean input to 0.5 on noisy input)",
+    )
+    s.add_argument(
         "--project",
         choices=PROJECT,
         default="auto",
@@ -245,6 +252,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         saliency=args.saliency,
         relax=args.relax,
         rim_hold=args.rim_hold,
+        relax_step=args.relax_step,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

@@ -106,6 +106,10 @@ class SimplifyParams:
     # at the rim of the input's support (an open boundary, a scan's occlusion edge) is not
     # pushed past it; False lets every point move up to a spacing in any direction
     rim_hold: bool = True
+    # the relaxation's step in median spacings; 0: from the input's noise as the projection
+    # measured it (pcsnet.relax.step_for_noise: 0.35 on clean input, 0.5 on noisy input),
+    # 0.35 when nothing was projected
+    relax_step: float = 0.0
     # patches = ceil(oversample·M / m); the merge removes the surplus. 0 picks the mode's
     # default (OVERSAMPLE)
     oversample: float = 0.0
@@ -156,6 +160,10 @@ class SimplifyParams:
             raise ParameterError(f"mode must be {choices(MODES)}, got {self.mode!r}")
         if not 0 <= self.relax <= 100:
             raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
+        if not 0 <= self.relax_step <= 1:
+            raise ParameterError(
+                f"relax_step must be 0 (from the noise) or in (0, 1], got {self.relax_step}"
+            )
         if self.oversample != 0 and not 1.0 <= self.oversample <= 4.0:
             raise ParameterError(
                 f"oversample must be 0 (the default) or in [1, 4], got {self.oversample}"
@@ -440,16 +448,18 @@ def _network(
     report("merge", 0.0)
     merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
     stages.append(StageRecord("merge", time.perf_counter() - t))
-    fits = None
+    fits = noise = None
     if params.project in ("auto", "jet"):
         # before the relaxation, which then keeps every point on the fit it was projected
         # onto: the points stay on the input's surface while their spacing is evened out
         report("project", 0.0)
         merged, fits, stage = _project(merged, unit, params)
         stages.append(stage)
+        noise = stage.meta["project"]
+    step = relax_step(params, noise)
     if params.relax:
         report("relax", 0.0)
-        merged, stage = _relax(merged, unit[seeds], radii, fits, params)
+        merged, stage = _relax(merged, unit[seeds], radii, fits, params, step)
         stages.append(stage)
     run_meta = {
         "patches": int(k),
@@ -462,6 +472,7 @@ def _network(
         "providers": model.meta.get("providers"),
         "merge": stats,
         "relax_iterations": params.relax,
+        "relax_step": step,
         "rim_hold": params.rim_hold,
         **({"refined": bool(refined)} if refinable else {}),
         "oversample": params.oversampling(),
@@ -471,15 +482,30 @@ def _network(
     return merged, normals, stages, run_meta
 
 
+def relax_step(params: SimplifyParams, noise: dict | None) -> float:
+    """The relaxation's step: ``params.relax_step``, or when that is 0 the one
+    :func:`pcsnet.relax.step_for_noise` gives for the projection's noise estimate ``noise``
+    (its ``sigma`` and ``radius``; None: nothing was projected, the clean-input step)."""
+    from pcsnet.relax import STEP, step_for_noise
+
+    if params.relax_step:
+        return float(params.relax_step)
+    if not noise or not noise.get("radius", 0) > 0:
+        return STEP
+    return step_for_noise(noise["sigma"] / noise["radius"])
+
+
 def _relax(
     merged: np.ndarray,
     seed_points: np.ndarray,
     radii: np.ndarray | None,
     fits: Fits | None,
     params: SimplifyParams,
+    step: float,
 ) -> tuple[np.ndarray, StageRecord]:
-    """Tangential relaxation (pcsnet.relax) of the merged points, on the projection's fits
-    when there are any; adaptive mode (``radii`` given) keeps each patch's wanted spacing."""
+    """Tangential relaxation (pcsnet.relax) of the merged points by ``step`` median spacings
+    per iteration, on the projection's fits when there are any; adaptive mode (``radii``
+    given) keeps each patch's wanted spacing."""
     from pcsnet.relax import EDGE, relax
 
     t = time.perf_counter()
@@ -491,6 +517,7 @@ def _relax(
     merged = relax(
         merged,
         iterations=params.relax,
+        step=step,
         scale=scale,
         workers=params.threads,
         surfaces=surfaces,

@@ -28,6 +28,12 @@ _CANDIDATES = 3  # neighbour candidates per point, in multiples of ``neighbours`
 _MIN_ROWS_PER_LANE = 4096  # below this a worker thread costs more than it saves
 _BLOCK = 8192  # rows per step block: its (rows, k) temporaries stay in the cache
 EDGE = (0.15, 0.3)  # rim measures between which a point's outward move is cut (relax)
+STEP = 0.35  # move per iteration, in median spacings, on clean input
+# on noisy input a longer step: on the val meshes at σ from 0.5% to 2% and on scan-like
+# clouds, 0.5 raises θ_avg by 0.4-0.5° at a cost of at most 0.7% of p2f, where on clean input
+# it costs 9% of p2f and 8% of D_h (experiments/results-history.md)
+NOISY_STEP = 0.5
+NOISY_RATIO = (0.05, 0.2)  # σ / r of the input's noise estimate over which the step ramps
 
 
 def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, workers: int):
@@ -80,10 +86,20 @@ def _nearest_candidates(cand: np.ndarray, gap2: np.ndarray, k: int) -> np.ndarra
     return cand[near].reshape(-1, k)
 
 
+def step_for_noise(ratio: float) -> float:
+    """The relaxation step for an input whose noise estimate (:func:`pcsnet.project.
+    estimate_noise`) has σ / r = ``ratio``: ``STEP`` up to ``NOISY_RATIO[0]`` (a clean
+    surface: σ / r under 0.02 on the val meshes), ``NOISY_STEP`` from ``NOISY_RATIO[1]`` on
+    (0.19-0.30 at σ = 0.5%), linearly between."""
+    lo, hi = NOISY_RATIO
+    t = min(1.0, max(0.0, (float(ratio) - lo) / (hi - lo)))
+    return STEP + t * (NOISY_STEP - STEP)
+
+
 def relax(
     points: np.ndarray,
     iterations: int = 4,
-    step: float = 0.35,
+    step: float = STEP,
     neighbours: int = 8,
     surface_k: int = 12,
     scale: np.ndarray | None = None,

@@ -232,3 +232,24 @@ def test_cli_rim_hold_switch_reaches_the_pipeline(tmp_path):
     for flag, hold in (("--rim-hold", True), ("--no-rim-hold", False)):
         want = simplify(cloud, SimplifyParams(points=600, rim_hold=hold))
         np.testing.assert_allclose(outs[flag], want.points, atol=1e-9)
+
+
+def test_cli_relax_step_reaches_the_pipeline(tmp_path, torus):
+    """``--relax-step`` sets the relaxation's step: a fixed step gives other points than the
+    noise-chosen default, and each equals the library call with that setting."""
+    from pcsnet.cli import main
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    cloud = torus(4000, seed=6)
+    src = tmp_path / "in.ply"
+    pcsnet.write(src, cloud)
+    outs = {}
+    for step in (0.0, 0.6):
+        out = tmp_path / f"{step}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "400", "--quiet"]
+        assert main([*argv, "--relax-step", str(step)]) == 0
+        outs[step] = pcsnet.read(out).points
+    assert not np.array_equal(outs[0.0], outs[0.6])
+    for step, points in outs.items():
+        want = simplify(cloud, SimplifyParams(points=400, relax_step=step))
+        np.testing.assert_allclose(points, want.points, atol=1e-9)

@@ -111,3 +111,28 @@ def test_relax_holds_rim_points_inside_the_input():
     assert cv[2] < 0.7 * cv[0] and cv[2] < 1.1 * cv[1]
     # without the input's fits there is no hold
     np.testing.assert_array_equal(relax(moved, iterations=5), relax(moved, iterations=5, edge=None))
+
+
+def test_relax_step_follows_the_measured_noise():
+    """The step ramps from STEP on a clean surface to NOISY_STEP on a noisy one, monotonic,
+    and the pipeline picks it from the projection's estimate of its own input: a clean
+    sphere gets STEP, the same sphere with 2% noise NOISY_STEP, a fixed ``relax_step`` wins."""
+    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.relax import NOISY_RATIO, NOISY_STEP, STEP, step_for_noise
+
+    assert step_for_noise(0.0) == STEP == step_for_noise(NOISY_RATIO[0])
+    assert step_for_noise(NOISY_RATIO[1]) == NOISY_STEP == step_for_noise(1.0)
+    ramp = [step_for_noise(r) for r in np.linspace(0.0, 0.3, 31)]
+    assert np.all(np.diff(ramp) >= 0)
+    mid = step_for_noise(sum(NOISY_RATIO) / 2)
+    assert STEP < mid < NOISY_STEP
+    rng = np.random.default_rng(4)
+    clean = rng.normal(size=(20000, 3))
+    clean /= np.linalg.norm(clean, axis=1, keepdims=True)
+    noisy = clean + rng.normal(0.0, 0.02, clean.shape)
+    steps = {}
+    for name, cloud in (("clean", clean), ("noisy", noisy)):
+        steps[name] = simplify(cloud, SimplifyParams(points=2000)).meta["relax_step"]
+    assert steps == {"clean": STEP, "noisy": NOISY_STEP}
+    fixed = simplify(noisy, SimplifyParams(points=2000, relax_step=0.4)).meta["relax_step"]
+    assert fixed == 0.4

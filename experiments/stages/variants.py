@@ -176,6 +176,8 @@ def mesh_row(points, v, fc, keys, **row) -> dict:
     """``row`` with the ``keys`` of pcsnet.metrics.evaluate for ``points`` meshed with
     Co3Ne against the GT (``v``, ``fc``)."""
     mr = reconstruct(points)
+    if mr.method != "co3ne":  # a checkout without the built extension meshes otherwise
+        raise RuntimeError(f"meshed with {mr.method}, not co3ne: build pcsnet._co3ne first")
     ev = evaluate(points, mr.vertices, mr.faces, v, fc)
     return {**row, **{k: float(ev[k]) for k in keys}}
 
