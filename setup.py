@@ -1,10 +1,13 @@
-"""Build of the optional native extension ``pcsnet._co3ne`` (Co3Ne over geogram).
+"""Build of the optional native extensions: ``pcsnet._co3ne`` (Co3Ne over geogram) and
+``pcsnet._fits`` (the projection's local fits, plain C).
 
-The metadata lives in pyproject.toml; this file only adds the extension. It links the static
-``libgeogram.a`` and the TBB/OpenMP runtimes bundled in the ``geogram`` wheel, found in the
-build environment (or under ``$GEOGRAM_PREFIX``; ``PCSNET_NO_CO3NE=1`` skips the extension).
-When they cannot be found, or the compile fails, the package still installs without the
-extension and ``pcsnet.mesh`` falls back to ball pivoting.
+The metadata lives in pyproject.toml; this file only adds the extensions. ``_co3ne`` links
+the static ``libgeogram.a`` and the TBB/OpenMP runtimes bundled in the ``geogram`` wheel,
+found in the build environment (or under ``$GEOGRAM_PREFIX``; ``PCSNET_NO_CO3NE=1`` skips
+it). When they cannot be found, or a compile fails, the package still installs without that
+extension: ``pcsnet.mesh`` falls back to ball pivoting, ``pcsnet.project`` to NumPy
+(``PCSNET_NO_FITS=1`` skips ``_fits``). Both are built for the generic target of the
+compiler (no ``-march``), so a build runs on any CPU of its architecture.
 """
 
 from __future__ import annotations
@@ -23,8 +26,12 @@ EXT_NAME = "pcsnet._co3ne"
 SOURCE = "pcsnet/_co3ne/co3ne_module.cpp"
 
 
-def _warn(message: str) -> None:
-    print(f"WARNING: pcsnet._co3ne not built: {message}", file=sys.stderr)
+FITS_NAME = "pcsnet._fits"
+FITS_SOURCE = "pcsnet/_fits/fits_module.c"
+
+
+def _warn(message: str, name: str = EXT_NAME) -> None:
+    print(f"WARNING: {name} not built: {message}", file=sys.stderr)
 
 
 def _candidate_roots() -> list[Path]:
@@ -85,7 +92,7 @@ class OptionalBuildExt(build_ext):
             super().build_extension(ext)
         except Exception as err:  # noqa: BLE001
             self.failed = True
-            _warn(str(err))
+            _warn(str(err), ext.name)
 
 
 def co3ne_extension() -> list[Extension]:
@@ -130,6 +137,19 @@ def co3ne_extension() -> list[Extension]:
     ]
 
 
+def fits_extension() -> list[Extension]:
+    if os.environ.get("PCSNET_NO_FITS"):
+        _warn("PCSNET_NO_FITS is set", FITS_NAME)
+        return []
+    return [
+        Extension(
+            FITS_NAME,
+            sources=[FITS_SOURCE],
+            extra_compile_args=["-O2", "-fvisibility=hidden", "-g0"],
+        )
+    ]
+
+
 class BuildPyWithModels(build_py):
     """build_py that also copies the shipped models (pcsnet.models.SHIPPED) from models/ into
     the built package as pcsnet/_models, so that a wheel or a non-editable install finds
@@ -169,6 +189,6 @@ def _warn_models(message: str) -> None:
 
 
 setup(
-    ext_modules=co3ne_extension(),
+    ext_modules=co3ne_extension() + fits_extension(),
     cmdclass={"build_ext": OptionalBuildExt, "build_py": BuildPyWithModels},
 )

@@ -91,6 +91,21 @@ def _frames(nb: np.ndarray, w: np.ndarray):
     return centroid, np.linalg.eigh(cov)[1]
 
 
+def _native_fits():
+    """The C build of :func:`_fit` (``pcsnet._fits``), or None when it is not built or
+    ``PCSNET_FITS=numpy`` asks for the NumPy arithmetic."""
+    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
+        return None
+    try:
+        from pcsnet import _fits
+    except ImportError:
+        return None
+    return _fits
+
+
+_NATIVE = _native_fits()
+
+
 def _fit(
     nb: np.ndarray,
     w: np.ndarray,
@@ -108,7 +123,12 @@ def _fit(
     at ``at``. A small ridge on the non-constant terms (in units of the support's extent)
     keeps flat, collinear or coincident supports solvable and planar. Every product is a
     batched matmul over (B, 6, k) blocks: callers pass a few hundred neighbourhoods at a
-    time (``_BLOCK``) so the blocks stay in cache."""
+    time (``_BLOCK``) so the blocks stay in cache. Without ``residuals``, the C build
+    (``pcsnet._fits``, when built) does the same arithmetic one neighbourhood at a time, its
+    frames from a Jacobi eigen-solver: the same fits to rounding, the frames' signs
+    possibly flipped."""
+    if _NATIVE is not None and not residuals:
+        return _fit_native(nb, w, at, noise)
     centroid, vecs = _frames(nb, w)
     local = np.matmul(nb - centroid[:, None, :], vecs)  # (B, k, 3): h, u, v
     h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
@@ -147,6 +167,21 @@ def _fit(
     residual = h - np.matmul(design, coef[:, :, None])[:, :, 0] if residuals else None
     tangents = vecs[:, :, 1:].transpose(0, 2, 1)
     return centroid, tangents, vecs[:, :, 0], coef, residual, spread
+
+
+def _fit_native(nb, w, at, noise):
+    """:func:`_fit` without residuals through ``pcsnet._fits``."""
+    b, k = w.shape
+    centroid, vecs = np.empty((b, 3)), np.empty((b, 3, 3))
+    coef, spread = np.empty((b, 6)), np.empty(b)
+    c = np.ascontiguousarray
+    at_ = None if at is None else c(at, dtype=np.float64)
+    noise_ = None if noise is None else c(np.broadcast_to(noise, (b, k)), dtype=np.float64)
+    args = (c(nb, dtype=np.float64), c(w, dtype=np.float64), at_, noise_)
+    if _NATIVE.fit(b, k, *args, centroid, vecs, coef, spread):
+        raise np.linalg.LinAlgError("Singular matrix")
+    tangents = vecs[:, :, 1:].transpose(0, 2, 1)
+    return centroid, tangents, vecs[:, :, 0], coef, None, spread if at is not None else None
 
 
 def estimate_noise(

@@ -326,3 +326,52 @@ def test_a_noise_bound_second_pass_keeps_the_relaxation_on_the_large_fits(monkey
     on_large = relax(out, iterations=30, surfaces=fits.surfaces())
     on_small = relax(out, iterations=30, surfaces=small.surfaces())
     assert _radial(on_large).mean() < 0.85 * _radial(on_small).mean()
+
+
+def _numpy_fit(monkeypatch, *args):
+    """pj._fit through the NumPy arithmetic, whether or not the C build is there."""
+    with monkeypatch.context() as m:
+        m.setattr(pj, "_NATIVE", None)
+        return pj._fit(*args)
+
+
+@pytest.mark.skipif(pj._NATIVE is None, reason="pcsnet._fits not built")
+@pytest.mark.parametrize("k", [6, 24, 64, 200])
+def test_native_fits_match_the_numpy_arithmetic(monkeypatch, k):
+    """The C build gives the NumPy version's fits to rounding: the same centroids, normals
+    (up to sign), heights at query points, spreads, with and without noise weights, on
+    curved, flat and near-collinear neighbourhoods far from the origin."""
+    rng = np.random.default_rng(k)
+    b = 300
+    nb = rng.normal(size=(b, k, 3)) * [1.0, 0.7, 0.05] + rng.normal(size=(b, 1, 3)) * 5
+    nb[:, :, 2] += 0.3 * nb[:, :, 0] ** 2
+    nb[:100, :, 2] = 7.0  # flat
+    nb[100:150, :, 1:] = 1e-9 * rng.normal(size=(50, k, 2))  # nearly on a line
+    w = rng.uniform(0.1, 1.0, (b, k))
+    at = nb[:, 0] + 0.01
+    q = nb[:, 1] + 0.02
+    for noise in (None, rng.uniform(0.5, 2.0, (b, k))):
+        want = _numpy_fit(monkeypatch, nb, w, False, at, noise)
+        got = pj._fit(nb, w, False, at, noise)
+        np.testing.assert_allclose(got[0], want[0], atol=1e-12)
+        np.testing.assert_allclose(np.abs((got[2] * want[2]).sum(axis=1)), 1.0, atol=1e-9)
+        fits = [pj.Fits(r[0], r[1], r[2], r[3], np.full(b, np.inf), r[5]) for r in (want, got)]
+        np.testing.assert_allclose(fits[1].apply(q), fits[0].apply(q), atol=1e-9)
+        np.testing.assert_allclose(got[5], want[5], rtol=1e-7, atol=1e-12)
+    plain = pj._fit(nb, w, False)
+    assert plain[4] is None and plain[5] is None
+    np.testing.assert_allclose(plain[3], got[3], atol=1e-12)
+
+
+@pytest.mark.skipif(pj._NATIVE is None, reason="pcsnet._fits not built")
+def test_projection_is_the_same_with_the_native_fits(monkeypatch):
+    """The whole projection (anchor, band, blend) lands the points in the same places with
+    the C build and with NumPy."""
+    rng = np.random.default_rng(3)
+    surf = _sphere(30000, 4) + rng.normal(0.0, 0.01, (30000, 3))
+    q = _sphere(3000, 5) * 1.01
+    fast = pj.project_auto(q, surf)[0]
+    with monkeypatch.context() as m:
+        m.setattr(pj, "_NATIVE", None)
+        slow = pj.project_auto(q, surf)[0]
+    np.testing.assert_allclose(fast, slow, atol=1e-9)

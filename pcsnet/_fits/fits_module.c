@@ -1,0 +1,271 @@
+/* Weighted quadratic height-field fits of point neighbourhoods: the arithmetic of
+ * pcsnet.project._fit, one neighbourhood at a time in C, the GIL released.
+ *
+ * For each neighbourhood of k points with weights w: the weighted centroid, the weighted
+ * covariance's eigenvectors (cyclic Jacobi, ascending eigenvalues, as columns: the normal
+ * first), the points' heights h and tangential coordinates u, v in that frame, and the
+ * coefficients of h = a·u² + b·uv + c·v² + d·u + e·v + f by weighted least squares with the
+ * same small ridge as the NumPy version. With a query point, also the spread: the standard
+ * deviation of the fitted height there for independent noise of variance noise_j at each
+ * neighbour (Σ_j (w_j x_j·y)² noise_j, y = G⁻¹ x_at). The 6 × 6 systems are solved by
+ * Gaussian elimination with partial pivoting (as LAPACK's gesv does).
+ *
+ * Only the buffer protocol is used: the caller passes C-contiguous float64 arrays, the
+ * outputs preallocated.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+static void jacobi3(double a[3][3], double evals[3], double vecs[3][3]) {
+    /* eigen-decomposition of the symmetric a (destroyed); vecs[r][c]: column c is the
+     * eigenvector of evals[c]; sorted ascending */
+    double v[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
+    for (int sweep = 0; sweep < 50; ++sweep) {
+        double off = fabs(a[0][1]) + fabs(a[0][2]) + fabs(a[1][2]);
+        double diag = fabs(a[0][0]) + fabs(a[1][1]) + fabs(a[2][2]);
+        if (off == 0.0 || off <= 1e-300 || (sweep > 0 && off <= 1e-17 * diag)) break;
+        for (int p = 0; p < 2; ++p) {
+            for (int q = p + 1; q < 3; ++q) {
+                double apq = a[p][q];
+                if (apq == 0.0) continue;
+                double theta = (a[q][q] - a[p][p]) / (2.0 * apq);
+                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+                for (int r = 0; r < 3; ++r) { /* a <- a J */
+                    double arp = a[r][p], arq = a[r][q];
+                    a[r][p] = c * arp - s * arq;
+                    a[r][q] = s * arp + c * arq;
+                }
+                for (int r = 0; r < 3; ++r) { /* a <- Jᵀ a */
+                    double apr = a[p][r], aqr = a[q][r];
+                    a[p][r] = c * apr - s * aqr;
+                    a[q][r] = s * apr + c * aqr;
+                }
+                a[p][q] = a[q][p] = 0.0;
+                for (int r = 0; r < 3; ++r) {
+                    double vrp = v[r][p], vrq = v[r][q];
+                    v[r][p] = c * vrp - s * vrq;
+                    v[r][q] = s * vrp + c * vrq;
+                }
+            }
+        }
+    }
+    int order[3] = {0, 1, 2};
+    double d[3] = {a[0][0], a[1][1], a[2][2]};
+    for (int i = 0; i < 2; ++i)
+        for (int j = i + 1; j < 3; ++j)
+            if (d[order[j]] < d[order[i]]) {
+                int t = order[i];
+                order[i] = order[j];
+                order[j] = t;
+            }
+    for (int c = 0; c < 3; ++c) {
+        evals[c] = d[order[c]];
+        for (int r = 0; r < 3; ++r) vecs[r][c] = v[r][order[c]];
+    }
+}
+
+static int solve6(double g[6][6], double rhs[6][2], int nrhs) {
+    /* g x = rhs in place (rhs <- x), partial pivoting; 0 on success, 1 when singular */
+    for (int col = 0; col < 6; ++col) {
+        int piv = col;
+        for (int r = col + 1; r < 6; ++r)
+            if (fabs(g[r][col]) > fabs(g[piv][col])) piv = r;
+        if (g[piv][col] == 0.0) return 1;
+        if (piv != col) {
+            for (int c = 0; c < 6; ++c) {
+                double t = g[col][c];
+                g[col][c] = g[piv][c];
+                g[piv][c] = t;
+            }
+            for (int c = 0; c < nrhs; ++c) {
+                double t = rhs[col][c];
+                rhs[col][c] = rhs[piv][c];
+                rhs[piv][c] = t;
+            }
+        }
+        for (int r = col + 1; r < 6; ++r) {
+            double f = g[r][col] / g[col][col];
+            if (f == 0.0) continue;
+            for (int c = col; c < 6; ++c) g[r][c] -= f * g[col][c];
+            for (int c = 0; c < nrhs; ++c) rhs[r][c] -= f * rhs[col][c];
+        }
+    }
+    for (int col = 5; col >= 0; --col)
+        for (int c = 0; c < nrhs; ++c) {
+            double s = rhs[col][c];
+            for (int j = col + 1; j < 6; ++j) s -= g[col][j] * rhs[j][c];
+            rhs[col][c] = s / g[col][col];
+        }
+    return 0;
+}
+
+static int fit_one(const double *nb, const double *w, const double *at, const double *noise,
+                   Py_ssize_t k, double *centroid, double *vecs_out, double *coef,
+                   double *spread, double *scratch) {
+    double wsum = 0.0;
+    for (Py_ssize_t j = 0; j < k; ++j) wsum += w[j];
+    double c[3] = {0, 0, 0};
+    for (Py_ssize_t j = 0; j < k; ++j) {
+        double wn = w[j] / wsum;
+        for (int d = 0; d < 3; ++d) c[d] += wn * nb[3 * j + d];
+    }
+    double cov[3][3] = {{0}};
+    for (Py_ssize_t j = 0; j < k; ++j) {
+        double wn = w[j] / wsum;
+        double p[3] = {nb[3 * j] - c[0], nb[3 * j + 1] - c[1], nb[3 * j + 2] - c[2]};
+        for (int r = 0; r < 3; ++r)
+            for (int s = r; s < 3; ++s) cov[r][s] += wn * p[r] * p[s];
+    }
+    cov[1][0] = cov[0][1];
+    cov[2][0] = cov[0][2];
+    cov[2][1] = cov[1][2];
+    double evals[3], v[3][3];
+    jacobi3(cov, evals, v);
+    double g[6][6] = {{0}}, rhs[6][2] = {{0}};
+    double *xs = scratch; /* (k, 6): the monomials, kept for the spread */
+    for (Py_ssize_t j = 0; j < k; ++j) {
+        double p[3] = {nb[3 * j] - c[0], nb[3 * j + 1] - c[1], nb[3 * j + 2] - c[2]};
+        double h = p[0] * v[0][0] + p[1] * v[1][0] + p[2] * v[2][0];
+        double u = p[0] * v[0][1] + p[1] * v[1][1] + p[2] * v[2][1];
+        double vv = p[0] * v[0][2] + p[1] * v[1][2] + p[2] * v[2][2];
+        double *x = xs + 6 * j;
+        x[0] = u * u;
+        x[1] = u * vv;
+        x[2] = vv * vv;
+        x[3] = u;
+        x[4] = vv;
+        x[5] = 1.0;
+        for (int r = 0; r < 6; ++r) {
+            double wx = w[j] * x[r];
+            for (int s = r; s < 6; ++s) g[r][s] += wx * x[s];
+            rhs[r][0] += wx * h;
+        }
+    }
+    for (int r = 0; r < 6; ++r)
+        for (int s = 0; s < r; ++s) g[r][s] = g[s][r];
+    double scale2 = (g[3][3] + g[4][4]) / wsum;
+    if (!(scale2 > 1e-30)) scale2 = 1e-30;
+    for (int d = 0; d < 3; ++d) g[d][d] += 1e-6 * scale2 * scale2 * wsum;
+    g[3][3] += 1e-9 * scale2 * wsum;
+    g[4][4] += 1e-9 * scale2 * wsum;
+    g[5][5] += 1e-12 * wsum;
+    int nrhs = 1;
+    if (at != NULL) {
+        double q[3] = {at[0] - c[0], at[1] - c[1], at[2] - c[2]};
+        double pu = q[0] * v[0][1] + q[1] * v[1][1] + q[2] * v[2][1];
+        double pv = q[0] * v[0][2] + q[1] * v[1][2] + q[2] * v[2][2];
+        double xa[6] = {pu * pu, pu * pv, pv * pv, pu, pv, 1.0};
+        for (int r = 0; r < 6; ++r) rhs[r][1] = xa[r];
+        nrhs = 2;
+    }
+    if (solve6(g, rhs, nrhs)) return 1;
+    for (int d = 0; d < 3; ++d) centroid[d] = c[d];
+    for (int r = 0; r < 3; ++r)
+        for (int s = 0; s < 3; ++s) vecs_out[3 * r + s] = v[r][s];
+    for (int r = 0; r < 6; ++r) coef[r] = rhs[r][0];
+    if (at != NULL) {
+        double var = 0.0;
+        for (Py_ssize_t j = 0; j < k; ++j) {
+            const double *x = xs + 6 * j;
+            double lever = 0.0;
+            for (int r = 0; r < 6; ++r) lever += x[r] * rhs[r][1];
+            lever *= w[j];
+            var += lever * lever * (noise != NULL ? noise[j] : 1.0);
+        }
+        *spread = sqrt(var);
+    }
+    return 0;
+}
+
+static int get(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t want, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
+    if (view->len != want * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd float64 values, got %zd bytes", name,
+                     want, view->len);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *fit(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_ssize_t b, k;
+    PyObject *o_nb, *o_w, *o_at, *o_noise, *o_c, *o_v, *o_coef, *o_spread;
+    if (!PyArg_ParseTuple(args, "nnOOOOOOOO", &b, &k, &o_nb, &o_w, &o_at, &o_noise, &o_c, &o_v,
+                          &o_coef, &o_spread))
+        return NULL;
+    if (b < 0 || k < 1) {
+        PyErr_SetString(PyExc_ValueError, "need b >= 0 and k >= 1");
+        return NULL;
+    }
+    Py_buffer nb, w, at, noise, c, v, coef, spread;
+    int have_at = o_at != Py_None, have_noise = o_noise != Py_None;
+    int got = 0;
+    if (get(o_nb, &nb, 0, b * k * 3, "nb") < 0) goto fail;
+    got = 1;
+    if (get(o_w, &w, 0, b * k, "w") < 0) goto fail;
+    got = 2;
+    if (have_at && get(o_at, &at, 0, b * 3, "at") < 0) goto fail;
+    got = 3;
+    if (have_noise && get(o_noise, &noise, 0, b * k, "noise") < 0) goto fail;
+    got = 4;
+    if (get(o_c, &c, 1, b * 3, "centroid") < 0) goto fail;
+    got = 5;
+    if (get(o_v, &v, 1, b * 9, "vecs") < 0) goto fail;
+    got = 6;
+    if (get(o_coef, &coef, 1, b * 6, "coef") < 0) goto fail;
+    got = 7;
+    if (get(o_spread, &spread, 1, b, "spread") < 0) goto fail;
+    got = 8;
+    double *scratch = (double *)PyMem_RawMalloc((size_t)k * 6 * sizeof(double));
+    if (scratch == NULL) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    Py_ssize_t singular = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const double *pnb = (const double *)nb.buf, *pw = (const double *)w.buf;
+    for (Py_ssize_t i = 0; i < b; ++i) {
+        singular += fit_one(pnb + 3 * k * i, pw + k * i,
+                            have_at ? (const double *)at.buf + 3 * i : NULL,
+                            have_noise ? (const double *)noise.buf + k * i : NULL, k,
+                            (double *)c.buf + 3 * i, (double *)v.buf + 9 * i,
+                            (double *)coef.buf + 6 * i, (double *)spread.buf + i, scratch);
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(scratch);
+    PyBuffer_Release(&nb);
+    PyBuffer_Release(&w);
+    if (have_at) PyBuffer_Release(&at);
+    if (have_noise) PyBuffer_Release(&noise);
+    PyBuffer_Release(&c);
+    PyBuffer_Release(&v);
+    PyBuffer_Release(&coef);
+    PyBuffer_Release(&spread);
+    return PyLong_FromSsize_t(singular);
+fail:
+    if (got >= 1) PyBuffer_Release(&nb);
+    if (got >= 2) PyBuffer_Release(&w);
+    if (got >= 3 && have_at) PyBuffer_Release(&at);
+    if (got >= 4 && have_noise) PyBuffer_Release(&noise);
+    if (got >= 5) PyBuffer_Release(&c);
+    if (got >= 6) PyBuffer_Release(&v);
+    if (got >= 7) PyBuffer_Release(&coef);
+    if (got >= 8) PyBuffer_Release(&spread);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"fit", fit, METH_VARARGS,
+     "fit(b, k, nb, w, at, noise, centroid, vecs, coef, spread) -> singular systems"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fits", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__fits(void) { return PyModule_Create(&module); }
