@@ -21,7 +21,7 @@ from pcsnet.bench import manifest_meshes  # noqa: E402
 from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
 from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
-from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
+from pcsnet.pipeline import SimplifyParams, relax_step, simplify  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
 from pcsnet.sampling import (
@@ -94,8 +94,22 @@ def pg(q, cloud):
     return project_auto(q, cloud)[0]
 
 
+def _step(meta):
+    """The shipped relaxation step for the projection's noise estimate ``meta``."""
+    return relax_step(SimplifyParams(), meta)
+
+
 @variant
 def pgfit_relax(q, cloud):
+    """The shipped stages: the projection, then the relaxation on its fits, its step from
+    the measured noise."""
+    out, meta, fits = project_auto(q, cloud, with_fits=True)
+    return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces())
+
+
+@variant
+def pgfit_relax_clean_step(q, cloud):
+    """The shipped stages with the clean-input step (0.35) at every noise level."""
     out, _, fits = project_auto(q, cloud, with_fits=True)
     return relax(out, iterations=30, surfaces=fits.surfaces())
 
@@ -118,14 +132,14 @@ def pgfit_relax_half(q, cloud):
 @variant
 def pgfit_relax_free(q, cloud):
     """The shipped stages without the relaxation's rim hold."""
-    out, _, fits = project_auto(q, cloud, with_fits=True)
-    return relax(out, iterations=30, surfaces=fits.surfaces(), edge=None)
+    out, meta, fits = project_auto(q, cloud, with_fits=True)
+    return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces(), edge=None)
 
 
 @variant
 def pgfit_relax_noblend(q, cloud):
-    out, _, fits = project_auto(q, cloud, with_fits=True, blend=False)
-    return relax(out, iterations=30, surfaces=fits.surfaces())
+    out, meta, fits = project_auto(q, cloud, with_fits=True, blend=False)
+    return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces())
 
 
 @variant
@@ -215,10 +229,8 @@ def main():
             row = {"mesh": name_, "noise": noise, "variant": name, "s": round(dt, 2)}
             row["p2f"] = float(point_to_face(out, v, fc))
             if a.mesh:
-                mr = reconstruct(out)
-                ev = evaluate(out, mr.vertices, mr.faces, v, fc)
-                for k in ("chamfer", "hausdorff", "G", "pct_under_30", "components", "holes"):
-                    row[k] = ev[k]
+                keys = ("chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "components")
+                row.update(mesh_row(out, v, fc, (*keys, "holes")))
             rows.append(row)
             print(json.dumps(row), flush=True)
     Path(a.out).write_text(json.dumps(rows, indent=1))
