@@ -108,7 +108,7 @@ class SimplifyParams:
     rim_hold: bool = True
     # the relaxation's step in median spacings; 0: from the input's noise as the projection
     # measured it (pcsnet.relax.step_for_noise: 0.35 on clean input, 0.5 on noisy input),
-    # 0.35 when nothing was projected
+    # 0.35 when nothing was projected and in adaptive mode
     relax_step: float = 0.0
     # patches = ceil(oversample·M / m); the merge removes the surplus. 0 picks the mode's
     # default (OVERSAMPLE)
@@ -485,12 +485,15 @@ def _network(
 def relax_step(params: SimplifyParams, noise: dict | None) -> float:
     """The relaxation's step: ``params.relax_step``, or when that is 0 the one
     :func:`pcsnet.relax.step_for_noise` gives for the projection's noise estimate ``noise``
-    (its ``sigma`` and ``radius``; None: nothing was projected, the clean-input step)."""
+    (its ``sigma`` and ``radius``; None: nothing was projected, the clean-input step).
+    Adaptive mode keeps the clean-input step: on the val meshes at 1% the longer one raised
+    its θ_avg by 0.2° only and left more thin parts with non-manifold edges (6 of 11 meshes
+    against 4; experiments/results-history.md)."""
     from pcsnet.relax import STEP, step_for_noise
 
     if params.relax_step:
         return float(params.relax_step)
-    if not noise or not noise.get("radius", 0) > 0:
+    if params.mode == "adaptive" or not noise or not noise.get("radius", 0) > 0:
         return STEP
     return step_for_noise(noise["sigma"] / noise["radius"])
 

@@ -116,7 +116,8 @@ def test_relax_holds_rim_points_inside_the_input():
 def test_relax_step_follows_the_measured_noise():
     """The step ramps from STEP on a clean surface to NOISY_STEP on a noisy one, monotonic,
     and the pipeline picks it from the projection's estimate of its own input: a clean
-    sphere gets STEP, the same sphere with 2% noise NOISY_STEP, a fixed ``relax_step`` wins."""
+    sphere gets STEP, the same sphere with 2% noise NOISY_STEP, a fixed ``relax_step`` wins;
+    adaptive mode keeps STEP."""
     from pcsnet.pipeline import SimplifyParams, simplify
     from pcsnet.relax import NOISY_RATIO, NOISY_STEP, STEP, step_for_noise
 
@@ -136,3 +137,5 @@ def test_relax_step_follows_the_measured_noise():
     assert steps == {"clean": STEP, "noisy": NOISY_STEP}
     fixed = simplify(noisy, SimplifyParams(points=2000, relax_step=0.4)).meta["relax_step"]
     assert fixed == 0.4
+    adaptive = simplify(noisy, SimplifyParams(points=2000, mode="adaptive"))
+    assert adaptive.meta["relax_step"] == STEP
