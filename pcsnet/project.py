@@ -231,11 +231,24 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     pts = as_points(points)
     if not cell > 0:
         raise ValueError(f"cell must be > 0, got {cell}")
-    ijk = np.floor((pts - pts.min(axis=0)) / cell).astype(np.int64)
+    rel = pts - pts.min(axis=0)
+    rel /= cell
+    ijk = np.floor(rel, out=rel).astype(np.int64)
+    del rel
     dims = ijk.max(axis=0) + 1
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    del ijk
+    # the cells in key order, as np.unique gives them, from one unstable argsort (np.unique's
+    # inverse takes a stable one, three times slower at 10M points); the sums still run in
+    # the points' own order (bincount), so every centroid is the same to the bit
+    order = np.argsort(key)
+    sorted_key = key[order]
+    first = np.empty(len(key), dtype=bool)
+    first[:1] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
+    inverse = np.empty(len(key), dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    counts = np.bincount(inverse)
     sums = np.stack([np.bincount(inverse, pts[:, d]) for d in range(3)], axis=1)
     return sums / counts[:, None], counts.astype(np.float64)
 
