@@ -2,6 +2,7 @@
 
     pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
+                  [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
                   [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
@@ -76,6 +77,12 @@ class Options:
     points_format: str = "ply"
     seed: int = 0
     attributes: str = "keep"
+    # the classical stages after the network; sent only when not the server's defaults, so
+    # the records of runs made with the defaults still match
+    project: str = "auto"
+    relax: int = 30
+    rim_hold: bool = True
+    relax_step: float = 0.0
 
     @property
     def format(self) -> str:
@@ -95,6 +102,14 @@ class Options:
             data["points"] = str(self.points)
         else:
             data["ratio"] = repr(self.ratio)
+        if self.project != "auto":
+            data["project"] = self.project
+        if self.relax != 30:
+            data["relax"] = str(self.relax)
+        if not self.rim_hold:
+            data["rim_hold"] = "false"
+        if self.relax_step:
+            data["relax_step"] = repr(self.relax_step)
         return data
 
     def key(self) -> dict[str, Any]:
@@ -504,6 +519,10 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         mesh=options.mesh is not None,
         model=model,
         seed=options.seed,
+        project=options.project,
+        relax=options.relax,
+        rim_hold=options.rim_hold,
+        relax_step=options.relax_step,
     )
     try:
         cloud = read_points(task.source)
@@ -623,6 +642,25 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
     s.add_argument("--method", default="pcsnet", help="pcsnet (default) or a baseline name")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--project",
+        choices=["auto", "jet", "none"],
+        default="auto",
+        help="projection onto local fits of the input (default auto: after the network)",
+    )
+    s.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
+    s.add_argument(
+        "--rim-hold",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the relaxation holds points at the rim of the input (default: on)",
+    )
+    s.add_argument(
+        "--relax-step",
+        type=float,
+        default=0.0,
+        help="relaxation step in spacings (0: from the input's measured noise)",
+    )
     s.add_argument("--concurrency", type=int, default=4, help="files in flight (default 4)")
     s.add_argument("--retries", type=int, default=6, help="retries on 429/503/network errors")
     s.add_argument("--timeout", type=float, default=120.0, help="seconds per HTTP request")
@@ -643,6 +681,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.concurrency < 1:
         print("pcsnet-client: error: --concurrency must be at least 1", file=sys.stderr)
         return 2
+    if not 0 <= args.relax <= 100:
+        print("pcsnet-client: error: --relax must be in [0, 100]", file=sys.stderr)
+        return 2
+    if not 0 <= args.relax_step <= 1:
+        print("pcsnet-client: error: --relax-step must be in [0, 1]", file=sys.stderr)
+        return 2
     options = Options(
         points=args.points,
         ratio=args.ratio,
@@ -652,6 +696,10 @@ def main(argv: list[str] | None = None) -> int:
         points_format=args.format,
         seed=args.seed,
         attributes=args.attributes,
+        project=args.project,
+        relax=args.relax,
+        rim_hold=args.rim_hold,
+        relax_step=args.relax_step,
     )
     files, problems = expand_inputs(args.inputs)
     try:

@@ -29,6 +29,7 @@ from pcsnet.options import (
     OUTPUT_FORMATS,
     OUTPUTS,
     POINT_FORMATS,
+    PROJECT,
     choices,
 )
 from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
@@ -57,6 +58,11 @@ class SimplifyRequest:
     method: str = "pcsnet"
     seed: int = 0
     attributes: str = "keep"
+    # the classical stages after the network (pcsnet.pipeline.SimplifyParams)
+    project: str = "auto"
+    relax: int = 30
+    rim_hold: bool = True
+    relax_step: float = 0.0
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -88,6 +94,10 @@ class SimplifyRequest:
             saliency_model=settings.saliency_model,
             seed=self.seed,
             threads=settings.onnx_threads,
+            project=self.project,
+            relax=self.relax,
+            rim_hold=self.rim_hold,
+            relax_step=self.relax_step,
         )
 
 
@@ -109,6 +119,21 @@ def simplify_form(
         Literal[ATTRIBUTES],
         Form(description="keep: colour, intensity, classification... of the nearest input point"),
     ] = "keep",
+    project: Annotated[
+        Literal[PROJECT],
+        Form(
+            description="projection onto local fits of the input: auto (after the network), "
+            "jet (after any method), none"
+        ),
+    ] = "auto",
+    relax: Annotated[int, Form(ge=0, le=100, description="relaxation iterations (0: none)")] = 30,
+    rim_hold: Annotated[
+        bool, Form(description="the relaxation holds points at the rim of the input")
+    ] = True,
+    relax_step: Annotated[
+        float,
+        Form(ge=0, le=1, description="relaxation step in spacings (0: from the measured noise)"),
+    ] = 0.0,
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -120,7 +145,20 @@ def simplify_form(
         raise ParameterError(
             f"format {fmt} is for {kind}: use output={other}, or format {choices(allowed)}"
         )
-    return SimplifyRequest(points, ratio, mode, output, fmt, method, seed, attributes)
+    return SimplifyRequest(
+        points,
+        ratio,
+        mode,
+        output,
+        fmt,
+        method,
+        seed,
+        attributes,
+        project=project,
+        relax=relax,
+        rim_hold=rim_hold,
+        relax_step=relax_step,
+    )
 
 
 @dataclass

@@ -349,3 +349,36 @@ def test_start_up_check_waits_for_a_busy_server_not_for_a_dead_one(tmp_path):
     with pytest.raises(pc.ClientError, match="cannot reach"):
         client.check("pcsnet")
     assert len(lines) == 2 and "retry 2/2" in lines[-1]
+
+
+def test_stage_switches_reach_the_server_and_the_local_run(
+    live_server, service_model, clouds, tmp_path, capsys, torus
+):
+    """``--project none --relax 0`` gives the library call's points with those settings,
+    through the server and with ``--local``; the defaults send no stage fields, so the
+    records of earlier runs with the defaults still match."""
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    sent = set(pc.Options(points=3).form())
+    assert sent == {"mode", "method", "output", "format", "seed", "attributes", "points"}
+    want = simplify(
+        torus(3000, seed=3),
+        SimplifyParams(points=200, model=service_model, project="none", relax=0),
+    ).points
+    src = str(clouds / "c.npy")
+    for where, extra in (
+        ("server", ["--server", live_server.url]),
+        ("local", ["--local", "--model", str(service_model)]),
+    ):
+        out_dir = tmp_path / where
+        argv = ["simplify", src, "-o", str(out_dir), "--points", "200"]
+        argv += ["--project", "none", "--relax", "0", "--no-progress"]
+        if where == "server":
+            argv = extra + argv
+        else:
+            argv += extra
+        code, _, err = run_client(capsys, *argv)
+        assert code == 0, err
+        (out,) = out_dir.glob("c-*.simplified.ply")
+        np.testing.assert_allclose(read_points(out).points, want, atol=1e-9)
+    assert pc.main(["simplify", src, "-o", str(tmp_path), "--points", "3", "--relax", "200"]) == 2

@@ -145,6 +145,33 @@ def test_simplify_xyz_ratio_and_baseline(client, cloud):
     assert read_points_bytes(r.content, "out.ply").points.shape == (250, 3)
 
 
+def test_classical_stages_are_switchable_over_http(client, cloud, torus, service_model):
+    """``project``, ``relax``, ``rim_hold`` and ``relax_step`` reach the pipeline: each
+    setting gives the library call's points with the same setting, and turning the stages
+    off gives other points than the defaults."""
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    outs = {}
+    for name, fields in (
+        ("default", {}),
+        ("off", {"project": "none", "relax": "0"}),
+        ("loose", {"rim_hold": "false", "relax_step": "0.6", "relax": "10"}),
+    ):
+        data = {"points": "300", **fields}
+        r = client.post("/v1/simplify", files={"file": ("torus.ply", cloud)}, data=data)
+        assert r.status_code == 200, r.text
+        outs[name] = read_points_bytes(r.content, "out.ply").points
+    assert not np.array_equal(outs["default"], outs["off"])
+    assert not np.array_equal(outs["default"], outs["loose"])
+    settings = {
+        "off": {"project": "none", "relax": 0},
+        "loose": {"rim_hold": False, "relax_step": 0.6, "relax": 10},
+    }
+    for name, extra in settings.items():
+        want = simplify(torus(3000), SimplifyParams(points=300, model=service_model, **extra))
+        np.testing.assert_allclose(outs[name], want.points, atol=1e-9)
+
+
 @pytest.mark.parametrize("fmt", ["ply", "obj"])
 def test_simplify_mesh(client, cloud, fmt):
     r = client.post(
@@ -210,6 +237,10 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "method": "magic"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "output": "voxels"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "3", "output": "mesh"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "project": "always"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "relax": "101"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "relax_step": "1.5"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "rim_hold": "maybe"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
