@@ -175,9 +175,12 @@ def _architecture(head: dict, parameters: int) -> str:
     )
 
 
-def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
+def write_saliency_card(
+    card: Path, run_dir: Path, meta: dict, config: str = "training/configs/saliency.toml"
+) -> str:
     """Model card (markdown) from the run's summary.json and log.csv and the export
-    metadata; returns its text."""
+    metadata, naming ``config`` as the training configuration the run used; returns its
+    text."""
     import csv
 
     from training.data import split_files, split_hash
@@ -210,7 +213,7 @@ def write_saliency_card(card: Path, run_dir: Path, meta: dict) -> str:
         f"- ONNX opset {meta['opset']}; parity vs torch (max abs): "
         + ", ".join(f"{k} {v:.2e}" for k, v in meta["parity_max_abs"].items()),
         f"- trained from commit `{summary['commit']}` with "
-        "`python -m training saliency --config training/configs/saliency.toml`",
+        f"`python -m training saliency --config {config}`",
         f"- steps: {summary['steps']} (batch {cfg['run']['batch_size']}), training wall time "
         f"{summary['train_seconds'] / 60:.1f} min + {summary['prep_seconds']:.0f} s data prep, "
         f"{summary['device']}, {summary['threads']} thread(s); trained from scratch",
@@ -274,6 +277,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output .onnx path")
     p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
     p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
+    p.add_argument(
+        "--config",
+        default="training/configs/saliency.toml",
+        help="the training configuration the run used, as the card names it",
+    )
     args = p.parse_args(argv)
     try:
         meta = export_saliency(args.checkpoint, args.out)
@@ -284,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             save_checkpoint(args.weights_out, {**weights, **{k: state.get(k) for k in keep}})
         if args.card:
             card = Path(args.out).with_suffix(".md")
-            write_saliency_card(card, Path(args.checkpoint).parent, meta)
+            write_saliency_card(card, Path(args.checkpoint).parent, meta, args.config)
     except (OSError, RuntimeError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
