@@ -14,7 +14,6 @@ Inputs above ``tile_threshold`` points go through the tiled path (:mod:`pcsnet.t
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -28,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
-from pcsnet.options import ATTRIBUTES, MESH_FORMATS, MODES, POINT_FORMATS
+from pcsnet.options import ATTRIBUTES, MESH_FORMATS, MODES, POINT_FORMATS, add_stage_arguments
 from pcsnet.pipeline import SimplifyParams
 from pcsnet.tiles import TILE_POINTS, count_points, peak_rss_mb
 
@@ -414,19 +413,7 @@ def add_arguments(b) -> None:
     b.add_argument("--format", choices=POINT_FORMATS, default="ply")
     b.add_argument("--mesh", choices=MESH_FORMATS, help="also write <stem>-mesh.<ext>")
     b.add_argument("--model", help="ONNX model (default: the shipped uniform model)")
-    b.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
-    b.add_argument(
-        "--rim-hold",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="the relaxation holds points at the rim of the input's support (default: on)",
-    )
-    b.add_argument(
-        "--relax-step",
-        type=float,
-        default=0.0,
-        help="relaxation step in median spacings (0: from the input's measured noise)",
-    )
+    add_stage_arguments(b, project=False)
     b.add_argument("--seed", type=int, default=0)
     b.add_argument(
         "--address",

@@ -22,8 +22,8 @@ from pcsnet.options import (
     METHODS,
     MODES,
     POINT_FORMATS,
-    PROJECT,
     SALIENCY_SOURCES,
+    add_stage_arguments,
     overall_progress,
 )
 from pcsnet.pipeline import SimplifyParams
@@ -66,33 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--mesher", choices=MESHERS, default="co3ne")
     s.add_argument("--model", help="ONNX model (default: the shipped models/pcsnet-uniform.onnx)")
-    s.add_argument(
-        "--relax",
-        type=int,
-        default=30,
-        help="iterations of tangential relaxation after the network (0: its raw output)",
-    )
-    s.add_argument(
-        "--rim-hold",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="the relaxation holds points at the rim of the input's support (open boundaries, "
-        "scan edges) from moving outwards (default: on)",
-    )
-    s.add_argument(
-        "--relax-step",
-        type=float,
-        default=0.0,
-        help="relaxation step in median spacings (0: from the input's measured noise, 0.35 "
-        "on clean input to 0.5 on noisy input)",
-    )
-    s.add_argument(
-        "--project",
-        choices=PROJECT,
-        default="auto",
-        help="projection of the output onto local fits of the input: auto = after the "
-        "network, jet = after any method, none = never",
-    )
+    add_stage_arguments(s)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument(
         "--threads",

@@ -43,6 +43,8 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
+from pcsnet.options import add_stage_arguments
+
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 # what pcsnet.io reads (kept here so that the client needs neither numpy nor the core)
 POINT_FORMATS = (
@@ -642,25 +644,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
     s.add_argument("--method", default="pcsnet", help="pcsnet (default) or a baseline name")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument(
-        "--project",
-        choices=["auto", "jet", "none"],
-        default="auto",
-        help="projection onto local fits of the input (default auto: after the network)",
-    )
-    s.add_argument("--relax", type=int, default=30, help="relaxation iterations (0: none)")
-    s.add_argument(
-        "--rim-hold",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="the relaxation holds points at the rim of the input (default: on)",
-    )
-    s.add_argument(
-        "--relax-step",
-        type=float,
-        default=0.0,
-        help="relaxation step in spacings (0: from the input's measured noise)",
-    )
+    add_stage_arguments(s)
     s.add_argument("--concurrency", type=int, default=4, help="files in flight (default 4)")
     s.add_argument("--retries", type=int, default=6, help="retries on 429/503/network errors")
     s.add_argument("--timeout", type=float, default=120.0, help="seconds per HTTP request")

@@ -2,7 +2,8 @@
 validates against these, and the CLI's choices and help, the service's form fields and both
 progress displays are built from them.
 
-Plain tuples and dicts, no imports: every layer may use this module.
+Plain tuples and dicts and one argparse helper, no imports at module level: every layer may
+use this module.
 """
 
 from __future__ import annotations
@@ -82,3 +83,39 @@ def overall_progress(method: str, mode: str, stage: str, fraction: float) -> flo
 def choices(values: tuple[str, ...]) -> str:
     """``a, b or c``: the values as a help text or an error message names them."""
     return values[0] if len(values) == 1 else f"{', '.join(values[:-1])} or {values[-1]}"
+
+
+def add_stage_arguments(parser, project: bool = True) -> None:
+    """The classical stages' switches on an argparse ``parser``: ``--relax N``,
+    ``--[no-]rim-hold``, ``--relax-step S`` and, with ``project``, ``--project``; the
+    defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
+    import argparse
+
+    parser.add_argument(
+        "--relax",
+        type=int,
+        default=30,
+        help="iterations of tangential relaxation after the network (0: its raw output)",
+    )
+    parser.add_argument(
+        "--rim-hold",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the relaxation holds points at the rim of the input's support (open boundaries, "
+        "scan edges) from moving outwards (default: on)",
+    )
+    parser.add_argument(
+        "--relax-step",
+        type=float,
+        default=0.0,
+        help="relaxation step in median spacings (0: from the input's measured noise, 0.35 "
+        "on clean input to 0.5 on noisy input)",
+    )
+    if project:
+        parser.add_argument(
+            "--project",
+            choices=PROJECT,
+            default="auto",
+            help="projection of the output onto local fits of the input: auto = after the "
+            "network, jet = after any method, none = never",
+        )

@@ -176,7 +176,7 @@ def _fit_native(nb, w, at, noise):
     coef, spread = np.empty((b, 6)), np.empty(b)
     c = np.ascontiguousarray
     at_ = None if at is None else c(at, dtype=np.float64)
-    noise_ = None if noise is None else c(np.broadcast_to(noise, (b, k)), dtype=np.float64)
+    noise_ = None if noise is None else c(noise, dtype=np.float64)
     args = (c(nb, dtype=np.float64), c(w, dtype=np.float64), at_, noise_)
     if _NATIVE.fit(b, k, *args, centroid, vecs, coef, spread):
         raise np.linalg.LinAlgError("Singular matrix")

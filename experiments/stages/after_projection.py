@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import mesh_row, val_clouds  # noqa: E402
+from variants import keep_row, mesh_row, val_clouds  # noqa: E402
 
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
@@ -71,8 +71,7 @@ def main():
                 out, moved = repair(out, fits, cloud, float(variant.split("-")[1]))
             o = relax(out, surfaces=fits.surfaces(), **RELAX.get(variant, RELAX["i30"]))
             row = mesh_row(o, v, fc, KEYS, mesh=name, noise=noise, variant=variant, moved=moved)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            keep_row(rows, row)
     Path(a.out).write_text(json.dumps(rows, indent=1))
 
 

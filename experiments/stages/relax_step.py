@@ -18,8 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from rim_hold import scan_clouds  # noqa: E402
-from variants import mesh_row, val_clouds  # noqa: E402
+from variants import keep_row, mesh_row, val_and_scan_clouds  # noqa: E402
 
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
@@ -35,18 +34,15 @@ def main():
     ap.add_argument("--out", default="/tmp/relax-step-val.json")
     a = ap.parse_args()
     rows = []
-    sources = [("iid", val_clouds([], a.noise)), ("scan", scan_clouds(a.scan))]
-    for kind, clouds in sources:
-        for name, v, fc, cloud, noise, q in clouds:
-            out, meta, fits = project_auto(q, cloud, with_fits=True)
-            ratio = meta["sigma"] / meta["radius"] if meta["radius"] > 0 else 0.0
-            for step in a.steps:
-                o = relax(out, iterations=30, step=step, surfaces=fits.surfaces())
-                row = mesh_row(
-                    o, v, fc, KEYS, mesh=name, input=kind, noise=noise, step=step, ratio=ratio
-                )
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for kind, name, v, fc, cloud, noise, q in val_and_scan_clouds(a.noise, a.scan):
+        out, meta, fits = project_auto(q, cloud, with_fits=True)
+        ratio = meta["sigma"] / meta["radius"] if meta["radius"] > 0 else 0.0
+        for step in a.steps:
+            o = relax(out, iterations=30, step=step, surfaces=fits.surfaces())
+            row = mesh_row(
+                o, v, fc, KEYS, mesh=name, input=kind, noise=noise, step=step, ratio=ratio
+            )
+            keep_row(rows, row)
     Path(a.out).write_text(json.dumps(rows, indent=1))
 
 

@@ -13,40 +13,16 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import CACHE, DATA, mesh_row, val_clouds  # noqa: E402
+from variants import keep_row, mesh_row, val_and_scan_clouds  # noqa: E402
 
-from pcsnet.bench import manifest_meshes  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
-from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
-from pcsnet.sampling import unit_sphere_frame  # noqa: E402
-from pcsnet.scanner import ScanParams, scan  # noqa: E402
 
 EDGES = {"off": None, "e10": (0.1, 0.2), "e15": (0.15, 0.3), "e20": (0.2, 0.35)}
 KEYS = ("p2f", "chamfer", "hausdorff", "G", "pct_under_30", "components", "holes")
-
-
-def scan_clouds(noises, n=150_000, m=15000):
-    """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)."""
-    CACHE.mkdir(exist_ok=True)
-    for fi, f in enumerate(manifest_meshes(DATA, "val")):
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        for noise in noises:
-            cloud = scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0]
-            cached = CACHE / f"{f.stem}-scan{noise:g}.npy"
-            if cached.exists():
-                q = np.load(cached)
-            else:
-                q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
-                np.save(cached, q)
-            yield f.stem, v, fc, cloud, noise, q
 
 
 def main():
@@ -57,15 +33,12 @@ def main():
     ap.add_argument("--out", default="/tmp/rim-hold-val.json")
     a = ap.parse_args()
     rows = []
-    sources = [("iid", val_clouds([], a.noise)), ("scan", scan_clouds(a.scan))]
-    for kind, clouds in sources:
-        for name, v, fc, cloud, noise, q in clouds:
-            out, _, fits = project_auto(q, cloud, with_fits=True)
-            for variant in a.variants:
-                o = relax(out, iterations=30, surfaces=fits.surfaces(), edge=EDGES[variant])
-                row = mesh_row(o, v, fc, KEYS, mesh=name, input=kind, noise=noise, variant=variant)
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for kind, name, v, fc, cloud, noise, q in val_and_scan_clouds(a.noise, a.scan):
+        out, _, fits = project_auto(q, cloud, with_fits=True)
+        for variant in a.variants:
+            o = relax(out, iterations=30, surfaces=fits.surfaces(), edge=EDGES[variant])
+            row = mesh_row(o, v, fc, KEYS, mesh=name, input=kind, noise=noise, variant=variant)
+            keep_row(rows, row)
     Path(a.out).write_text(json.dumps(rows, indent=1))
 
 

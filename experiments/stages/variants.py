@@ -28,6 +28,7 @@ from pcsnet.sampling import (
     sample_surface,  # noqa: E402
     unit_sphere_frame,  # noqa: E402
 )
+from pcsnet.scanner import ScanParams, scan  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 CACHE = Path("/tmp/stage-cache")
@@ -210,6 +211,39 @@ def val_clouds(meshes, noises, n=150_000, m=15000):
             rng = np.random.default_rng(1000 + fi)
             cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
             yield f.stem, v, fc, cloud, noise, network_output(f.stem, fi, cloud, noise, m)
+
+
+def scan_clouds(noises, n=150_000, m=15000):
+    """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)."""
+    CACHE.mkdir(exist_ok=True)
+    for fi, f in enumerate(manifest_meshes(DATA, "val")):
+        v, fc = read_mesh(f)
+        v = unit_sphere_frame(v).forward(v)
+        for noise in noises:
+            cloud = scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0]
+            cached = CACHE / f"{f.stem}-scan{noise:g}.npy"
+            if cached.exists():
+                q = np.load(cached)
+            else:
+                q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
+                np.save(cached, q)
+            yield f.stem, v, fc, cloud, noise, q
+
+
+def val_and_scan_clouds(noises, scans):
+    """(input kind "iid" or "scan", then what :func:`val_clouds` and :func:`scan_clouds`
+    give) for the val meshes at each i.i.d. σ of ``noises``, then at each scan noise of
+    ``scans``."""
+    for name, *rest in val_clouds([], noises):
+        yield ("iid", name, *rest)
+    for name, *rest in scan_clouds(scans):
+        yield ("scan", name, *rest)
+
+
+def keep_row(rows: list, row: dict) -> None:
+    """``row`` appended to ``rows`` and printed as one JSON line (the run's progress)."""
+    rows.append(row)
+    print(json.dumps(row), flush=True)
 
 
 def main():
