@@ -57,6 +57,7 @@ RADIUS_LAW = {
 
 DEFAULT_SALIENCY_MODEL = shipped_model("pcsnet-saliency.onnx")
 SALIENCY_BATCH = 32  # patches per onnxruntime call: the (B, n, n) kNN matrix stays ~70 MB
+DESCRIPTOR_BATCH = 65536  # descriptor rows per onnxruntime call
 DEFAULT_SALIENCY_PATCHES = 235  # the training patch scale when a model does not record it
 
 
@@ -171,7 +172,34 @@ class SaliencyModel:
 
     def predict(self, unit_points: np.ndarray, seed: int) -> np.ndarray:
         """Predicted smoothed saliency ``ŝ : (N,) float64 ≥ 0`` of ``unit_points : (N, 3)``
-        (the cloud in its unit-sphere frame), from the coordinates alone.
+        (the cloud in its unit-sphere frame), from the coordinates alone: by
+        :meth:`_predict_descriptors` for a network on descriptors (the shipped one), by
+        :meth:`_predict_patches` for a patch network."""
+        pts = as_points(unit_points, "unit_points")
+        if not np.isfinite(pts).all():
+            raise ValueError("unit_points contain NaN or Inf coordinates")
+        if self.meta.get("input") == "descriptors":
+            return self._predict_descriptors(pts, seed)
+        return self._predict_patches(pts, seed)
+
+    def _predict_descriptors(self, pts: np.ndarray, seed: int) -> np.ndarray:
+        """The network on :func:`pcsnet.saliency.descriptors` of the cloud (at their query
+        points), each point taking the value of its nearest query point; ŝ = s_ref ·
+        expm1(max(y, 0)). Deterministic for a ``seed``."""
+        from pcsnet.saliency import descriptors
+
+        x, query = descriptors(pts, seed)
+        y = np.concatenate(
+            [
+                self.session.run(None, {"descriptors": x[lo : lo + DESCRIPTOR_BATCH]})[0]
+                for lo in range(0, len(x), DESCRIPTOR_BATCH)
+            ]
+        ).astype(np.float64)
+        nearest = cKDTree(pts[query]).query(pts, k=1, workers=-1)[1]
+        return float(self.meta["s_ref"]) * np.expm1(np.maximum(y[nearest], 0.0))
+
+    def _predict_patches(self, pts: np.ndarray, seed: int) -> np.ndarray:
+        """A patch network's prediction (the paper's Fig. 6 layout).
 
         The cloud is cut like the saliency network's training data: K = min(K_train, max(1,
         N // n)) FPS seeds (K_train: the model's training patches per mesh, so the patch
@@ -182,9 +210,6 @@ class SaliencyModel:
         mean of their predictions; every other point gets the value of its nearest predicted
         point. Deterministic for a ``seed``.
         """
-        pts = as_points(unit_points, "unit_points")
-        if not np.isfinite(pts).all():
-            raise ValueError("unit_points contain NaN or Inf coordinates")
         sess, meta = self.session, self.meta
         n = int(meta["n"])
         k_train = int(meta.get("patches_per_mesh", DEFAULT_SALIENCY_PATCHES))
@@ -219,8 +244,17 @@ def load_saliency_model(path: str | Path | None = None, threads: int = 0) -> Sal
     readable line when the file is missing, corrupt or not a saliency model."""
     p = Path(path) if path else DEFAULT_SALIENCY_MODEL
     sess, meta = open_session(p, threads, what="saliency model")
-    if meta.get("kind") != "saliency" or "n" not in meta or "s_ref" not in meta:
-        raise ModelError(f"model {p.name} is not a PCS-Net saliency model (kind, n, s_ref)")
+    if meta.get("kind") != "saliency" or "s_ref" not in meta:
+        raise ModelError(f"model {p.name} is not a PCS-Net saliency model (kind, s_ref)")
+    if meta.get("input") == "descriptors":
+        from pcsnet.saliency import DESCRIPTOR_SPEC
+
+        if meta.get("descriptors") != DESCRIPTOR_SPEC:
+            raise ModelError(
+                f"model {p.name} was trained on other descriptors than this version computes"
+            )
+    elif "n" not in meta:
+        raise ModelError(f"model {p.name} is not a PCS-Net saliency model (no patch size n)")
     return SaliencyModel(path=p, session=sess, meta=meta)
 
 

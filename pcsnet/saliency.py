@@ -106,3 +106,102 @@ def plane_distance_naive(points: np.ndarray, k: int = 20) -> np.ndarray:
         normal = np.linalg.svd(nb - c)[2][-1]
         out[i] = abs(np.dot(p - c, normal))
     return out
+
+
+# --- descriptors of the saliency network ---------------------------------------------------
+
+# Neighbourhood sizes of the descriptors, in units of the coarse ŝ's neighbourhood: scale c
+# holds c·|S|/5000 points of the support subsample S, i.e. about as much surface as c nearest
+# neighbours among 5,000 points (the scale the coarse ŝ is computed at, SALIENCY_POINTS).
+DESCRIPTOR_SCALES = (6, 20, 60)
+DESCRIPTOR_SUPPORT = 30_000  # points of the cloud the neighbourhoods are drawn from
+DESCRIPTOR_QUERIES = 5_000  # points the descriptors are computed at
+DESCRIPTOR_SMOOTH = 20  # query neighbours of the smoothed copy (Eq. 15's k)
+DESCRIPTOR_MIN_K = 8
+DESCRIPTOR_PER_SCALE = 6
+DESCRIPTOR_GLOBAL = 4
+DESCRIPTOR_COUNT = 3 * DESCRIPTOR_PER_SCALE * len(DESCRIPTOR_SCALES) + DESCRIPTOR_GLOBAL
+# Everything that changes the descriptors; a saliency model records it and is refused when
+# it does not match.
+DESCRIPTOR_SPEC = {
+    "scales": list(DESCRIPTOR_SCALES),
+    "support": DESCRIPTOR_SUPPORT,
+    "queries": DESCRIPTOR_QUERIES,
+    "smooth": DESCRIPTOR_SMOOTH,
+    "min_k": DESCRIPTOR_MIN_K,
+    "count": DESCRIPTOR_COUNT,
+    "version": 1,
+}
+
+
+def descriptors(unit_points: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-invariant multi-scale descriptors of a cloud, the saliency network's input.
+
+    ``unit_points : (N, 3)``, the cloud in its unit-sphere frame, so every length below is
+    absolute (a fraction of the cloud's radius): the coarse ŝ the network predicts is too,
+    and a patch frame that divides by the patch radius hides it. Returns ``(features : (Q,
+    DESCRIPTOR_COUNT) float32, query : (Q,) int64)``: the descriptors at Q = min(N,
+    DESCRIPTOR_QUERIES) random points (sorted indices into ``unit_points``).
+
+    The neighbourhoods are drawn from S, min(N, DESCRIPTOR_SUPPORT) random points of the
+    cloud (all of it when smaller). At each scale c of :data:`DESCRIPTOR_SCALES` a query
+    point's k = max(DESCRIPTOR_MIN_K, round(c·|S| / 5000)) nearest points of S give, with
+    λ1 ≤ λ2 ≤ λ3 the eigenvalues of their covariance:
+
+    - log λ1, log λ2, log λ3 (thickness and extent: noise adds σ² to λ1 at every scale,
+      curvature a term growing with the neighbourhood's size, so the scales separate them);
+    - log of the query point's distance to the neighbourhood's least-squares plane (Eq. 14
+      at that scale), + 1e-7;
+    - log of the distance to the k-th neighbour (the neighbourhood's radius: density);
+    - λ1 / (λ1 + λ2 + λ3) (surface variation).
+
+    Then the same 6·len(scales) values averaged over the DESCRIPTOR_SMOOTH nearest query
+    points (as Eq. 15 smooths s), the same values minus their median over the cloud, and
+    four values of the whole cloud: the medians of log λ1 at each scale and the log mean
+    nearest-neighbour spacing of the query points. Deterministic for a ``seed``.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = as_points(unit_points, "unit_points")
+    n = len(pts)
+    if n <= DESCRIPTOR_MIN_K:
+        raise ValueError(f"need more than {DESCRIPTOR_MIN_K} points, got {n}")
+    rng = np.random.default_rng(seed)
+    support = pts if n <= DESCRIPTOR_SUPPORT else pts[rng.choice(n, DESCRIPTOR_SUPPORT, False)]
+    query = np.sort(rng.choice(n, min(n, DESCRIPTOR_QUERIES), replace=False)).astype(np.int64)
+    q = pts[query]
+    ks = [
+        min(len(support) - 1, max(DESCRIPTOR_MIN_K, round(c * len(support) / 5000)))
+        for c in DESCRIPTOR_SCALES
+    ]
+    dist, idx = cKDTree(support).query(q, k=max(ks), workers=-1)
+    per_scale = []
+    for k in ks:
+        nb = support[idx[:, :k]]
+        centroid = nb.mean(axis=1)
+        centered = nb - centroid[:, None, :]
+        cov = np.einsum("qki,qkj->qij", centered, centered) / k
+        lam, vec = np.linalg.eigh(cov)
+        lam = np.maximum(lam, 1e-14)
+        plane = np.abs(((q - centroid) * vec[:, :, 0]).sum(axis=1))
+        per_scale += [
+            np.log(lam[:, 0]),
+            np.log(lam[:, 1]),
+            np.log(lam[:, 2]),
+            np.log(plane + 1e-7),
+            np.log(np.maximum(dist[:, k - 1], 1e-12)),
+            lam[:, 0] / lam.sum(axis=1),
+        ]
+    local = np.stack(per_scale, axis=1)
+    tree = cKDTree(q)
+    smooth_k = min(len(q), DESCRIPTOR_SMOOTH)
+    near = tree.query(q, k=smooth_k, workers=-1)[1].reshape(len(q), smooth_k)
+    smoothed = local[near].mean(axis=1)
+    median = np.median(local, axis=0)
+    spacing = tree.query(q, k=2)[0][:, 1] if len(q) > 1 else np.ones(1)
+    whole = np.concatenate(
+        [median[::DESCRIPTOR_PER_SCALE], [np.log(max(float(np.mean(spacing)), 1e-12))]]
+    )
+    glob = np.broadcast_to(whole, (len(q), len(whole)))
+    features = np.concatenate([local, smoothed, local - median, glob], axis=1)
+    return features.astype(np.float32), query

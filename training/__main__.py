@@ -1,5 +1,7 @@
 """``python -m training train --config training/configs/<name>.toml [--resume] [--device cuda]``
-and ``python -m training saliency --config training/configs/saliency.toml [--resume]``."""
+``python -m training saliency --config training/configs/saliency.toml [--resume]`` (the patch
+network) and ``python -m training saliency-descriptors --config
+training/configs/saliency-descriptors.toml [--resume]`` (the shipped saliency network)."""
 
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     for name, text in (
         ("train", "train PCS-Net from a TOML config"),
-        ("saliency", "train the saliency network (paper Fig. 6) from a TOML config"),
+        ("saliency", "train the patch saliency network (paper Fig. 6) from a TOML config"),
+        ("saliency-descriptors", "train the saliency network on multi-scale descriptors"),
     ):
         tr = sub.add_parser(name, help=text)
         tr.add_argument("--config", required=True)
@@ -25,7 +28,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     try:
-        if args.command == "saliency":
+        if args.command == "saliency-descriptors":
+            from training.saliency_descriptors import (
+                load_descriptor_config,
+                train_descriptor_saliency,
+            )
+
+            cfg = load_descriptor_config(args.config)
+            summary = train_descriptor_saliency(
+                cfg, resume=args.resume, device=args.device, quiet=args.quiet
+            )
+        elif args.command == "saliency":
             from training.saliency_train import load_saliency_config, train_saliency
 
             cfg = load_saliency_config(args.config)
