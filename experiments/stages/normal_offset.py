@@ -1,0 +1,115 @@
+"""The merge's elimination with each pair's distance lengthened by its offset along the
+input's normals: d'² = d² + C · min(|(q_b − q_a)·n_a|, |(q_b − q_a)·n_b|)² for pairs whose normals
+are near parallel (|n_a · n_b| > PARALLEL), n the PCA normal of the K nearest input points
+of each candidate and q the candidate moved onto that plane (so a candidate off the surface
+does not look apart from its neighbours). Two faces of a thin part lie
+apart along their normals, points of one face beside each other, so the elimination stops
+counting the pairs across a plate as crowding. Alone and with the cells split by area of
+`cell_splits.py`; whole pipeline on the val meshes, the bench's metrics and the thin share.
+
+.venv/bin/python experiments/stages/normal_offset.py --variant offset+splits --noise 0 --out F
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import cell_splits  # noqa: E402
+from variants import val_inputs  # noqa: E402
+
+import pcsnet.pipeline as pipeline  # noqa: E402
+from pcsnet import bench  # noqa: E402
+from pcsnet.feature_metrics import (  # noqa: E402
+    THIN_SPACINGS,
+    nominal_spacing,
+    thin_region,
+    thin_share,
+)
+from pcsnet.metrics import evaluate  # noqa: E402
+from pcsnet.sampling import eliminate  # noqa: E402
+
+C = 8.0
+K = 16
+PARALLEL = 0.9  # |n_a · n_b| above which a pair may lie across a plate
+ALPHA = 8.0
+STATE: dict = {}
+
+
+def input_planes(candidates: np.ndarray, unit: np.ndarray):
+    """Each candidate moved onto the PCA plane of its K nearest input points, and that
+    plane's normal."""
+    idx = cKDTree(unit).query(candidates, k=K, workers=-1)[1]
+    nb = unit[idx]
+    centroid = nb.mean(axis=1)
+    x = nb - centroid[:, None, :]
+    n = np.linalg.eigh(np.einsum("cki,ckj->cij", x, x))[1][:, :, 0]
+    on = candidates - ((candidates - centroid) * n).sum(1)[:, None] * n
+    return on, n
+
+
+def eliminate_offset(candidates, m, alpha=ALPHA):
+    c = len(candidates)
+    spacing = float(np.median(cKDTree(candidates).query(candidates, k=2)[0][:, 1]))
+    reach = 2.0 * spacing * np.sqrt(c / m)
+    on, n = input_planes(candidates, STATE["unit"])
+
+    def factor(i, j):
+        d = np.linalg.norm(candidates[j] - candidates[i], axis=1)
+        off = on[j] - on[i]
+        rise = np.minimum(np.abs((off * n[i]).sum(1)), np.abs((off * n[j]).sum(1)))
+        rise = rise * (np.abs((n[i] * n[j]).sum(1)) > PARALLEL)
+        d2 = np.sqrt(d * d + C * rise * rise)
+        base = np.maximum(1.0 - d / reach, 1e-12)
+        return (np.clip(1.0 - d2 / reach, 0.0, None) / base) ** alpha
+
+    return eliminate(candidates, m, alpha, pair_weights=factor)
+
+
+def install() -> None:
+    merge = pipeline.merge_patches
+
+    def merge_keeping_unit(unit, *args, **kwargs):
+        STATE["unit"] = unit
+        return merge(unit, *args, **kwargs)
+
+    pipeline.merge_patches, pipeline.eliminate = merge_keeping_unit, eliminate_offset
+
+
+def main() -> None:
+    global C
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--noise", nargs="+", type=float, default=[0.0, 0.01])
+    ap.add_argument("--variant", choices=["offset", "offset+splits"], required=True)
+    ap.add_argument("--c", type=float, default=C)
+    ap.add_argument("--meshes", nargs="*", default=())
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    C = args.c
+    install()
+    if args.variant == "offset+splits":
+        cell_splits.install()
+    rows = []
+    for f, v, fc, cloud, noise in val_inputs(args.noise, meshes=args.meshes):
+        pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
+        ev = evaluate(pts, mv, mf, v, fc, seed=0)
+        h = nominal_spacing(v, fc, len(pts))
+        dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
+        ev["thin_share"] = float(thin_share(pts, dense, thin))
+        ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+        row = {"mesh": f.stem, "noise": noise, "variant": args.variant, "c": C, **ev}
+        rows.append(row)
+        print(json.dumps(rows[-1], default=float), flush=True)
+    args.out.write_text(json.dumps(rows, indent=0, default=float))
+
+
+if __name__ == "__main__":
+    main()
