@@ -3,9 +3,9 @@ sheets around it, counted from the input: within the elimination's reach 2r a th
 two faces put about twice the input points of one face (n_big against k·(2r/ρ)², ρ the
 distance to the k-th nearest input point, which stays on one face), so its candidates look
 twice as crowded and the elimination thins them. Here each pair's contribution is divided
-by the mean of its two points' sheet counts (count over the cloud's LEVEL-th percentile count,
-clipped to [1, CLIP]), alone and with the cells drawn by area of `cell_repeats.py`. Whole pipeline on
-the val meshes; the bench's metrics and the thin-part share (pcsnet.feature_metrics).
+by the mean of its two points' sheet counts (count over the cloud's LEVEL-th percentile
+count, clipped to [1, CLIP]), alone and with the cells drawn by area of `cell_repeats.py`.
+Whole pipeline on the val meshes; the bench's metrics and the thin-part share (pcsnet.feature_metrics).
 
 .venv/bin/python experiments/stages/sheet_count.py --variant sheets --noise 0 0.01 --out F
 """
@@ -44,7 +44,7 @@ STATE: dict = {}
 
 
 def sheet_counts(candidates: np.ndarray, unit: np.ndarray, reach: float) -> np.ndarray:
-    """Sheets around each candidate, relative to the cloud's LEVEL-th percentile, clipped to [1, CLIP]."""
+    """Sheets around each candidate, over the cloud's LEVEL-th percentile, in [1, CLIP]."""
     tree = STATE.get("tree")
     if tree is None or STATE.get("tree_of") is not unit:
         tree = STATE["tree"] = cKDTree(unit)
