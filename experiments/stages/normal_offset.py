@@ -4,8 +4,9 @@ are near parallel (|n_a · n_b| > PARALLEL), n the PCA normal of the K nearest i
 of each candidate and q its nearest input point (so a candidate off the surface, or between
 the faces, does not look apart from its neighbours), less BAND times the input's noise.
 Two faces of a thin part lie apart along their normals, points of one face beside each
-other, so the elimination stops counting the pairs across a plate as crowding. Alone and with the cells split by area of
-`cell_splits.py`; whole pipeline on the val meshes, the bench's metrics and the thin share.
+other, so the elimination stops counting the pairs across a plate as crowding. Alone and
+with the cells split by area of `cell_splits.py`; whole pipeline on the val meshes, the
+bench's metrics and the thin share.
 
 .venv/bin/python experiments/stages/normal_offset.py --variant offset+splits --noise 0 --out F
 """

@@ -5,7 +5,8 @@ distance to the k-th nearest input point, which stays on one face), so its candi
 twice as crowded and the elimination thins them. Here each pair's contribution is divided
 by the mean of its two points' sheet counts (count over the cloud's LEVEL-th percentile
 count, clipped to [1, CLIP]), alone and with the cells drawn by area of `cell_repeats.py`.
-Whole pipeline on the val meshes; the bench's metrics and the thin-part share (pcsnet.feature_metrics).
+Whole pipeline on the val meshes; the bench's metrics and the thin-part share
+(pcsnet.feature_metrics).
 
 .venv/bin/python experiments/stages/sheet_count.py --variant sheets --noise 0 0.01 --out F
 """
