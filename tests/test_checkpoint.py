@@ -30,6 +30,14 @@ SHIPPED = sorted((ROOT / "models").glob("*.pt"))
 def test_shipped_weights_read_at_the_current_format(path):
     state = read_checkpoint(path)
     assert state["format"] == FORMAT
+    if state.get("kind") == "saliency-descriptors":
+        from model_export.saliency_descriptors_export import load_descriptor_checkpoint
+        from pcsnet.saliency import DESCRIPTOR_SPEC
+
+        assert set(state["config"]) == {"run", "data", "model"}
+        assert state["descriptors"] == DESCRIPTOR_SPEC
+        load_descriptor_checkpoint(path)  # strict: the sizes are the weights'
+        return
     cfg = ModelConfig(**state["model_config"])
     assert asdict(cfg) == state["model_config"]  # every field written out
     if state.get("kind") == "saliency":

@@ -217,3 +217,16 @@ def test_the_shipped_network_beats_the_geometric_saliency_on_a_val_mesh():
     net = spearman(adaptive.predict_saliency(unit, None, seed=0, threads=1), truth)
     geometric = spearman(coarse_saliency(noisy, 5000, seed=0), truth)
     assert net > 0.6 and net > geometric + 0.1
+
+
+def test_adaptive_mode_runs_on_the_shipped_saliency_network():
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    cloud = _cube(12000, noise=0.003) * 2.0 + 0.5
+    params = SimplifyParams(points=900, mode="adaptive", saliency="network", threads=1)
+    r = simplify(cloud, params)
+    assert r.points.shape == (900, 3) and len(np.unique(r.points, axis=0)) == 900
+    assert r.meta["saliency"]["source"] == "network" and r.meta["saliency"]["mean"] > 0
+    geo = simplify(cloud, SimplifyParams(points=900, mode="adaptive", threads=1))
+    assert geo.meta["saliency"]["source"] == "geometric"
+    assert not np.array_equal(r.points, geo.points)
