@@ -204,10 +204,12 @@ def _check_simplify_args(args: argparse.Namespace) -> None:
 
 
 def cmd_simplify(args: argparse.Namespace) -> int:
+    from pcsnet.allocator import keep_freed_memory
     from pcsnet.io import read_points
     from pcsnet.pipeline import simplify
 
     _check_simplify_args(args)
+    keep_freed_memory()  # one job in a process of its own: reuse freed memory
     out = _check_output(args.output, POINT_OUTPUTS, "output")
     mesh_out = _check_output(args.mesh, MESH_OUTPUTS, "--mesh") if args.mesh else None
     preview = _check_output(args.preview, (".png",), "--preview") if args.preview else None

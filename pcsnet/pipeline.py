@@ -251,7 +251,8 @@ def simplify(
         raise InputError("points contain NaN or Inf coordinates")
     keep = dedupe(pts)
     dropped = len(pts) - len(keep)
-    pts = pts[keep]
+    if dropped:
+        pts = pts[keep]
     if len(pts) < MIN_POINTS:
         raise InputError(f"need at least {MIN_POINTS} distinct points, got {len(pts)}")
     m_target = params.target(len(pts))

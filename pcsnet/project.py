@@ -26,7 +26,7 @@ from itertools import repeat
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcsnet.sampling import as_points, search_tree
+from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
 GUARD_DIVISOR = 4  # that fit's support: the large one's over this
@@ -231,11 +231,11 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     pts = as_points(points)
     if not cell > 0:
         raise ValueError(f"cell must be > 0, got {cell}")
-    rel = pts - pts.min(axis=0)
+    rel = pts - column_min(pts)
     rel /= cell
     ijk = np.floor(rel, out=rel).astype(np.int64)
     del rel
-    dims = ijk.max(axis=0) + 1
+    dims = column_max(ijk) + 1
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     del ijk
     # the cells in key order, as np.unique gives them, from one unstable argsort (np.unique's

@@ -38,17 +38,39 @@ class SphereFrame:
         return np.asarray(points, dtype=np.float64) * self.scale + self.center
 
 
+_FRAME_BLOCK = 1 << 20  # rows per block of unit_sphere_frame's passes
+
+
+def column_min(a: np.ndarray) -> np.ndarray:
+    """``a.min(axis=0)`` of a tall ``(N, C)`` array, column by column: the same values, about
+    ten times faster than NumPy's reduction across the rows of a narrow array."""
+    return np.array([a[:, i].min() for i in range(a.shape[1])], dtype=a.dtype)
+
+
+def column_max(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=0)`` of a tall ``(N, C)`` array, column by column (see column_min)."""
+    return np.array([a[:, i].max() for i in range(a.shape[1])], dtype=a.dtype)
+
+
 def unit_sphere_frame(points: np.ndarray) -> SphereFrame:
     """Frame that puts the bounding-box centre of ``points : (N, 3)`` at the origin and the
     farthest point at distance 1 (the bounding sphere about that centre)."""
     pts = as_points(points)
     if len(pts) == 0:
         raise ValueError("points must not be empty")
-    center = 0.5 * pts.min(axis=0) + 0.5 * pts.max(axis=0)
-    offset = pts - center
-    # divide by the largest coordinate first so the squares neither overflow nor underflow
-    big = float(np.abs(offset).max())
-    scale = big * float(np.sqrt(((offset / big) ** 2).sum(axis=1).max())) if big > 0 else 0.0
+    center = 0.5 * column_min(pts) + 0.5 * column_max(pts)
+    # divide by the largest coordinate first so the squares neither overflow nor underflow;
+    # row blocks keep the temporaries small (the same values as over the whole array)
+    blocks = range(0, len(pts), _FRAME_BLOCK)
+    big = max(float(np.abs(pts[lo : lo + _FRAME_BLOCK] - center).max()) for lo in blocks)
+    if big > 0:
+        norm2 = max(
+            float((((pts[lo : lo + _FRAME_BLOCK] - center) / big) ** 2).sum(axis=1).max())
+            for lo in blocks
+        )
+        scale = big * float(np.sqrt(norm2))
+    else:
+        scale = 0.0
     if not np.isfinite(scale) or scale <= 0:
         scale = 1.0
     return SphereFrame(center=center, scale=scale)
@@ -175,6 +197,9 @@ def _exact_unique(pts: np.ndarray) -> np.ndarray:
             ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
             ^ bits[:, 2] * np.uint64(0x165667B19E3779F9)
         )
+    sk = np.sort(key)
+    if not (sk[1:] == sk[:-1]).any():  # no two rows share a hash: all distinct
+        return np.arange(len(x), dtype=np.int64)
     order = np.argsort(key)
     sk = key[order]
     tie = np.flatnonzero(sk[1:] == sk[:-1])
@@ -192,7 +217,7 @@ def _exact_unique(pts: np.ndarray) -> np.ndarray:
         dup = np.zeros(len(cand), dtype=bool)
         dup[o[1:]] = np.all(sub[o[1:]] == sub[o[:-1]], axis=1)
         keep[cand[dup]] = False
-    return np.flatnonzero(keep).astype(np.int64)
+    return np.flatnonzero(keep).astype(np.int64, copy=False)
 
 
 def search_tree(points: np.ndarray) -> cKDTree:

@@ -47,7 +47,15 @@ from scipy.spatial import cKDTree
 from pcsnet.attributes import describe
 from pcsnet.errors import InputError
 from pcsnet.pipeline import MIN_POINTS, SimplifyParams
-from pcsnet.sampling import FILL_POOL, eliminate, farthest_point_sampling, greedy_fill, search_tree
+from pcsnet.sampling import (
+    FILL_POOL,
+    column_max,
+    column_min,
+    eliminate,
+    farthest_point_sampling,
+    greedy_fill,
+    search_tree,
+)
 
 CHUNK_POINTS = 1_000_000  # points read by one range read
 SAMPLE_POINTS = 200_000  # sample of the whole cloud that places the tile boundaries
@@ -322,7 +330,7 @@ def plan_tiles(sample: np.ndarray, n_tiles: int, spacing: float) -> TilePlan:
         if k == 1 or len(pts) < 2:
             leaves.append((lo, hi))
             return
-        axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+        axis = int(np.argmax(column_max(pts) - column_min(pts)))
         order = np.argsort(pts[:, axis], kind="stable")
         split = len(pts) * (k // 2) // k
         at = float(pts[order[split], axis])
@@ -397,7 +405,7 @@ def _sample_chunk(path: str, start: int, stop: int, k: int, seed: int):
         return np.full(3, np.inf), np.full(3, -np.inf), pts, used
     rng = np.random.default_rng([seed, start])
     pick = rng.choice(len(pts), min(k, len(pts)), replace=False)
-    return pts.min(axis=0), pts.max(axis=0), pts[np.sort(pick)], used
+    return column_min(pts), column_max(pts), pts[np.sort(pick)], used
 
 
 GRID_CELLS = 16_000_000  # largest cell grid over the tiles' cut planes core_tiles builds

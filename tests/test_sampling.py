@@ -149,3 +149,38 @@ def test_eliminate_removes_the_crowding_points():
     assert np.array_equal(sampling.eliminate(pts, 1800), np.arange(1800))
     with pytest.raises(ValueError):
         sampling.eliminate(pts, 0)
+
+
+def test_column_min_and_max_equal_numpys_reductions():
+    from pcsnet.sampling import column_max, column_min
+
+    rng = np.random.default_rng(3)
+    for a in (
+        rng.normal(size=(1000, 3)),
+        rng.integers(-50, 50, size=(777, 3)),
+        rng.normal(size=(5, 2)).astype(np.float32),
+    ):
+        np.testing.assert_array_equal(column_min(a), a.min(axis=0))
+        np.testing.assert_array_equal(column_max(a), a.max(axis=0))
+        assert column_min(a).dtype == a.dtype
+    with_nan = rng.normal(size=(10, 3))
+    with_nan[4, 1] = np.nan
+    np.testing.assert_array_equal(column_min(with_nan), with_nan.min(axis=0))
+    with pytest.raises(ValueError):
+        column_min(np.empty((0, 3)))
+
+
+def test_unit_sphere_frame_over_blocks_equals_the_whole_array_formula(monkeypatch):
+    from pcsnet import sampling
+
+    pts = np.random.default_rng(4).normal(size=(5000, 3)) * [3.0, 1.0, 0.2] + 7.0
+    whole = sampling.unit_sphere_frame(pts)
+    monkeypatch.setattr(sampling, "_FRAME_BLOCK", 333)
+    blocked = sampling.unit_sphere_frame(pts)
+    center = 0.5 * pts.min(axis=0) + 0.5 * pts.max(axis=0)
+    offset = pts - center
+    big = np.abs(offset).max()
+    scale = big * np.sqrt(((offset / big) ** 2).sum(axis=1).max())
+    for f in (whole, blocked):
+        np.testing.assert_array_equal(f.center, center)
+        assert f.scale == scale
