@@ -103,7 +103,7 @@ def relax(
     neighbours: int = 8,
     surface_k: int = 12,
     scale: np.ndarray | None = None,
-    max_shift: float = 1.0,
+    max_shift: float | np.ndarray = 1.0,
     workers: int = 0,
     surfaces: tuple[np.ndarray, ...] | None = None,
     edge: tuple[float, float] | None = EDGE,
@@ -113,10 +113,11 @@ def relax(
     ``step``: move per iteration as a fraction of the median nearest-neighbour spacing;
     ``neighbours``: points that push; ``surface_k``: points of the starting cloud that define
     the local surface a point is projected back onto; ``max_shift``: the farthest a point may
-    end from its start, in median spacings. ``scale : (M,)`` (> 0), when given, is
-    the wanted relative spacing of each point (adaptive mode): distances are measured in
-    units of it, so dense regions stay dense. ``workers``: threads for the iterations (0: one
-    per core); the result does not depend on it. ``surfaces``: (centroid ``(M, 3)``,
+    end from its start, in median spacings (one number, or ``(M,)`` one per point).
+    ``scale : (M,)`` (> 0), when given, is the wanted relative spacing of each point
+    (adaptive mode): distances are measured in units of it, so dense regions stay dense.
+    ``workers``: threads for the iterations (0: one per core); the result does not depend on
+    it. ``surfaces``: (centroid ``(M, 3)``,
     tangents ``(M, 2, 3)``, normal ``(M, 3)``, coefficients ``(M, 6)``, reach ``(M,)``), one
     height field per point that it is kept on instead of the fit to its ``surface_k``
     neighbours in the cloud, and the radius of its support
@@ -156,6 +157,11 @@ def relax(
     order = search_tree(base).indices
     if surfaces is not None:
         surfaces = tuple(a[order] for a in surfaces)
+    if np.ndim(max_shift):
+        max_shift = np.asarray(max_shift, dtype=np.float64)
+        if max_shift.shape != (m,) or not np.all(max_shift >= 0):
+            raise ValueError(f"max_shift must be a number or ({m},) non-negative")
+        max_shift = max_shift[order]
     lanes = max(1, min(workers or os.cpu_count() or 1, m // _MIN_ROWS_PER_LANE))
     with ThreadPoolExecutor(lanes, thread_name_prefix="pcsnet-relax") as pool:
         moved = _relax(
@@ -295,7 +301,8 @@ def _relax(
         push -= (push * n_r).sum(axis=0) * n_r
         moved = p[:, r] + (step * h) * s[r] * push - c_r
         if first:
-            limit[r] = max_shift * h * s[r]  # in the spacing of the first iteration
+            cap = max_shift[r] if np.ndim(max_shift) else max_shift
+            limit[r] = cap * h * s[r]  # in the spacing of the first iteration
         if outward is not None:
             # a rim point's outward travel from its start, cut to its share of the limit
             g_r = outward[:, r]

@@ -139,3 +139,22 @@ def test_relax_step_follows_the_measured_noise():
     assert fixed == 0.4
     adaptive = simplify(noisy, SimplifyParams(points=2000, mode="adaptive"))
     assert adaptive.meta["relax_step"] == STEP
+
+
+def test_relax_takes_a_travel_limit_per_point(sphere_cloud):
+    spacing = np.median(cKDTree(sphere_cloud).query(sphere_cloud, k=2)[0][:, 1])
+    cap = np.where(sphere_cloud[:, 2] > 0, 0.0, 1.0)  # the upper half may not move
+    out = relax(sphere_cloud, iterations=10, step=0.5, max_shift=cap)
+    moved = np.linalg.norm(out - sphere_cloud, axis=1)
+    assert moved[cap == 0].max() < 1e-5 * spacing  # float32 steps: rounding only
+    assert np.median(moved[cap == 1]) > 0.05 * spacing
+    assert moved.max() <= spacing * 1.01
+    # one limit for all equals the number
+    np.testing.assert_array_equal(
+        relax(sphere_cloud, iterations=5, step=0.5, max_shift=np.full(len(sphere_cloud), 0.7)),
+        relax(sphere_cloud, iterations=5, step=0.5, max_shift=0.7),
+    )
+    with pytest.raises(ValueError, match="max_shift"):
+        relax(sphere_cloud, iterations=2, max_shift=np.ones(3))
+    with pytest.raises(ValueError, match="max_shift"):
+        relax(sphere_cloud, iterations=2, max_shift=-np.ones(len(sphere_cloud)))
