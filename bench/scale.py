@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -245,10 +247,14 @@ def main(argv: list[str] | None = None) -> int:
         tmp = args.workdir or Path(tmp_name)
         tmp.mkdir(parents=True, exist_ok=True)
         files = {}
-        for n in sorted(set(args.sizes) | set(args.http_sizes)):
-            t = time.perf_counter()
-            files[n] = torus_file(tmp / f"torus-{n}.ply", n, seed=n % 997)
-            print(f"generated {n} points in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+        # the clouds are made in a child process: a child of this one starts with its memory
+        # (the runs below are forked from it), and os.wait4's peak RSS would count it
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as maker:
+            for n in sorted(set(args.sizes) | set(args.http_sizes)):
+                t = time.perf_counter()
+                files[n] = maker.submit(torus_file, tmp / f"torus-{n}.ply", n, n % 997).result()
+                print(f"generated {n} points in {time.perf_counter() - t:.1f} s", file=sys.stderr)
         rows = []
         for n in args.sizes:
             row = run_cli(files[n], tmp / f"out-{n}.ply", model, args.threads, args.timeout)
