@@ -27,7 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from pcsnet.errors import DependencyError, ParameterError, PcsnetError, TooLargeError
-from pcsnet.options import ATTRIBUTES, MESH_FORMATS, MODES, POINT_FORMATS, add_stage_arguments
+from pcsnet.options import (
+    ATTRIBUTES,
+    MESH_FORMATS,
+    MODES,
+    POINT_FORMATS,
+    add_saliency_argument,
+    add_stage_arguments,
+)
 from pcsnet.pipeline import SimplifyParams
 from pcsnet.tiles import TILE_POINTS, count_points, peak_rss_mb
 
@@ -410,6 +417,7 @@ def add_arguments(b) -> None:
     size.add_argument("--points", type=int, help="output points M of every file")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
     b.add_argument("--mode", choices=MODES, default="uniform")
+    add_saliency_argument(b)
     b.add_argument("--format", choices=POINT_FORMATS, default="ply")
     b.add_argument("--mesh", choices=MESH_FORMATS, help="also write <stem>-mesh.<ext>")
     b.add_argument("--model", help="ONNX model (default: the shipped uniform model)")
@@ -457,6 +465,7 @@ def cmd_batch(args) -> int:
         points=args.points,
         ratio=ratio,
         mode=args.mode,
+        saliency=args.saliency,
         mesh=args.mesh is not None,
         model=str(Path(args.model).resolve()) if args.model else None,
         relax=args.relax,

@@ -22,7 +22,7 @@ from pcsnet.options import (
     METHODS,
     MODES,
     POINT_FORMATS,
-    SALIENCY_SOURCES,
+    add_saliency_argument,
     add_stage_arguments,
     overall_progress,
 )
@@ -54,12 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     size.add_argument("--points", type=int, help="number of output points M")
     size.add_argument("--ratio", type=float, help="M / N (default 0.1)")
     s.add_argument("--mode", choices=MODES, default="uniform")
-    s.add_argument(
-        "--saliency",
-        choices=SALIENCY_SOURCES,
-        default="geometric",
-        help="adaptive mode: saliency from the geometry of the input or from the saliency network",
-    )
+    add_saliency_argument(s)
     s.add_argument("--method", choices=METHODS, default="pcsnet", help="network or a baseline")
     s.add_argument(
         "--mesh", help=f"also write a mesh of the output points ({' or '.join(MESH_OUTPUTS)})"

@@ -43,7 +43,7 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from pcsnet.options import add_stage_arguments
+from pcsnet.options import add_saliency_argument, add_stage_arguments
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 # what pcsnet.io reads (kept here so that the client needs neither numpy nor the core)
@@ -74,6 +74,7 @@ class Options:
     points: int | None = None
     ratio: float | None = None
     mode: str = "uniform"
+    saliency: str = "geometric"  # adaptive mode's ŝ; sent only when not the default
     method: str = "pcsnet"
     mesh: str | None = None  # "ply" | "obj": write a mesh as well as the points
     points_format: str = "ply"
@@ -104,6 +105,8 @@ class Options:
             data["points"] = str(self.points)
         else:
             data["ratio"] = repr(self.ratio)
+        if self.saliency != "geometric":
+            data["saliency"] = self.saliency
         if self.project != "auto":
             data["project"] = self.project
         if self.relax != 30:
@@ -518,6 +521,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         ratio=options.ratio,
         method=options.method,
         mode=options.mode,
+        saliency=options.saliency,
         mesh=options.mesh is not None,
         model=model,
         seed=options.seed,
@@ -642,6 +646,7 @@ def _parser() -> argparse.ArgumentParser:
         "--force", action="store_true", help="recompute even where a matching result exists"
     )
     s.add_argument("--mode", choices=["uniform", "adaptive"], default="uniform")
+    add_saliency_argument(s)
     s.add_argument("--method", default="pcsnet", help="pcsnet (default) or a baseline name")
     s.add_argument("--seed", type=int, default=0)
     add_stage_arguments(s)
@@ -675,6 +680,7 @@ def main(argv: list[str] | None = None) -> int:
         points=args.points,
         ratio=args.ratio,
         mode=args.mode,
+        saliency=args.saliency,
         method=args.method,
         mesh=args.mesh,
         points_format=args.format,

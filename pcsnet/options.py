@@ -85,6 +85,17 @@ def choices(values: tuple[str, ...]) -> str:
     return values[0] if len(values) == 1 else f"{', '.join(values[:-1])} or {values[-1]}"
 
 
+def add_saliency_argument(parser) -> None:
+    """``--saliency {geometric,network}``: adaptive mode's source of ŝ (the pipeline's
+    default, geometric, when not given)."""
+    parser.add_argument(
+        "--saliency",
+        choices=SALIENCY_SOURCES,
+        default="geometric",
+        help="adaptive mode: saliency from the geometry of the input or from the saliency network",
+    )
+
+
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
     ``--[no-]rim-hold``, ``--relax-step S`` and, with ``project``, ``--project``; the

@@ -30,6 +30,7 @@ from pcsnet.options import (
     OUTPUTS,
     POINT_FORMATS,
     PROJECT,
+    SALIENCY_SOURCES,
     choices,
 )
 from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
@@ -63,6 +64,7 @@ class SimplifyRequest:
     relax: int = 30
     rim_hold: bool = True
     relax_step: float = 0.0
+    saliency: str = "geometric"  # adaptive mode's ŝ
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -84,11 +86,17 @@ class SimplifyRequest:
             model = settings.adaptive_model
             if missing := settings.adaptive_missing():
                 raise ParameterError(f"mode=adaptive is not available: {missing}")
+            if self.saliency == "network" and not settings.saliency_model.is_file():
+                raise ParameterError(
+                    f"saliency=network is not available: not installed: "
+                    f"{settings.saliency_model.name}"
+                )
         return SimplifyParams(
             points=self.points,
             ratio=self.ratio,
             method=self.method,
             mode=self.mode,
+            saliency=self.saliency,
             mesh=self.output == "mesh",
             model=model,
             saliency_model=settings.saliency_model,
@@ -134,6 +142,13 @@ def simplify_form(
         float,
         Form(ge=0, le=1, description="relaxation step in spacings (0: from the measured noise)"),
     ] = 0.0,
+    saliency: Annotated[
+        Literal[SALIENCY_SOURCES],
+        Form(
+            description="mode=adaptive: ŝ from the geometry of the upload (geometric) or from "
+            "the saliency network (network)"
+        ),
+    ] = "geometric",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -158,6 +173,7 @@ def simplify_form(
         relax=relax,
         rim_hold=rim_hold,
         relax_step=relax_step,
+        saliency=saliency,
     )
 
 

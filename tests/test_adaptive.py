@@ -460,7 +460,17 @@ def test_adaptive_mode_through_the_live_server(
         data = {"points": "500", "mode": "adaptive"}
         r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=data)
         assert r.status_code == 200, r.text
-        assert read_points_bytes(r.content, "o.ply").points.shape == (500, 3)
+        geo = read_points_bytes(r.content, "o.ply").points
+        assert geo.shape == (500, 3)
+        # the saliency network beside the shipped uniform model: ŝ from it on request
+        net = {**data, "saliency": "network"}
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=net)
+        assert r.status_code == 200, r.text
+        from_net = read_points_bytes(r.content, "o.ply").points
+        assert from_net.shape == (500, 3) and not np.array_equal(from_net, geo)
+        bad = {**data, "saliency": "magic"}
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=bad)
+        assert r.status_code == 422 and "saliency" in r.text
         r = c.post("/v1/jobs", files={"file": ("box.npy", body)}, data={**data, "output": "mesh"})
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
@@ -470,6 +480,15 @@ def test_adaptive_mode_through_the_live_server(
             time.sleep(0.05)
         assert job["status"] == "done", job
         assert c.get(f"/v1/jobs/{job_id}/result").status_code == 200
+    # without the saliency network, saliency=network is refused and geometric still runs
+    missing = start_server(
+        adaptive_model_path=adaptive_model, saliency_model_path=tmp_path / "none.onnx"
+    )
+    with httpx.Client(base_url=missing.url, timeout=120) as c:
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=net)
+        assert r.status_code == 422 and "none.onnx" in r.json()["error"]["message"]
+        r = c.post("/v1/simplify", files={"file": ("box.npy", body)}, data=data)
+        assert r.status_code == 200, r.text
     # without an adaptive model the mode is refused with a 422 and the card says why
     alone = tmp_path / "models" / "pcsnet-uniform.onnx"  # no adaptive model beside it
     alone.parent.mkdir()

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
 
 from pcsnet.io import POINT_READ_FORMATS, points_to_bytes
+from pcsnet.options import MESH_FORMATS, POINT_FORMATS
 
 schemathesis = pytest.importorskip("schemathesis")  # a dev dependency (pyproject's dev extra)
 
@@ -57,11 +58,12 @@ def _cloud(n: int, seed: int) -> np.ndarray:
     return np.stack([ring * np.cos(u), ring * np.sin(u), 0.35 * np.sin(v)], axis=1)
 
 
-# what the file part holds: the generated value, a real cloud, or bytes
+# what the file part holds: a real cloud, the generated value, or bytes; the real clouds
+# first, as hypothesis draws the first branch of a one_of most often in few examples
 clouds = st.tuples(st.integers(40, 1500), st.integers(0, 9), st.sampled_from(["ply", "xyz"]))
 uploads = st.one_of(
-    st.none(),  # keep schemathesis' own value
     clouds.map(lambda t: (points_to_bytes(_cloud(t[0], t[1]), t[2]), "." + t[2])),
+    st.none(),  # keep schemathesis' own value
     clouds.map(lambda t: (points_to_bytes(_cloud(t[0], t[1]), t[2]), "." + t[2])),
     st.binary(max_size=512).map(lambda b: (b, None)),
 )
@@ -84,6 +86,11 @@ def send_upload(url: str, case, upload, filename: str, size) -> httpx.Response:
     part after its field, which the service refuses as an unknown format before parsing)."""
     body = dict(case.body) if isinstance(case.body, dict) else {}
     body |= size or {}
+    # and a format that suits the output (either alone is a valid value), so that the real
+    # clouds reach the pipeline
+    allowed = MESH_FORMATS if body.get("output") == "mesh" else POINT_FORMATS
+    if body.get("format") is not None and body["format"] not in allowed:
+        body["format"] = "ply"
     content = body.pop("file", b"")
     if upload is not None:
         content, ext = upload

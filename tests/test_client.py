@@ -382,3 +382,15 @@ def test_stage_switches_reach_the_server_and_the_local_run(
         (out,) = out_dir.glob("c-*.simplified.ply")
         np.testing.assert_allclose(read_points(out).points, want, atol=1e-9)
     assert pc.main(["simplify", src, "-o", str(tmp_path), "--points", "3", "--relax", "200"]) == 2
+
+
+def test_saliency_source_is_sent_only_when_asked():
+    assert "saliency" not in pc.Options(points=3, mode="adaptive").form()
+    form = pc.Options(points=3, mode="adaptive", saliency="network").form()
+    assert form["saliency"] == "network" and form["mode"] == "adaptive"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    args = pc._parser().parse_args([*base, "--saliency", "network"])
+    assert args.saliency == "network"
+    with pytest.raises(SystemExit) as exc:
+        pc._parser().parse_args([*base, "--saliency", "magic"])
+    assert exc.value.code == 2

@@ -163,3 +163,12 @@ def test_service_takes_each_format_for_its_outputs_only():
             else:
                 with pytest.raises(ParameterError, match=f"format {fmt} is for .*: use output="):
                     simplify_form(points=10, output=output, format=fmt)
+
+
+def test_the_saliency_switch_is_the_same_in_simplify_and_batch():
+    from pcsnet.cli import _parser
+
+    for command in (["simplify", "a.ply", "-o", "b.ply"], ["batch", "a.ply", "-o", "out"]):
+        assert _parser().parse_args(command).saliency == "geometric"
+        args = _parser().parse_args([*command, "--mode", "adaptive", "--saliency", "network"])
+        assert (args.mode, args.saliency) == ("adaptive", "network")

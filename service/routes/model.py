@@ -51,7 +51,8 @@ def _adaptive_mode(state: ServiceState) -> dict[str, Any]:
         model = state.simplifier.model(settings.adaptive_model)
         out = {
             "available": True,
-            "saliency": "geometric (Eq. 14-15 on a 5K subsample of the upload)",
+            "saliency": "geometric (Eq. 14-15 on 5K subsamples of the upload) by default; "
+            "saliency=network runs the saliency network",
             "model": _file_card(model.path, model.meta),
             "saliency_model": None,
         }
