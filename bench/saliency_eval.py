@@ -31,18 +31,11 @@ import numpy as np
 from pcsnet.bench import DEFAULT_DATA, manifest_meshes
 from pcsnet.io import read_mesh
 from pcsnet.pipeline import SALIENCY_DRAWS
-from pcsnet.saliency import coarse_saliency, saliency
+from pcsnet.saliency import coarse_saliency, saliency, spearman
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
 SUBSAMPLE = 5000
 NOISE = 0.01
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman ρ (Pearson of the ranks; ties broken by order, fine for continuous data)."""
-    ra = np.argsort(np.argsort(a)).astype(np.float64)
-    rb = np.argsort(np.argsort(b)).astype(np.float64)
-    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 PREDICTORS = ("network", "geometric-5k", "geometric-5k-mean", "geometric-full")

@@ -8,7 +8,9 @@ import json
 from pathlib import Path
 
 
-def _split_hash(data_dir: str, split: str) -> str:
+def split_digest(data_dir: str, split: str) -> str:
+    """The split hash a card names (training.data.split_hash), or "unavailable" where the
+    data is not at hand."""
     from training.data import split_files, split_hash
 
     try:
@@ -17,11 +19,16 @@ def _split_hash(data_dir: str, split: str) -> str:
         return "unavailable"
 
 
-def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
-    """Write ``card`` and return its text."""
+def read_run(run_dir: Path) -> tuple[dict, list[dict]]:
+    """A training run's ``summary.json`` and the rows of its ``log.csv``."""
     summary = json.loads((run_dir / "summary.json").read_text())
     with open(run_dir / "log.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        return summary, list(csv.DictReader(fh))
+
+
+def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
+    """Write ``card`` and return its text."""
+    summary, rows = read_run(run_dir)
     cfg = summary["config"]
     data_dir = cfg["data"]["data_dir"]
     final = summary["final"]
@@ -58,9 +65,9 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
             else []
         ),
         f"- train: the {len(summary['train_meshes'])} `train` meshes of the shared data manifest "
-        f"(split hash `{_split_hash(data_dir, 'train')}`), {summary['train_patches']} patches",
+        f"(split hash `{split_digest(data_dir, 'train')}`), {summary['train_patches']} patches",
         f"- val: the {len(summary['val_meshes'])} `val` meshes (split hash "
-        f"`{_split_hash(data_dir, 'val')}`), {summary['val_patches']} patches, "
+        f"`{split_digest(data_dir, 'val')}`), {summary['val_patches']} patches, "
         f"{cfg['data']['val_noise']:g} noise, fixed seed",
         f"- each mesh: unit sphere, {cfg['data']['points_per_mesh']} random surface samples, "
         f"{_patching(cfg['data'])}, {cfg['data']['n']} random "

@@ -14,7 +14,6 @@ training/checkpoints/saliency-descriptors/last.pt --out models/pcsnet-saliency.o
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model_export.card import read_run, split_digest
 from model_export.export import finish_export
 from model_export.parity import ParityReport
 from pcsnet.saliency import DESCRIPTOR_COUNT, DESCRIPTOR_SPEC, descriptors
@@ -125,19 +125,12 @@ def export_descriptor_saliency(checkpoint: str | Path, out: str | Path) -> dict:
 def write_descriptor_card(card: Path, run_dir: Path, meta: dict, config: str = CONFIG) -> str:
     """Model card (markdown) from the run's summary.json and log.csv and the export
     metadata; returns its text."""
-    from training.data import split_files, split_hash
-
-    summary = json.loads((run_dir / "summary.json").read_text())
-    with open(run_dir / "log.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    summary, rows = read_run(run_dir)
     cfg = summary["config"]
     data = cfg["data"]
 
     def hashed(split: str) -> str:
-        try:
-            return split_hash(split_files(data["data_dir"], split))
-        except OSError:
-            return "unavailable"
+        return split_digest(data["data_dir"], split)
 
     final = summary["final"]
     spec = meta["descriptors"]

@@ -22,6 +22,7 @@ import numpy as np
 import onnx
 import torch
 
+from model_export.card import read_run, split_digest
 from model_export.export import finish_export, random_patches
 from model_export.parity import ParityReport, tie_aware_parity
 from training.checkpoint import read_checkpoint, save_checkpoint
@@ -181,21 +182,12 @@ def write_saliency_card(
     """Model card (markdown) from the run's summary.json and log.csv and the export
     metadata, naming ``config`` as the training configuration the run used; returns its
     text."""
-    import csv
-
-    from training.data import split_files, split_hash
-
-    summary = json.loads((run_dir / "summary.json").read_text())
-    with open(run_dir / "log.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    summary, rows = read_run(run_dir)
     cfg = summary["config"]
     data = cfg["data"]
 
     def hashed(split: str) -> str:
-        try:
-            return split_hash(split_files(data["data_dir"], split))
-        except OSError:
-            return "unavailable"
+        return split_digest(data["data_dir"], split)
 
     final = summary["final"]
     ref = summary.get("reference", {})

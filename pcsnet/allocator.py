@@ -12,7 +12,6 @@ peak until it exits, which suits a command that runs one job and ends, not a ser
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
@@ -26,8 +25,8 @@ def keep_freed_memory() -> bool:
     nothing, where the C library is not glibc (no ``mallopt``) or not Linux."""
     if not sys.platform.startswith("linux"):
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    try:  # glibc's soname; without a library search (no ldconfig run at start-up)
+        libc = ctypes.CDLL("libc.so.6")
     except OSError:
         return False
     mallopt = getattr(libc, "mallopt", None)

@@ -95,6 +95,15 @@ def coarse_saliency(
     return total / draws
 
 
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman ρ of two ``(N,)`` rankings (Pearson of the ranks; ties broken by order,
+    fine for continuous data): how the saliency predictors are scored
+    (bench/saliency_eval.py, the saliency network's validation)."""
+    ra = np.argsort(np.argsort(a)).astype(np.float64)
+    rb = np.argsort(np.argsort(b)).astype(np.float64)
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 def plane_distance_naive(points: np.ndarray, k: int = 20) -> np.ndarray:
     """Per-point loop twin of :func:`plane_distance` (brute-force neighbours, SVD fit)."""
     pts = as_points(points)

@@ -10,7 +10,13 @@ import trimesh
 
 from pcsnet import adaptive
 from pcsnet.errors import ModelError
-from pcsnet.saliency import DESCRIPTOR_COUNT, DESCRIPTOR_SPEC, coarse_saliency, descriptors
+from pcsnet.saliency import (
+    DESCRIPTOR_COUNT,
+    DESCRIPTOR_SPEC,
+    coarse_saliency,
+    descriptors,
+    spearman,
+)
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,7 +211,6 @@ def test_the_shipped_card_names_the_shipped_file():
 def test_the_shipped_network_beats_the_geometric_saliency_on_a_val_mesh():
     from pcsnet.bench import manifest_meshes
     from pcsnet.io import read_mesh
-    from training.saliency_descriptors import spearman
 
     f = manifest_meshes(DATA, "val")[5]
     v, fc = read_mesh(f)

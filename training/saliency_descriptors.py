@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
 import tomllib
 from dataclasses import asdict, dataclass, field
@@ -37,11 +36,27 @@ from torch import nn
 from tqdm import tqdm
 
 from pcsnet.io import read_mesh
-from pcsnet.saliency import DESCRIPTOR_COUNT, DESCRIPTOR_SPEC, coarse_saliency, descriptors
+from pcsnet.saliency import (
+    DESCRIPTOR_COUNT,
+    DESCRIPTOR_SPEC,
+    coarse_saliency,
+    descriptors,
+    spearman,
+)
 from pcsnet.sampling import sample_surface, unit_sphere_frame
-from training.checkpoint import read_checkpoint, run_identity
 from training.data import DATA_DIR, split_files, split_hash, synthetic_meshes
-from training.train import ROOT, RunConfig, TrainClock, _fill, _write_log, git_commit
+from training.train import (
+    ROOT,
+    RunConfig,
+    TrainClock,
+    _fill,
+    _write_log,
+    clear_run_files,
+    cosine_lr,
+    git_commit,
+    resume_from,
+    run_state,
+)
 
 TARGET = "log1p(s_hat / s_ref)"
 CACHE_VERSION = 1
@@ -109,13 +124,6 @@ class DescriptorNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.mlp((x - self.mean) / self.std).squeeze(-1)
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman ρ (Pearson of the ranks, ties broken by order), as bench/saliency_eval.py."""
-    ra = np.argsort(np.argsort(a)).astype(np.float64)
-    rb = np.argsort(np.argsort(b)).astype(np.float64)
-    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def _meshes(cfg: DescriptorData, split: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -259,17 +267,10 @@ def train_descriptor_saliency(
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
-        state = read_checkpoint(ckpt, device)
-        if run_identity(state["config"]) != run_identity(cfg.to_dict()):
-            raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
+        state = resume_from(ckpt, cfg.to_dict(), net, opt, rng, device)
         step, elapsed, rows = state["step"], state["elapsed"], state["epochs"]
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
     elif not resume:
-        for stale in ("log.csv", "summary.json"):
-            (out / stale).unlink(missing_ok=True)
+        clear_run_files(out)
     target_info = {
         "normalization": TARGET,
         "s_ref": s_ref,
@@ -280,14 +281,7 @@ def train_descriptor_saliency(
 
     def snapshot() -> dict:
         return {
-            "model": net.state_dict(),
-            "optimizer": opt.state_dict(),
-            "step": step,
-            "elapsed": clock.elapsed,
-            "epochs": rows,
-            "rng": rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "config": cfg.to_dict(),
+            **run_state(net, opt, step, clock.elapsed, rows, rng, cfg.to_dict()),
             "target": target_info,
             "descriptors": DESCRIPTOR_SPEC,
             "kind": "saliency-descriptors",
@@ -298,8 +292,7 @@ def train_descriptor_saliency(
     running, count = 0.0, 0
     net.train()
     while step < rc.steps:
-        frac = step / rc.steps
-        lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+        lr = cosine_lr(rc, step)
         for g in opt.param_groups:
             g["lr"] = lr
         pick = torch.from_numpy(rng.integers(0, len(y_train), rc.batch_size))

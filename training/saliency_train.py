@@ -23,7 +23,6 @@ points (pooled) and its mean over patches.
 from __future__ import annotations
 
 import json
-import math
 import time
 import tomllib
 from dataclasses import asdict, dataclass, field
@@ -36,7 +35,6 @@ from torch import nn
 from tqdm import tqdm
 
 from pcsnet.saliency import plane_distance, smooth_saliency
-from training.checkpoint import read_checkpoint, run_identity
 from training.data import DataConfig, PatchSet, augment, build_patches
 from training.model import FeatureExtractor, ModelConfig, local_moments, mlp
 from training.train import (
@@ -45,7 +43,11 @@ from training.train import (
     TrainClock,
     _fill,
     _write_log,
+    clear_run_files,
+    cosine_lr,
     git_commit,
+    resume_from,
+    run_state,
     run_summary,
 )
 
@@ -298,18 +300,12 @@ def train_saliency(
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
-        state = read_checkpoint(ckpt, device)
-        same = run_identity(state["config"]) == run_identity(cfg.to_dict())
-        if not same or state["target"]["s_ref"] != s_ref:
+        state = resume_from(ckpt, cfg.to_dict(), net, opt, rng, device)
+        if state["target"]["s_ref"] != s_ref:
             raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
         step, elapsed, rows = state["step"], state["elapsed"], state["epochs"]
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
     elif not resume:
-        for stale in ("log.csv", "summary.json"):
-            (out / stale).unlink(missing_ok=True)
+        clear_run_files(out)
     target_info = {"normalization": TARGET, "s_ref": s_ref, "saliency_k": 20}
     if cfg.data.saliency_points:
         target_info.update(saliency_points=cfg.data.saliency_points, saliency_h="2x spacing")
@@ -318,14 +314,7 @@ def train_saliency(
 
     def snapshot() -> dict:
         return {
-            "model": net.state_dict(),
-            "optimizer": opt.state_dict(),
-            "step": step,
-            "elapsed": clock.elapsed,
-            "epochs": rows,
-            "rng": rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "config": cfg.to_dict(),
+            **run_state(net, opt, step, clock.elapsed, rows, rng, cfg.to_dict()),
             "model_config": asdict(cfg.model),
             "head": asdict(cfg.head),
             "target": target_info,
@@ -337,8 +326,7 @@ def train_saliency(
     running, count = 0.0, 0
     net.train()
     while step < rc.steps:
-        frac = step / rc.steps
-        lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+        lr = cosine_lr(rc, step)
         for g in opt.param_groups:
             g["lr"] = lr
         pick = rng.integers(0, len(train_set.clean), rc.batch_size)

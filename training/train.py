@@ -226,6 +226,47 @@ class TrainClock:
             self._saved = time.time()
 
 
+def cosine_lr(rc: RunConfig, step: int) -> float:
+    """The learning rate at ``step``: a cosine from ``rc.lr`` to ``rc.lr_final`` over
+    ``rc.steps`` (every trainer's schedule)."""
+    frac = step / rc.steps
+    return rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+
+
+def resume_from(ckpt: Path, config: dict, net, opt, rng: np.random.Generator, device: str):
+    """Load the run checkpoint ``ckpt`` into ``net``, ``opt``, ``rng`` and torch's RNG;
+    returns the checkpoint dict (its step, elapsed seconds, epoch rows and the trainer's own
+    fields). ValueError when it was written with another ``config`` (:func:`run_identity`)."""
+    state = read_checkpoint(ckpt, device)
+    if run_identity(state["config"]) != run_identity(config):
+        raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    rng.bit_generator.state = state["rng"]
+    torch.set_rng_state(state["torch_rng"])
+    return state
+
+
+def clear_run_files(out: Path) -> None:
+    """Remove a finished run's log and summary before a fresh run in ``out``."""
+    for stale in ("log.csv", "summary.json"):
+        (out / stale).unlink(missing_ok=True)
+
+
+def run_state(net, opt, step: int, elapsed: float, rows: list, rng, config: dict) -> dict:
+    """The fields every trainer's checkpoint holds (what :func:`resume_from` reads)."""
+    return {
+        "model": net.state_dict(),
+        "optimizer": opt.state_dict(),
+        "step": step,
+        "elapsed": elapsed,
+        "epochs": rows,
+        "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "config": config,
+    }
+
+
 def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = False) -> dict:
     """Run (or resume) training; returns the summary written to ``summary.json``."""
     rc = cfg.run
@@ -271,32 +312,18 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     rng = np.random.default_rng(rc.seed)
     ckpt = out / "last.pt"
     if resume and ckpt.is_file():
-        state = read_checkpoint(ckpt, device)
-        if run_identity(state["config"]) != run_identity(cfg.to_dict()):
-            raise ValueError(f"{ckpt} was written with another config; remove it or drop --resume")
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
+        state = resume_from(ckpt, cfg.to_dict(), net, opt, rng, device)
         step, elapsed, epoch_rows = state["step"], state["elapsed"], state["epochs"]
         init_info = state.get("init_from")
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
     else:
         if not resume:
-            for stale in ("log.csv", "summary.json"):
-                (out / stale).unlink(missing_ok=True)
+            clear_run_files(out)
         if rc.init_from:
             init_info = init_weights(net, cfg.model, rc.init_from, device)
 
     def snapshot() -> dict:
         return {
-            "model": net.state_dict(),
-            "optimizer": opt.state_dict(),
-            "step": step,
-            "elapsed": clock.elapsed,
-            "epochs": epoch_rows,
-            "rng": rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "config": cfg.to_dict(),
+            **run_state(net, opt, step, clock.elapsed, epoch_rows, rng, cfg.to_dict()),
             "model_config": asdict(cfg.model),
             **({"init_from": init_info} if init_info else {}),
         }
@@ -309,9 +336,8 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
     running: dict[str, float] = {}
     net.train()
     while step < rc.steps:
-        frac = step / rc.steps
-        t = temperature(frac, start=rc.t_start)
-        lr = rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
+        t = temperature(step / rc.steps, start=rc.t_start)
+        lr = cosine_lr(rc, step)
         for g in opt.param_groups:
             g["lr"] = lr
         pick = rng.integers(0, len(train_set.clean), rc.batch_size)

@@ -25,18 +25,11 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import val_inputs  # noqa: E402
+from variants import evaluate_thin, val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
 from pcsnet import patches as P  # noqa: E402
-from pcsnet.feature_metrics import (  # noqa: E402
-    THIN_SPACINGS,
-    nominal_spacing,
-    thin_region,
-    thin_share,
-)
-from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.pipeline import Patches, StageRecord  # noqa: E402
 
 SPLIT_AT = 1.5
@@ -114,11 +107,7 @@ def main() -> None:
     for f, v, fc, cloud, noise in val_inputs(args.noise, meshes=args.meshes):
         STATE["added"] = 0
         pts, mv, mf, timings = bench.run_method("pcsnet", cloud, 15_000, 0)
-        ev = evaluate(pts, mv, mf, v, fc, seed=0)
-        h = nominal_spacing(v, fc, len(pts))
-        dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
-        ev["thin_share"] = float(thin_share(pts, dense, thin))
-        ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+        ev = evaluate_thin(pts, mv, mf, v, fc, cloud)
         row = {"mesh": f.stem, "noise": noise, "variant": args.variant, "split_at": SPLIT_AT}
         row.update(ev, added_patches=STATE["added"], seconds=timings.get("total"))
         rows.append(row)

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import DATA, val_inputs  # noqa: E402
+from variants import DATA, remember_input, val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
@@ -76,16 +76,8 @@ def snap(points: np.ndarray, unit: np.ndarray, normals: np.ndarray, sigma: float
 
 
 def install() -> None:
-    merge, relax_stage, project_stage = pipeline.merge_patches, pipeline._relax, pipeline._project
-
-    def merge_keeping_unit(unit, *args, **kwargs):
-        STATE["unit"] = unit
-        return merge(unit, *args, **kwargs)
-
-    def project_keeping_noise(merged, unit, params):
-        out, fits, stage = project_stage(merged, unit, params)
-        STATE["noise"] = stage.meta["project"]
-        return out, fits, stage
+    relax_stage = pipeline._relax
+    remember_input(STATE)
 
     def relax_then_snap(merged, seed_points, radii, fits, params, step):
         out, stage = relax_stage(merged, seed_points, radii, fits, params, step)
@@ -97,8 +89,7 @@ def install() -> None:
         STATE["snap_seconds"] = time.perf_counter() - t
         return out, stage
 
-    pipeline.merge_patches, pipeline._relax = merge_keeping_unit, relax_then_snap
-    pipeline._project = project_keeping_noise
+    pipeline._relax = relax_then_snap
 
 
 def scan_inputs(noises):

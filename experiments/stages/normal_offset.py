@@ -25,17 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import cell_splits  # noqa: E402
-from variants import val_inputs  # noqa: E402
+from variants import evaluate_thin, remember_input, val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
-from pcsnet.feature_metrics import (  # noqa: E402
-    THIN_SPACINGS,
-    nominal_spacing,
-    thin_region,
-    thin_share,
-)
-from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.project import estimate_noise  # noqa: E402
 from pcsnet.sampling import eliminate  # noqa: E402
 
@@ -80,13 +73,8 @@ def eliminate_offset(candidates, m, alpha=ALPHA):
 
 
 def install() -> None:
-    merge = pipeline.merge_patches
-
-    def merge_keeping_unit(unit, *args, **kwargs):
-        STATE["unit"] = unit
-        return merge(unit, *args, **kwargs)
-
-    pipeline.merge_patches, pipeline.eliminate = merge_keeping_unit, eliminate_offset
+    remember_input(STATE)
+    pipeline.eliminate = eliminate_offset
 
 
 def main() -> None:
@@ -105,11 +93,7 @@ def main() -> None:
     rows = []
     for f, v, fc, cloud, noise in val_inputs(args.noise, meshes=args.meshes):
         pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
-        ev = evaluate(pts, mv, mf, v, fc, seed=0)
-        h = nominal_spacing(v, fc, len(pts))
-        dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
-        ev["thin_share"] = float(thin_share(pts, dense, thin))
-        ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+        ev = evaluate_thin(pts, mv, mf, v, fc, cloud)
         row = {"mesh": f.stem, "noise": noise, "variant": args.variant, "c": C, **ev}
         rows.append(row)
         print(json.dumps(rows[-1], default=float), flush=True)

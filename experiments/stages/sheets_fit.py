@@ -21,17 +21,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import cell_repeats  # noqa: E402
-from variants import val_inputs  # noqa: E402
+from variants import evaluate_thin, remember_input, val_inputs  # noqa: E402
 
 import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet import bench  # noqa: E402
-from pcsnet.feature_metrics import (  # noqa: E402
-    THIN_SPACINGS,
-    nominal_spacing,
-    thin_region,
-    thin_share,
-)
-from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.sampling import eliminate  # noqa: E402
 
@@ -63,13 +56,8 @@ def eliminate_fits(candidates, m, alpha=8.0):
 
 
 def install_sheets() -> None:
-    merge = pipeline.merge_patches
-
-    def merge_keeping_unit(unit, *args, **kwargs):
-        STATE["unit"] = unit
-        return merge(unit, *args, **kwargs)
-
-    pipeline.merge_patches, pipeline.eliminate = merge_keeping_unit, eliminate_fits
+    remember_input(STATE)
+    pipeline.eliminate = eliminate_fits
 
 
 def main() -> None:
@@ -85,11 +73,7 @@ def main() -> None:
     rows = []
     for f, v, fc, cloud, noise in val_inputs(args.noise):
         pts, mv, mf, _ = bench.run_method("pcsnet", cloud, 15_000, 0)
-        ev = evaluate(pts, mv, mf, v, fc, seed=0)
-        h = nominal_spacing(v, fc, len(pts))
-        dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
-        ev["thin_share"] = float(thin_share(pts, dense, thin))
-        ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+        ev = evaluate_thin(pts, mv, mf, v, fc, cloud)
         rows.append({"mesh": f.stem, "noise": noise, "variant": args.variant, **ev})
         print(json.dumps(rows[-1], default=float), flush=True)
     args.out.write_text(json.dumps(rows, indent=0, default=float))

@@ -17,7 +17,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import pcsnet.pipeline as pipeline  # noqa: E402
 from pcsnet.bench import manifest_meshes  # noqa: E402
+from pcsnet.feature_metrics import (  # noqa: E402
+    THIN_SPACINGS,
+    nominal_spacing,
+    thin_region,
+    thin_share,
+)
 from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
 from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
@@ -185,6 +192,31 @@ def val_inputs(noises, n=150_000, meshes=()):
             rng = np.random.default_rng(1000 + fi)
             cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
             yield f, v, fc, cloud, noise
+
+
+def remember_input(state: dict) -> None:
+    """Wrap pcsnet.pipeline.merge_patches so that every run leaves its unit-sphere input
+    cloud in ``state["unit"]`` (for a lab stage that needs the input in or after the
+    merge)."""
+    merge = pipeline.merge_patches
+
+    def merge_keeping_unit(unit, *args, **kwargs):
+        state["unit"] = unit
+        return merge(unit, *args, **kwargs)
+
+    pipeline.merge_patches = merge_keeping_unit
+
+
+def evaluate_thin(points, mesh_vertices, mesh_faces, v, fc, cloud) -> dict:
+    """pcsnet.metrics.evaluate of a run's points and mesh against the GT (``v``, ``fc``),
+    with the share of the points, and of the input ``cloud``, on parts thinner than
+    THIN_SPACINGS output spacings (pcsnet.feature_metrics)."""
+    ev = evaluate(points, mesh_vertices, mesh_faces, v, fc, seed=0)
+    h = nominal_spacing(v, fc, len(points))
+    dense, thin = thin_region(v, fc, THIN_SPACINGS * h, 100_000, 0)
+    ev["thin_share"] = float(thin_share(points, dense, thin))
+    ev["thin_share_input"] = float(thin_share(cloud, dense, thin))
+    return ev
 
 
 def mesh_row(points, v, fc, keys, **row) -> dict:
