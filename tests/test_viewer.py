@@ -52,10 +52,12 @@ CHROMIUM_ARGS = [
     "ThirdPartyStoragePartitioning,AvoidCorsURLLoaderRestartOnRedirect,OptimizationHints,"
     "NetworkTimeServiceQuerying,AimEnabled,PreconnectToSearch,AutofillServerCommunication",
 ]
-# what Chromium 156 asks for on its own at start-up, with no page open and whatever the
-# flags (an on-demand component update, the Google-account cookie check): the proxy refuses
-# these too, so they go nowhere; anything else the browser asks for fails the test
-BROWSER_OWN_HOSTS = {"update.googleapis.com", "accounts.google.com"}
+# what Chromium asks for on its own, with no page open and whatever the flags (an on-demand
+# component update, the Google-account cookie check, the push-messaging device check-in,
+# which some runs send a few seconds after start-up): the proxy refuses these too, so they
+# go nowhere; the page's own requests are checked apart (all loopback, below), and anything
+# else the browser asks for fails the test
+BROWSER_OWN_HOSTS = {"update.googleapis.com", "accounts.google.com", "android.clients.google.com"}
 BACKGROUND = (244, 245, 247)  # the canvas clear colour of viewer/app.js
 API_KEY = "viewer-test-key"
 # .ci/run installs the browser and the viewer build: there a missing one fails, not skips
