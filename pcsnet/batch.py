@@ -471,6 +471,7 @@ def cmd_batch(args) -> int:
         relax=args.relax,
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
+        fit_average=args.fit_average,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

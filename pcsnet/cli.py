@@ -224,6 +224,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         relax=args.relax,
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
+        fit_average=args.fit_average,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

@@ -3,6 +3,7 @@
     pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
+                  [--fit-average auto|on|off]
                   [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
@@ -86,6 +87,7 @@ class Options:
     relax: int = 30
     rim_hold: bool = True
     relax_step: float = 0.0
+    fit_average: str = "auto"
 
     @property
     def format(self) -> str:
@@ -115,6 +117,8 @@ class Options:
             data["rim_hold"] = "false"
         if self.relax_step:
             data["relax_step"] = repr(self.relax_step)
+        if self.fit_average != "auto":
+            data["fit_average"] = self.fit_average
         return data
 
     def key(self) -> dict[str, Any]:
@@ -529,6 +533,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         relax=options.relax,
         rim_hold=options.rim_hold,
         relax_step=options.relax_step,
+        fit_average=options.fit_average,
     )
     try:
         cloud = read_points(task.source)
@@ -690,6 +695,7 @@ def main(argv: list[str] | None = None) -> int:
         relax=args.relax,
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
+        fit_average=args.fit_average,
     )
     files, problems = expand_inputs(args.inputs)
     try:

@@ -19,6 +19,9 @@ REFINE = ("auto", "on", "off")  # the network's refinement steps
 # the projection stage (pcsnet.project): auto = after the network only, jet = after any
 # method, none = never
 PROJECT = ("auto", "jet", "none")
+# the projection's fit averaging (pcsnet.project.average_heights): auto = where the support
+# reached its cap (noisy input), on = always after a projection, off = never
+FIT_AVERAGE = ("auto", "on", "off")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -98,8 +101,8 @@ def add_saliency_argument(parser) -> None:
 
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
-    ``--[no-]rim-hold``, ``--relax-step S`` and, with ``project``, ``--project``; the
-    defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
+    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average`` and, with ``project``,
+    ``--project``; the defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 
     parser.add_argument(
@@ -121,6 +124,13 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         default=0.0,
         help="relaxation step in median spacings (0: from the input's measured noise, 0.35 "
         "on clean input to 0.5 on noisy input)",
+    )
+    parser.add_argument(
+        "--fit-average",
+        choices=FIT_AVERAGE,
+        default="auto",
+        help="after the projection, each point moved to the mean height of its neighbours' "
+        "fits: auto = on noisy input (where the fits' support is at its cap), on, off",
     )
     if project:
         parser.add_argument(

@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
 from pcsnet.options import (
+    FIT_AVERAGE,
     MESHERS,
     METHODS,
     MODES,
@@ -128,6 +129,11 @@ class SimplifyParams:
     # "auto" for the network's output only (the baselines stay as their authors made them);
     # on the network's path it runs between the merge and the relaxation
     project: str = "auto"
+    # after the projection, every point moved along its fit's normal to the mean height of
+    # its neighbours' fits (pcsnet.project.average_heights): "auto" where the projection's
+    # support reached its cap (noisy input: on the val meshes at 2% p2f -10%, on clean input
+    # it would cost accuracy), "on" after every projection, "off" never
+    fit_average: str = "auto"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -172,6 +178,10 @@ class SimplifyParams:
             raise ParameterError(f"lloyd must be in [0, 20] iterations, got {self.lloyd}")
         if self.project not in PROJECT:
             raise ParameterError(f"project must be {choices(PROJECT)}, got {self.project!r}")
+        if self.fit_average not in FIT_AVERAGE:
+            raise ParameterError(
+                f"fit_average must be {choices(FIT_AVERAGE)}, got {self.fit_average!r}"
+            )
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -318,11 +328,28 @@ def _project(
 ) -> tuple[np.ndarray, Fits | None, StageRecord]:
     """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame: the moved
     points, the :class:`pcsnet.project.Fits` they landed on (None when none) and the
-    stage's record (its parameters under ``meta["project"]``)."""
-    from pcsnet.project import project_auto
+    stage's record (its parameters under ``meta["project"]``). The fit averaging
+    (``params.fit_average``) is part of this stage; its record is ``info["fit_average"]``:
+    the neighbours averaged and the median shift, or None when it did not run."""
+    from pcsnet.project import (
+        AVERAGE_K,
+        SUPPORT_MOST,
+        NoiseEstimate,
+        average_heights,
+        project_auto,
+    )
 
     t = time.perf_counter()
     out, info, fits = project_auto(out, unit, seed=params.seed, with_fits=True)
+    info["fit_average"] = None
+    average = params.fit_average == "on" or (
+        params.fit_average == "auto" and info["k"] >= SUPPORT_MOST
+    )
+    if fits is not None and average:
+        sigma = NoiseEstimate(**{f.name: info[f.name] for f in fields(NoiseEstimate)})
+        scale = math.sqrt(info["blend_scale"])  # the variance scale the blend found
+        out, shift = average_heights(out, fits, scale * sigma.calibrated_sigma())
+        info["fit_average"] = {"k": AVERAGE_K, "median_shift": float(np.median(np.abs(shift)))}
     return out, fits, StageRecord("project", time.perf_counter() - t, {"project": info})
 
 

@@ -54,6 +54,13 @@ BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # meshes at σ from 0.25% to 3% of the radius)
 _RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
 _TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
+SUPPORT_MOST = 384  # the largest support support_size gives
+# average_heights: the fits averaged at each point (its own included), the least cosine
+# between a neighbour fit's normal and the point's own for that fit to count (about 26°: a
+# fit across a crease does not)
+AVERAGE_K = 12
+AVERAGE_COS = 0.9
+AVERAGE_GATE = 3.0  # a neighbour's fit farther than this many predicted deviations does not count
 _CHUNK = 4096  # points per neighbour search
 _BLOCK = 256  # neighbourhoods per fit: a (block, 6, k) array stays in cache
 
@@ -287,6 +294,11 @@ class Fits:
             if a is not None:
                 a[...] = a[rows]
 
+    def rows(self, index) -> Fits:
+        """The fits of ``index`` (an integer array or a slice), as a new :class:`Fits`."""
+        arrays = {f.name: getattr(self, f.name) for f in fields(self)}
+        return Fits(**{name: None if a is None else a[index] for name, a in arrays.items()})
+
     def surfaces(self) -> tuple[np.ndarray, ...]:
         """(centroid, tangents, normal, coef, reach): the surfaces :func:`pcsnet.relax.relax`
         keeps the points on, and their supports' radii."""
@@ -449,7 +461,7 @@ def project(
     return out
 
 
-def support_size(noise: NoiseEstimate, least: int = 12, most: int = 384) -> int:
+def support_size(noise: NoiseEstimate, least: int = 12, most: int = SUPPORT_MOST) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
     the radius of the estimate's fits) is under 0.05, a clean surface sampled finely, then
     15 more points per 0.01 of σ / r, up to ``most``: the fit's variance falls as 1 / k, its
@@ -639,3 +651,57 @@ def _neighbour_means(points: np.ndarray, values: np.ndarray, workers: int) -> np
         near = tree.query(points[lo : lo + 16 * _CHUNK], k=k, workers=workers)[1]
         out[lo : lo + len(near)] = values[near].mean(axis=1)
     return out
+
+
+def average_heights(
+    points: np.ndarray,
+    fits: Fits,
+    noise: float,
+    k: int = AVERAGE_K,
+    workers: int = -1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``points : (M, 3)``, each on its fit of ``fits``, moved along that fit's normal to the
+    mean height there of the fits of its ``k`` nearest points (itself included). A
+    neighbour's fit counts where its normal at the point is within ``AVERAGE_COS`` of the
+    point's own (not across a crease) and its height there is within ``AVERAGE_GATE`` times
+    the two fits' predicted height deviation, ``noise`` · √(s_own² + s_other²) with s their
+    :attr:`Fits.spread` (not the far face of a thin part, whose normal is parallel); without
+    spreads only the normals are checked. ``noise``: the σ of the input's noise the fits'
+    spreads are scaled by. The fits are shifted with their points, in place, so that each
+    point stays on its own.
+
+    Why: a fit's error at its point has a part that the fits of the next points, made from
+    other neighbourhoods, do not share; their mean has less of it, while each is still
+    evaluated near its own support (unlike a larger support, which bends less than the
+    surface). It pays where the support has reached its cap (:data:`SUPPORT_MOST`) before the
+    noise averaged out, and costs accuracy on clean input, where a fit is exact at its point
+    and a neighbour's is an extrapolation (val meshes: experiments/results-history.md).
+    Returns the moved points and each point's shift along its fit's normal ``(M,)``."""
+    pts = as_points(points).astype(np.float64)
+    shift = np.zeros(len(pts))
+    k = min(int(k), len(pts))
+    if k < 2:
+        return pts.copy(), shift
+    tree = search_tree(pts)
+    for lo in range(0, len(pts), 16 * _CHUNK):
+        rows = slice(lo, min(lo + 16 * _CHUNK, len(pts)))
+        at = pts[rows]
+        own = fits.rows(rows)
+        normal = own.normals_at(at)
+        near = tree.query(at, k=k, workers=workers)[1]
+        total = np.zeros(len(at))
+        count = np.zeros(len(at))
+        for i in range(k):
+            other = fits.rows(near[:, i])
+            moved = other.apply(at)
+            height = ((moved - at) * own.normal).sum(axis=1)
+            counts = np.abs((other.normals_at(moved) * normal).sum(axis=1)) > AVERAGE_COS
+            if own.spread is not None and other.spread is not None:
+                reach = AVERAGE_GATE * noise * np.sqrt(own.spread**2 + other.spread**2)
+                counts &= np.abs(height) <= reach
+            counts |= near[:, i] == np.arange(rows.start, rows.stop)
+            total += np.where(counts, height, 0.0)
+            count += counts
+        shift[rows] = total / np.maximum(count, 1.0)
+    fits.coef[:, 5] += shift
+    return pts + shift[:, None] * fits.normal, shift

@@ -23,6 +23,7 @@ from pcsnet.io import (
 )
 from pcsnet.options import (
     ATTRIBUTES,
+    FIT_AVERAGE,
     MESH_FORMATS,
     METHODS,
     MODES,
@@ -65,6 +66,7 @@ class SimplifyRequest:
     rim_hold: bool = True
     relax_step: float = 0.0
     saliency: str = "geometric"  # adaptive mode's ŝ
+    fit_average: str = "auto"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -106,6 +108,7 @@ class SimplifyRequest:
             relax=self.relax,
             rim_hold=self.rim_hold,
             relax_step=self.relax_step,
+            fit_average=self.fit_average,
         )
 
 
@@ -149,6 +152,13 @@ def simplify_form(
             "the saliency network (network)"
         ),
     ] = "geometric",
+    fit_average: Annotated[
+        Literal[FIT_AVERAGE],
+        Form(
+            description="after the projection, points moved to the mean height of their "
+            "neighbours' fits: auto (on noisy input), on, off"
+        ),
+    ] = "auto",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -174,6 +184,7 @@ def simplify_form(
         rim_hold=rim_hold,
         relax_step=relax_step,
         saliency=saliency,
+        fit_average=fit_average,
     )
 
 

@@ -384,6 +384,15 @@ def test_stage_switches_reach_the_server_and_the_local_run(
     assert pc.main(["simplify", src, "-o", str(tmp_path), "--points", "3", "--relax", "200"]) == 2
 
 
+def test_fit_average_is_sent_only_when_not_the_default():
+    assert "fit_average" not in pc.Options(points=3).form()
+    assert pc.Options(points=3, fit_average="off").form()["fit_average"] == "off"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    assert pc._parser().parse_args([*base, "--fit-average", "on"]).fit_average == "on"
+    with pytest.raises(SystemExit):
+        pc._parser().parse_args([*base, "--fit-average", "always"])
+
+
 def test_saliency_source_is_sent_only_when_asked():
     assert "saliency" not in pc.Options(points=3, mode="adaptive").form()
     form = pc.Options(points=3, mode="adaptive", saliency="network").form()

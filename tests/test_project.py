@@ -375,3 +375,78 @@ def test_projection_is_the_same_with_the_native_fits(monkeypatch):
         m.setattr(pj, "_NATIVE", None)
         slow = pj.project_auto(q, surf)[0]
     np.testing.assert_allclose(fast, slow, atol=1e-9)
+
+
+def _noise_of(meta: dict) -> float:
+    """The σ the pipeline gives average_heights for a projection's record ``meta``."""
+    from dataclasses import fields
+
+    noise = pj.NoiseEstimate(**{f.name: meta[f.name] for f in fields(pj.NoiseEstimate)})
+    return noise.calibrated_sigma() * np.sqrt(meta["blend_scale"])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fit_averaging_lowers_the_error_where_the_support_is_capped(seed):
+    """On a sphere with 3% noise the support reaches its cap; the mean of the neighbours'
+    fits lies nearer the surface than each point's own (measured: 0.83-0.85 of the error),
+    and every point stays on its own fit, shifted with it."""
+    rng = np.random.default_rng(seed)
+    cloud = _sphere(40000, seed) + rng.normal(0, 0.03, (40000, 3))
+    q = _sphere(2000, seed + 10) * (1 + rng.normal(0, 0.01, (2000, 1)))
+    out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
+    assert meta["k"] == pj.SUPPORT_MOST
+    moved, shift = pj.average_heights(out, fits, _noise_of(meta))
+    assert _radial(moved).mean() < 0.9 * _radial(out).mean()
+    np.testing.assert_allclose(np.linalg.norm(moved - out, axis=1), np.abs(shift), atol=1e-12)
+    stays = np.linalg.norm(fits.apply(moved) - moved, axis=1) < 1e-9
+    assert stays.mean() > 0.99
+
+
+def test_fit_averaging_keeps_the_faces_of_a_thin_plate_apart():
+    """Two faces 0.04 apart with noise 0.004: the fits of the far face are parallel to the
+    near one's, and only the height gate keeps them out of the mean (without it the share
+    of points in the plate's middle rose from 7% to 38%)."""
+    rng = np.random.default_rng(3)
+    t, n, m = 0.04, 60000, 6000
+    faces = np.where(rng.random(n) < 0.5, t / 2, -t / 2)
+    cloud = np.column_stack([rng.uniform(-1, 1, (n, 2)), faces])
+    cloud += rng.normal(0, 0.004, cloud.shape)
+    side = np.where(rng.random(m) < 0.5, t / 2, -t / 2)
+    q = np.column_stack([rng.uniform(-0.9, 0.9, (m, 2)), side + rng.normal(0, 0.004, m)])
+    out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
+    moved, _ = pj.average_heights(out, fits, _noise_of(meta))
+
+    def error(p):
+        return np.abs(np.abs(p[:, 2]) - t / 2).mean()
+
+    def middle(p):
+        return np.mean(np.abs(p[:, 2]) < t / 4)
+
+    assert error(moved) < error(out)
+    assert middle(moved) <= middle(out) + 0.01
+
+
+def test_fit_averaging_is_switchable_and_runs_on_noisy_input_only():
+    """``fit_average``: auto runs it where the projection's support reached its cap (noisy
+    input) and not on clean input; on and off force it; the record names it."""
+    from pcsnet.errors import ParameterError
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    clean = _sphere(20000, 21)
+    noisy = clean + np.random.default_rng(22).normal(0, 0.05, clean.shape)
+    runs = {}
+    for name, cloud, setting in (
+        ("clean", clean, "auto"),
+        ("clean-on", clean, "on"),
+        ("noisy", noisy, "auto"),
+        ("noisy-off", noisy, "off"),
+    ):
+        params = SimplifyParams(points=1000, method="fps", project="jet", fit_average=setting)
+        runs[name] = simplify(cloud, params)
+    assert runs["clean"].meta["project"]["fit_average"] is None
+    assert runs["clean-on"].meta["project"]["fit_average"]["k"] == pj.AVERAGE_K
+    assert runs["noisy"].meta["project"]["fit_average"]["median_shift"] > 0
+    assert runs["noisy-off"].meta["project"]["fit_average"] is None
+    assert _radial(runs["noisy"].points).mean() < _radial(runs["noisy-off"].points).mean()
+    with pytest.raises(ParameterError, match="fit_average"):
+        SimplifyParams(points=10, fit_average="always").check()
