@@ -683,12 +683,13 @@ def average_heights(
     if k < 2:
         return pts.copy(), shift
     tree = search_tree(pts)
-    for lo in range(0, len(pts), 16 * _CHUNK):
-        rows = slice(lo, min(lo + 16 * _CHUNK, len(pts)))
+
+    def block(lo: int) -> None:
+        rows = slice(lo, min(lo + 2 * _CHUNK, len(pts)))
         at = pts[rows]
         own = fits.rows(rows)
         normal = own.normals_at(at)
-        near = tree.query(at, k=k, workers=workers)[1]
+        near = tree.query(at, k=k, workers=1)[1]
         total = np.zeros(len(at))
         count = np.zeros(len(at))
         for i in range(k):
@@ -703,5 +704,10 @@ def average_heights(
             total += np.where(counts, height, 0.0)
             count += counts
         shift[rows] = total / np.maximum(count, 1.0)
+
+    # the blocks write disjoint rows of ``shift``; NumPy and the tree search release the GIL
+    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        list(pool.map(block, range(0, len(pts), 2 * _CHUNK)))
     fits.coef[:, 5] += shift
     return pts + shift[:, None] * fits.normal, shift
