@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -331,25 +331,11 @@ def _project(
     stage's record (its parameters under ``meta["project"]``). The fit averaging
     (``params.fit_average``) is part of this stage; its record is ``info["fit_average"]``:
     the neighbours averaged and the median shift, or None when it did not run."""
-    from pcsnet.project import (
-        AVERAGE_K,
-        SUPPORT_MOST,
-        NoiseEstimate,
-        average_heights,
-        project_auto,
-    )
+    from pcsnet.project import fit_average, project_auto
 
     t = time.perf_counter()
     out, info, fits = project_auto(out, unit, seed=params.seed, with_fits=True)
-    info["fit_average"] = None
-    average = params.fit_average == "on" or (
-        params.fit_average == "auto" and info["k"] >= SUPPORT_MOST
-    )
-    if fits is not None and average:
-        sigma = NoiseEstimate(**{f.name: info[f.name] for f in fields(NoiseEstimate)})
-        scale = math.sqrt(info["blend_scale"])  # the variance scale the blend found
-        out, shift = average_heights(out, fits, scale * sigma.calibrated_sigma())
-        info["fit_average"] = {"k": AVERAGE_K, "median_shift": float(np.median(np.abs(shift)))}
+    out, info["fit_average"] = fit_average(out, fits, info, params.fit_average)
     return out, fits, StageRecord("project", time.perf_counter() - t, {"project": info})
 
 

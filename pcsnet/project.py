@@ -711,3 +711,21 @@ def average_heights(
         list(pool.map(block, range(0, len(pts), 2 * _CHUNK)))
     fits.coef[:, 5] += shift
     return pts + shift[:, None] * fits.normal, shift
+
+
+def fit_average(
+    points: np.ndarray, fits: Fits | None, meta: dict, setting: str = "auto", workers: int = -1
+) -> tuple[np.ndarray, dict | None]:
+    """The fit averaging as the pipeline runs it after :func:`project_auto`: ``points`` and
+    their ``fits`` (moved and shifted in place) through :func:`average_heights` when
+    ``setting`` is "on", or "auto" and the projection's support (``meta``, its record)
+    reached :data:`SUPPORT_MOST`; the noise it is given is the calibrated σ scaled by the
+    variance scale the blend found. Returns the points and the stage's record (the
+    neighbours averaged and the median shift; None when it did not run)."""
+    run = setting == "on" or (setting == "auto" and meta["k"] >= SUPPORT_MOST)
+    if fits is None or not run:
+        return points, None
+    noise = NoiseEstimate(**{f.name: meta[f.name] for f in fields(NoiseEstimate)})
+    sigma = noise.calibrated_sigma() * math.sqrt(meta["blend_scale"])
+    out, shift = average_heights(points, fits, sigma, workers=workers)
+    return out, {"k": AVERAGE_K, "median_shift": float(np.median(np.abs(shift)))}

@@ -377,14 +377,6 @@ def test_projection_is_the_same_with_the_native_fits(monkeypatch):
     np.testing.assert_allclose(fast, slow, atol=1e-9)
 
 
-def _noise_of(meta: dict) -> float:
-    """The σ the pipeline gives average_heights for a projection's record ``meta``."""
-    from dataclasses import fields
-
-    noise = pj.NoiseEstimate(**{f.name: meta[f.name] for f in fields(pj.NoiseEstimate)})
-    return noise.calibrated_sigma() * np.sqrt(meta["blend_scale"])
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_fit_averaging_lowers_the_error_where_the_support_is_capped(seed):
     """On a sphere with 3% noise the support reaches its cap; the mean of the neighbours'
@@ -395,9 +387,12 @@ def test_fit_averaging_lowers_the_error_where_the_support_is_capped(seed):
     q = _sphere(2000, seed + 10) * (1 + rng.normal(0, 0.01, (2000, 1)))
     out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
     assert meta["k"] == pj.SUPPORT_MOST
-    moved, shift = pj.average_heights(out, fits, _noise_of(meta))
-    assert _radial(moved).mean() < 0.9 * _radial(out).mean()
-    np.testing.assert_allclose(np.linalg.norm(moved - out, axis=1), np.abs(shift), atol=1e-12)
+    start = out.copy()
+    moved, record = pj.fit_average(out, fits, meta)
+    assert record["k"] == pj.AVERAGE_K and record["median_shift"] > 0
+    assert _radial(moved).mean() < 0.9 * _radial(start).mean()
+    shift = np.linalg.norm(moved - start, axis=1)
+    assert np.median(shift) == pytest.approx(record["median_shift"], rel=1e-9)
     stays = np.linalg.norm(fits.apply(moved) - moved, axis=1) < 1e-9
     assert stays.mean() > 0.99
 
@@ -414,7 +409,7 @@ def test_fit_averaging_keeps_the_faces_of_a_thin_plate_apart():
     side = np.where(rng.random(m) < 0.5, t / 2, -t / 2)
     q = np.column_stack([rng.uniform(-0.9, 0.9, (m, 2)), side + rng.normal(0, 0.004, m)])
     out, meta, fits = pj.project_auto(q, cloud, with_fits=True)
-    moved, _ = pj.average_heights(out, fits, _noise_of(meta))
+    moved, _ = pj.fit_average(out, fits, meta, "on")
 
     def error(p):
         return np.abs(np.abs(p[:, 2]) - t / 2).mean()

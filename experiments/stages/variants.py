@@ -29,7 +29,7 @@ from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
 from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
 from pcsnet.pipeline import SimplifyParams, relax_step, simplify  # noqa: E402
-from pcsnet.project import project_auto  # noqa: E402
+from pcsnet.project import fit_average, project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
 from pcsnet.sampling import (
     sample_surface,  # noqa: E402
@@ -98,8 +98,16 @@ def relax_proj(q, cloud):
     return project_auto(relax(q, iterations=30), cloud)[0]
 
 
+def shipped_projection(q, cloud, blend=True, average="auto"):
+    """The pipeline's projection stage: project_auto, then the fit averaging (``average``:
+    pcsnet.project.fit_average's setting); the moved points, the record and the fits."""
+    out, meta, fits = project_auto(q, cloud, with_fits=True, blend=blend)
+    out, meta["fit_average"] = fit_average(out, fits, meta, average)
+    return out, meta, fits
+
+
 def pg(q, cloud):
-    return project_auto(q, cloud)[0]
+    return shipped_projection(q, cloud)[0]
 
 
 def _step(meta):
@@ -111,14 +119,21 @@ def _step(meta):
 def pgfit_relax(q, cloud):
     """The shipped stages: the projection, then the relaxation on its fits, its step from
     the measured noise."""
-    out, meta, fits = project_auto(q, cloud, with_fits=True)
+    out, meta, fits = shipped_projection(q, cloud)
+    return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces())
+
+
+@variant
+def pgfit_relax_noaverage(q, cloud):
+    """The shipped stages without the projection's fit averaging."""
+    out, meta, fits = shipped_projection(q, cloud, average="off")
     return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces())
 
 
 @variant
 def pgfit_relax_clean_step(q, cloud):
     """The shipped stages with the clean-input step (0.35) at every noise level."""
-    out, _, fits = project_auto(q, cloud, with_fits=True)
+    out, _, fits = shipped_projection(q, cloud)
     return relax(out, iterations=30, surfaces=fits.surfaces())
 
 
@@ -140,13 +155,14 @@ def pgfit_relax_half(q, cloud):
 @variant
 def pgfit_relax_free(q, cloud):
     """The shipped stages without the relaxation's rim hold."""
-    out, meta, fits = project_auto(q, cloud, with_fits=True)
+    out, meta, fits = shipped_projection(q, cloud)
     return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces(), edge=None)
 
 
 @variant
 def pgfit_relax_noblend(q, cloud):
-    out, meta, fits = project_auto(q, cloud, with_fits=True, blend=False)
+    """The shipped stages without the projection's blend."""
+    out, meta, fits = shipped_projection(q, cloud, blend=False)
     return relax(out, iterations=30, step=_step(meta), surfaces=fits.surfaces())
 
 
