@@ -683,6 +683,7 @@ def average_heights(
     if k < 2:
         return pts.copy(), shift
     tree = search_tree(pts)
+    table = _fit_table(fits)
 
     def block(lo: int) -> None:
         rows = slice(lo, min(lo + 2 * _CHUNK, len(pts)))
@@ -693,14 +694,13 @@ def average_heights(
         total = np.zeros(len(at))
         count = np.zeros(len(at))
         for i in range(k):
-            other = fits.rows(near[:, i])
-            moved = other.apply(at)
-            height = ((moved - at) * own.normal).sum(axis=1)
-            counts = np.abs((other.normals_at(moved) * normal).sum(axis=1)) > AVERAGE_COS
-            if own.spread is not None and other.spread is not None:
-                reach = AVERAGE_GATE * noise * np.sqrt(own.spread**2 + other.spread**2)
+            j = near[:, i]
+            height, cosine, spread = _neighbour_height(table[j], at, own.normal, normal)
+            counts = cosine > AVERAGE_COS
+            if fits.spread is not None:
+                reach = AVERAGE_GATE * noise * np.sqrt(own.spread**2 + spread**2)
                 counts &= np.abs(height) <= reach
-            counts |= near[:, i] == np.arange(rows.start, rows.stop)
+            counts |= j == np.arange(rows.start, rows.stop)
             total += np.where(counts, height, 0.0)
             count += counts
         shift[rows] = total / np.maximum(count, 1.0)
@@ -711,6 +711,36 @@ def average_heights(
         list(pool.map(block, range(0, len(pts), 2 * _CHUNK)))
     fits.coef[:, 5] += shift
     return pts + shift[:, None] * fits.normal, shift
+
+
+def _fit_table(fits: Fits) -> np.ndarray:
+    """The fits' arrays side by side, ``(M, 20)``: centroid, the two tangents, normal, the
+    six coefficients, reach and spread (0 without spreads), so that one gather of rows
+    serves :func:`_neighbour_height`."""
+    spread = np.zeros(len(fits.reach)) if fits.spread is None else fits.spread
+    parts = [fits.centroid, fits.tangents.reshape(-1, 6), fits.normal, fits.coef]
+    return np.concatenate([*parts, fits.reach[:, None], spread[:, None]], axis=1)
+
+
+def _neighbour_height(table: np.ndarray, at: np.ndarray, axis: np.ndarray, normal: np.ndarray):
+    """For fits given as rows of :func:`_fit_table` at the points ``at : (B, 3)``: the move
+    :meth:`Fits.apply` makes, measured along ``axis : (B, 3)``, |cos| of the angle between
+    the fit's normal there (:meth:`Fits.normals_at`) and ``normal : (B, 3)``, and the fits'
+    spreads. Written out rather than through those methods: in the fit's frame the point is
+    u·t₁ + v·t₂ + w·n from the centroid, so the move is (h(u, v) − w)·n (−w·n where that
+    exceeds the reach, none where |w| does too) and the moved point keeps u and v."""
+    t1, t2, n = table[:, 3:6], table[:, 6:9], table[:, 9:12]
+    rel = at - table[:, 0:3]
+    u = (rel * t1).sum(axis=1)
+    v = (rel * t2).sum(axis=1)
+    w = (rel * n).sum(axis=1)
+    a, b, c, d, e, f, reach, spread = table[:, 12:].T
+    move = a * u * u + b * u * v + c * v * v + d * u + e * v + f - w
+    move = np.where(np.abs(move) > reach, np.where(np.abs(w) > reach, 0.0, -w), move)
+    hu, hv = 2.0 * a * u + b * v + d, b * u + 2.0 * c * v + e
+    surface = n - hu[:, None] * t1 - hv[:, None] * t2
+    cosine = np.abs((surface * normal).sum(axis=1)) / np.linalg.norm(surface, axis=1)
+    return move * (n * axis).sum(axis=1), cosine, spread
 
 
 def fit_average(
