@@ -99,8 +99,9 @@ def _frames(nb: np.ndarray, w: np.ndarray):
 
 
 def _native_fits():
-    """The C build of :func:`_fit` (``pcsnet._fits``), or None when it is not built or
-    ``PCSNET_FITS=numpy`` asks for the NumPy arithmetic."""
+    """The C build of :func:`_fit` and of :func:`average_heights`'s heights
+    (``pcsnet._fits``), or None when it is not built or ``PCSNET_FITS=numpy`` asks for the
+    NumPy arithmetic."""
     if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
         return None
     try:
@@ -682,15 +683,28 @@ def average_heights(
     k = min(int(k), len(pts))
     if k < 2:
         return pts.copy(), shift
-    tree = search_tree(pts)
-    table = _fit_table(fits)
+    # the points in the leaf order of a search tree of theirs: consecutive rows are near one
+    # another, so the neighbour searches walk the same part of the tree and the neighbours'
+    # fits are read from nearby rows; each point's result does not depend on the order
+    order = search_tree(pts).indices
+    placed = pts[order]
+    tree = search_tree(placed)
+    table = _fit_table(fits)[order]
+    native = _NATIVE is not None and hasattr(_NATIVE, "heights")
 
     def block(lo: int) -> None:
         rows = slice(lo, min(lo + 2 * _CHUNK, len(pts)))
-        at = pts[rows]
-        own = fits.rows(rows)
+        at = placed[rows]
+        own = fits.rows(order[rows])
         normal = own.normals_at(at)
-        near = tree.query(at, k=k, workers=1)[1]
+        near = tree.query(at, k=k, workers=1)[1].astype(np.int64, copy=False)
+        if native:
+            out = np.empty(len(at))
+            args = (own.normal, normal, None if fits.spread is None else own.spread, near)
+            consts = (rows.start, float(noise), AVERAGE_COS, AVERAGE_GATE)
+            _NATIVE.heights(len(at), k, len(table), table, at, *args, *consts, out)
+            shift[order[rows]] = out
+            return
         total = np.zeros(len(at))
         count = np.zeros(len(at))
         for i in range(k):
@@ -703,9 +717,10 @@ def average_heights(
             counts |= j == np.arange(rows.start, rows.stop)
             total += np.where(counts, height, 0.0)
             count += counts
-        shift[rows] = total / np.maximum(count, 1.0)
+        shift[order[rows]] = total / np.maximum(count, 1.0)
 
-    # the blocks write disjoint rows of ``shift``; NumPy and the tree search release the GIL
+    # the blocks write disjoint rows of ``shift``; NumPy, the tree search and the C heights
+    # release the GIL
     threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
     with ThreadPoolExecutor(max_workers=threads) as pool:
         list(pool.map(block, range(0, len(pts), 2 * _CHUNK)))

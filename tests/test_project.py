@@ -445,3 +445,31 @@ def test_fit_averaging_is_switchable_and_runs_on_noisy_input_only():
     assert _radial(runs["noisy"].points).mean() < _radial(runs["noisy-off"].points).mean()
     with pytest.raises(ParameterError, match="fit_average"):
         SimplifyParams(points=10, fit_average="always").check()
+
+
+@pytest.mark.skipif(
+    pj._NATIVE is None or not hasattr(pj._NATIVE, "heights"), reason="pcsnet._fits not built"
+)
+def test_native_fit_averaging_matches_the_numpy_arithmetic(monkeypatch):
+    """The C heights give the NumPy loop's shifts to rounding, with spreads (the height gate)
+    and without (normals only), on a noisy sphere and on a thin plate, whose far face the
+    gate keeps out."""
+    import dataclasses
+
+    rng = np.random.default_rng(8)
+    sphere = _sphere(30000, 9) + rng.normal(0, 0.03, (30000, 3))
+    plate = np.column_stack(
+        [rng.uniform(-1, 1, (30000, 2)), np.where(rng.random(30000) < 0.5, 0.02, -0.02)]
+    )
+    plate += rng.normal(0, 0.004, plate.shape)
+    for cloud, q in ((sphere, _sphere(3000, 10)), (plate, plate[rng.choice(30000, 3000)])):
+        out, _, fits = pj.project_auto(q, cloud, with_fits=True)
+        for spread in (fits.spread, None):
+            shifts = []
+            for native in (pj._NATIVE, None):
+                f = dataclasses.replace(fits, coef=fits.coef.copy(), spread=spread)
+                with monkeypatch.context() as m:
+                    m.setattr(pj, "_NATIVE", native)
+                    shifts.append(pj.average_heights(out, f, 0.01)[1])
+            assert np.abs(shifts[0]).max() > 0
+            np.testing.assert_allclose(shifts[0], shifts[1], rtol=0, atol=1e-12)

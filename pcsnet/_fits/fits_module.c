@@ -1,5 +1,6 @@
 /* Weighted quadratic height-field fits of point neighbourhoods: the arithmetic of
- * pcsnet.project._fit, one neighbourhood at a time in C, the GIL released.
+ * pcsnet.project._fit, one neighbourhood at a time in C, the GIL released; and the fit
+ * averaging's heights (heights, below).
  *
  * For each neighbourhood of k points with weights w: the weighted centroid, the weighted
  * covariance's eigenvectors (cyclic Jacobi, ascending eigenvalues, as columns: the normal
@@ -260,9 +261,117 @@ fail:
     return NULL;
 }
 
+/* The fit averaging's heights (pcsnet.project.average_heights, one block of points): for
+ * point i and each of its k neighbours j, the move fit j makes at the point along its own
+ * normal n_j, (h_j(u, v) - w)·n_j (-w·n_j past the reach, none where |w| exceeds it too),
+ * measured along axis_i, and |cos| between fit j's normal there and normal_i; the mean of
+ * the heights that count (normal within cos_min, height within gate·noise·√(s_i² + s_j²)
+ * where spreads are given, and always the point's own fit, row start + i). The table's rows
+ * hold centroid, tangents, normal, six coefficients, reach and spread (20 values). */
+static PyObject *heights(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_ssize_t b, k, m, start;
+    double noise, cos_min, gate;
+    PyObject *o_table, *o_at, *o_axis, *o_normal, *o_spread, *o_near, *o_out;
+    if (!PyArg_ParseTuple(args, "nnnOOOOOOndddO", &b, &k, &m, &o_table, &o_at, &o_axis,
+                          &o_normal, &o_spread, &o_near, &start, &noise, &cos_min, &gate,
+                          &o_out))
+        return NULL;
+    if (b < 0 || k < 1 || m < 0) {
+        PyErr_SetString(PyExc_ValueError, "need b >= 0, k >= 1 and m >= 0");
+        return NULL;
+    }
+    Py_buffer table, at, axis, normal, spread, near, out;
+    int have_spread = o_spread != Py_None;
+    int got = 0;
+    if (get(o_table, &table, 0, m * 20, "table") < 0) goto fail;
+    got = 1;
+    if (get(o_at, &at, 0, b * 3, "at") < 0) goto fail;
+    got = 2;
+    if (get(o_axis, &axis, 0, b * 3, "axis") < 0) goto fail;
+    got = 3;
+    if (get(o_normal, &normal, 0, b * 3, "normal") < 0) goto fail;
+    got = 4;
+    if (have_spread && get(o_spread, &spread, 0, b, "spread") < 0) goto fail;
+    got = 5;
+    if (get(o_near, &near, 0, b * k, "near") < 0) goto fail; /* int64: 8 bytes a value */
+    got = 6;
+    if (get(o_out, &out, 1, b, "out") < 0) goto fail;
+    got = 7;
+    Py_ssize_t bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const double *tab = (const double *)table.buf;
+    const long long *nb = (const long long *)near.buf;
+    for (Py_ssize_t i = 0; i < b; ++i) {
+        const double *p = (const double *)at.buf + 3 * i;
+        const double *ax = (const double *)axis.buf + 3 * i;
+        const double *nr = (const double *)normal.buf + 3 * i;
+        double total = 0.0, count = 0.0;
+        for (Py_ssize_t q = 0; q < k; ++q) {
+            long long j = nb[k * i + q];
+            if (j < 0 || j >= m) {
+                bad = 1;
+                continue;
+            }
+            const double *row = tab + 20 * j;
+            const double *t1 = row + 3, *t2 = row + 6, *n = row + 9, *co = row + 12;
+            double r0 = p[0] - row[0], r1 = p[1] - row[1], r2 = p[2] - row[2];
+            double u = r0 * t1[0] + r1 * t1[1] + r2 * t1[2];
+            double v = r0 * t2[0] + r1 * t2[1] + r2 * t2[2];
+            double w = r0 * n[0] + r1 * n[1] + r2 * n[2];
+            double a = co[0], bq = co[1], c = co[2], d = co[3], e = co[4], f = co[5];
+            double reach = co[6], s_j = co[7];
+            double move = a * u * u + bq * u * v + c * v * v + d * u + e * v + f - w;
+            if (fabs(move) > reach) move = fabs(w) > reach ? 0.0 : -w;
+            double hu = 2.0 * a * u + bq * v + d, hv = bq * u + 2.0 * c * v + e;
+            double s0 = n[0] - hu * t1[0] - hv * t2[0];
+            double s1 = n[1] - hu * t1[1] - hv * t2[1];
+            double s2 = n[2] - hu * t1[2] - hv * t2[2];
+            double cosine = fabs(s0 * nr[0] + s1 * nr[1] + s2 * nr[2]) /
+                            sqrt(s0 * s0 + s1 * s1 + s2 * s2);
+            double height = move * (n[0] * ax[0] + n[1] * ax[1] + n[2] * ax[2]);
+            int counts = cosine > cos_min;
+            if (have_spread) {
+                double s_i = ((const double *)spread.buf)[i];
+                counts = counts && fabs(height) <= gate * noise * sqrt(s_i * s_i + s_j * s_j);
+            }
+            if (j == start + i) counts = 1;
+            if (counts) {
+                total += height;
+                count += 1.0;
+            }
+        }
+        ((double *)out.buf)[i] = total / (count > 1.0 ? count : 1.0);
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&table);
+    PyBuffer_Release(&at);
+    PyBuffer_Release(&axis);
+    PyBuffer_Release(&normal);
+    if (have_spread) PyBuffer_Release(&spread);
+    PyBuffer_Release(&near);
+    PyBuffer_Release(&out);
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "near: a neighbour index outside the table");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+fail:
+    if (got >= 1) PyBuffer_Release(&table);
+    if (got >= 2) PyBuffer_Release(&at);
+    if (got >= 3) PyBuffer_Release(&axis);
+    if (got >= 4) PyBuffer_Release(&normal);
+    if (got >= 5 && have_spread) PyBuffer_Release(&spread);
+    if (got >= 6) PyBuffer_Release(&near);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fit", fit, METH_VARARGS,
      "fit(b, k, nb, w, at, noise, centroid, vecs, coef, spread) -> singular systems"},
+    {"heights", heights, METH_VARARGS,
+     "heights(b, k, m, table, at, axis, normal, spread, near, start, noise, cos_min, gate, "
+     "out)"},
     {NULL, NULL, 0, NULL},
 };
 
