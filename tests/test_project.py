@@ -473,3 +473,17 @@ def test_native_fit_averaging_matches_the_numpy_arithmetic(monkeypatch):
                     shifts.append(pj.average_heights(out, f, 0.01)[1])
             assert np.abs(shifts[0]).max() > 0
             np.testing.assert_allclose(shifts[0], shifts[1], rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(
+    pj._NATIVE is None or not hasattr(pj._NATIVE, "heights"), reason="pcsnet._fits not built"
+)
+def test_native_heights_refuse_bad_arguments():
+    """A neighbour index outside the table or a buffer of the wrong size is a ValueError,
+    not a read past the arrays."""
+    z = np.zeros
+    args = (z(80), z(6), z(6), z(6), None)
+    with pytest.raises(ValueError, match="outside the table"):
+        pj._NATIVE.heights(2, 3, 4, *args, np.full(6, 9, dtype=np.int64), 0, 0.1, 0.9, 3.0, z(2))
+    with pytest.raises(ValueError, match="table: expected 80"):
+        pj._NATIVE.heights(2, 3, 4, z(79), *args[1:], z(6, dtype=np.int64), 0, 0.1, 0.9, 3.0, z(2))

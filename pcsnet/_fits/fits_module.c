@@ -193,6 +193,38 @@ static int get(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t want, co
     return 0;
 }
 
+/* One buffer argument: its object (Py_None allowed where optional), the view to fill, and
+ * what get() checks. */
+typedef struct {
+    PyObject *obj;
+    Py_buffer *view;
+    int writable, optional;
+    Py_ssize_t want;
+    const char *name;
+} arg_t;
+
+static void release_all(arg_t *a, int n) {
+    for (int i = 0; i < n; ++i)
+        if (a[i].view->obj != NULL) PyBuffer_Release(a[i].view);
+}
+
+/* get() for each argument in turn (an optional Py_None leaves its view's buf NULL); on a
+ * failure the views already taken are released and -1 returned. */
+static int get_all(arg_t *a, int n) {
+    for (int i = 0; i < n; ++i) {
+        a[i].view->obj = NULL;
+        a[i].view->buf = NULL;
+    }
+    for (int i = 0; i < n; ++i) {
+        if (a[i].optional && a[i].obj == Py_None) continue;
+        if (get(a[i].obj, a[i].view, a[i].writable, a[i].want, a[i].name) < 0) {
+            release_all(a, i);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 static PyObject *fit(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t b, k;
@@ -206,27 +238,18 @@ static PyObject *fit(PyObject *self, PyObject *args) {
     }
     Py_buffer nb, w, at, noise, c, v, coef, spread;
     int have_at = o_at != Py_None, have_noise = o_noise != Py_None;
-    int got = 0;
-    if (get(o_nb, &nb, 0, b * k * 3, "nb") < 0) goto fail;
-    got = 1;
-    if (get(o_w, &w, 0, b * k, "w") < 0) goto fail;
-    got = 2;
-    if (have_at && get(o_at, &at, 0, b * 3, "at") < 0) goto fail;
-    got = 3;
-    if (have_noise && get(o_noise, &noise, 0, b * k, "noise") < 0) goto fail;
-    got = 4;
-    if (get(o_c, &c, 1, b * 3, "centroid") < 0) goto fail;
-    got = 5;
-    if (get(o_v, &v, 1, b * 9, "vecs") < 0) goto fail;
-    got = 6;
-    if (get(o_coef, &coef, 1, b * 6, "coef") < 0) goto fail;
-    got = 7;
-    if (get(o_spread, &spread, 1, b, "spread") < 0) goto fail;
-    got = 8;
+    arg_t a[] = {
+        {o_nb, &nb, 0, 0, b * k * 3, "nb"},     {o_w, &w, 0, 0, b * k, "w"},
+        {o_at, &at, 0, 1, b * 3, "at"},         {o_noise, &noise, 0, 1, b * k, "noise"},
+        {o_c, &c, 1, 0, b * 3, "centroid"},     {o_v, &v, 1, 0, b * 9, "vecs"},
+        {o_coef, &coef, 1, 0, b * 6, "coef"},   {o_spread, &spread, 1, 0, b, "spread"},
+    };
+    const int n_args = (int)(sizeof(a) / sizeof(a[0]));
+    if (get_all(a, n_args) < 0) return NULL;
     double *scratch = (double *)PyMem_RawMalloc((size_t)k * 6 * sizeof(double));
     if (scratch == NULL) {
-        PyErr_NoMemory();
-        goto fail;
+        release_all(a, n_args);
+        return PyErr_NoMemory();
     }
     Py_ssize_t singular = 0;
     Py_BEGIN_ALLOW_THREADS
@@ -240,25 +263,8 @@ static PyObject *fit(PyObject *self, PyObject *args) {
     }
     Py_END_ALLOW_THREADS
     PyMem_RawFree(scratch);
-    PyBuffer_Release(&nb);
-    PyBuffer_Release(&w);
-    if (have_at) PyBuffer_Release(&at);
-    if (have_noise) PyBuffer_Release(&noise);
-    PyBuffer_Release(&c);
-    PyBuffer_Release(&v);
-    PyBuffer_Release(&coef);
-    PyBuffer_Release(&spread);
+    release_all(a, n_args);
     return PyLong_FromSsize_t(singular);
-fail:
-    if (got >= 1) PyBuffer_Release(&nb);
-    if (got >= 2) PyBuffer_Release(&w);
-    if (got >= 3 && have_at) PyBuffer_Release(&at);
-    if (got >= 4 && have_noise) PyBuffer_Release(&noise);
-    if (got >= 5) PyBuffer_Release(&c);
-    if (got >= 6) PyBuffer_Release(&v);
-    if (got >= 7) PyBuffer_Release(&coef);
-    if (got >= 8) PyBuffer_Release(&spread);
-    return NULL;
 }
 
 /* The fit averaging's heights (pcsnet.project.average_heights, one block of points): for
@@ -283,21 +289,15 @@ static PyObject *heights(PyObject *self, PyObject *args) {
     }
     Py_buffer table, at, axis, normal, spread, near, out;
     int have_spread = o_spread != Py_None;
-    int got = 0;
-    if (get(o_table, &table, 0, m * 20, "table") < 0) goto fail;
-    got = 1;
-    if (get(o_at, &at, 0, b * 3, "at") < 0) goto fail;
-    got = 2;
-    if (get(o_axis, &axis, 0, b * 3, "axis") < 0) goto fail;
-    got = 3;
-    if (get(o_normal, &normal, 0, b * 3, "normal") < 0) goto fail;
-    got = 4;
-    if (have_spread && get(o_spread, &spread, 0, b, "spread") < 0) goto fail;
-    got = 5;
-    if (get(o_near, &near, 0, b * k, "near") < 0) goto fail; /* int64: 8 bytes a value */
-    got = 6;
-    if (get(o_out, &out, 1, b, "out") < 0) goto fail;
-    got = 7;
+    arg_t a[] = {
+        {o_table, &table, 0, 0, m * 20, "table"},  {o_at, &at, 0, 0, b * 3, "at"},
+        {o_axis, &axis, 0, 0, b * 3, "axis"},      {o_normal, &normal, 0, 0, b * 3, "normal"},
+        {o_spread, &spread, 0, 1, b, "spread"},
+        {o_near, &near, 0, 0, b * k, "near"}, /* int64: 8 bytes a value, as float64 */
+        {o_out, &out, 1, 0, b, "out"},
+    };
+    const int n_args = (int)(sizeof(a) / sizeof(a[0]));
+    if (get_all(a, n_args) < 0) return NULL;
     Py_ssize_t bad = 0;
     Py_BEGIN_ALLOW_THREADS
     const double *tab = (const double *)table.buf;
@@ -344,26 +344,12 @@ static PyObject *heights(PyObject *self, PyObject *args) {
         ((double *)out.buf)[i] = total / (count > 1.0 ? count : 1.0);
     }
     Py_END_ALLOW_THREADS
-    PyBuffer_Release(&table);
-    PyBuffer_Release(&at);
-    PyBuffer_Release(&axis);
-    PyBuffer_Release(&normal);
-    if (have_spread) PyBuffer_Release(&spread);
-    PyBuffer_Release(&near);
-    PyBuffer_Release(&out);
+    release_all(a, n_args);
     if (bad) {
         PyErr_SetString(PyExc_ValueError, "near: a neighbour index outside the table");
         return NULL;
     }
     Py_RETURN_NONE;
-fail:
-    if (got >= 1) PyBuffer_Release(&table);
-    if (got >= 2) PyBuffer_Release(&at);
-    if (got >= 3) PyBuffer_Release(&axis);
-    if (got >= 4) PyBuffer_Release(&normal);
-    if (got >= 5 && have_spread) PyBuffer_Release(&spread);
-    if (got >= 6) PyBuffer_Release(&near);
-    return NULL;
 }
 
 static PyMethodDef methods[] = {
