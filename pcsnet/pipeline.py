@@ -131,7 +131,7 @@ class SimplifyParams:
     project: str = "auto"
     # after the projection, every point moved along its fit's normal to the mean height of
     # its neighbours' fits (pcsnet.project.average_heights): "auto" where the projection's
-    # support reached its cap (noisy input: on the val meshes at 2% p2f -10%, on clean input
+    # support reached its cap (noisy input: on the val meshes at 2% p2f -8%, on clean input
     # it would cost accuracy), "on" after every projection, "off" never
     fit_average: str = "auto"
 

@@ -11,8 +11,10 @@ the simplifier made stays. The support grows with the input's noise: with ``k`` 
 (no smoothing of detail), a noisy one over many (the noise averages out). Where the large
 support is biased (tight curvature, thin parts, creases), :func:`project_auto` blends
 towards a fit over a quarter of it, by how far the two disagree beyond what their
-predicted noise explains. Only the input and the output points are read; nothing is
-learned.
+predicted noise explains. Where that support has reached its cap before the noise averaged
+out, :func:`fit_average` then moves each point to the mean height, at the point, of its
+neighbours' fits (:func:`average_heights`). Only the input and the output points are read;
+nothing is learned.
 """
 
 from __future__ import annotations
