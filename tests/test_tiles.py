@@ -94,10 +94,11 @@ def test_mend_seams_keeps_the_count_and_lifts_close_pairs() -> None:
     assert len(np.unique(mended, axis=0)) == len(mended)
 
 
-def test_tiled_result_is_exact_without_duplicates_or_seams(tmp_path: Path) -> None:
+@pytest.mark.parametrize("fit_average", ["auto", "on"])
+def test_tiled_result_is_exact_without_duplicates_or_seams(tmp_path: Path, fit_average) -> None:
     path = tmp_path / "sheet.npy"
     np.save(path, wavy_sheet(40000))
-    params = SimplifyParams(points=4000, threads=1)
+    params = SimplifyParams(points=4000, threads=1, fit_average=fit_average)
     result = simplify_tiled(path, params, tile_points=10000, chunk_points=15000)
     assert result.meta["tiles"] == 4 and result.meta["chunks"] == 3
     assert result.points.shape == (4000, 3)
