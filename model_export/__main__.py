@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -26,17 +25,15 @@ def example_patches(checkpoint: str, count: int = 16):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
-    p.add_argument("--checkpoint", required=True, help="training checkpoint or shipped .pt")
-    p.add_argument("--out", required=True, help="output .onnx path")
+    from model_export.export import export, export_arguments, load_checkpoint, run_export
+
+    export_arguments(p)
     p.add_argument("--mode", default="uniform", choices=["uniform", "adaptive"])
     p.add_argument("--temperature", type=float, default=0.1)
     p.add_argument("--hard", action="store_true", help="one-hot argmax of S instead of softmax")
-    p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
-    p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
     args = p.parse_args(argv)
-    from model_export.export import export, load_checkpoint
 
-    try:
+    def steps() -> dict:
         meta = export(
             args.checkpoint,
             args.out,
@@ -65,13 +62,9 @@ def main(argv: list[str] | None = None) -> int:
 
             title = f"PCS-Net {args.mode} model"
             write_card(Path(args.out).with_suffix(".md"), Path(args.checkpoint).parent, meta, title)
-    except (OSError, RuntimeError, KeyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    finally:  # a failed export leaves no half-written file behind
-        Path(args.out).with_name(Path(args.out).name + ".tmp").unlink(missing_ok=True)
-    print(json.dumps({k: meta[k] for k in ("n", "m", "parity_max_abs", "bytes", "sha256")}))
-    return 0
+        return meta
+
+    return run_export(args.out, steps, ("n", "m", "parity_max_abs", "bytes", "sha256"))
 
 
 if __name__ == "__main__":

@@ -190,3 +190,31 @@ def finish_export(
     meta["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
     meta["bytes"] = out.stat().st_size
     return meta
+
+
+def export_arguments(parser, checkpoint_help: str = "training checkpoint or shipped .pt") -> None:
+    """The arguments every exporter's command line takes: ``--checkpoint``, ``--out``,
+    ``--weights-out`` and ``--card``."""
+    parser.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    parser.add_argument("--out", required=True, help="output .onnx path")
+    parser.add_argument("--weights-out", help="also write the bare weights (.pt) here")
+    parser.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
+
+
+def run_export(out: str | Path, steps, keys: tuple[str, ...]) -> int:
+    """An exporter command's run: ``steps()`` (the export, then the weights and the card it
+    was asked for) returns the export's metadata, whose ``keys`` are printed as one JSON
+    line; an OSError, RuntimeError or KeyError is one ``error:`` line on stderr and exit 2,
+    and a failed export leaves no half-written ``out`` behind."""
+    import sys
+
+    out = Path(out)
+    try:
+        meta = steps()
+    except (OSError, RuntimeError, KeyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        out.with_name(out.name + ".tmp").unlink(missing_ok=True)
+    print(json.dumps({k: meta[k] for k in keys}))
+    return 0

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from model_export.card import read_run, split_digest
-from model_export.export import finish_export
+from model_export.export import export_arguments, finish_export, run_export
 from model_export.parity import ParityReport
 from pcsnet.saliency import DESCRIPTOR_COUNT, DESCRIPTOR_SPEC, descriptors
 from training.checkpoint import read_checkpoint, save_checkpoint
@@ -204,15 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m model_export.saliency_descriptors_export", description=__doc__
     )
-    p.add_argument("--checkpoint", required=True, help="training checkpoint or shipped .pt")
-    p.add_argument("--out", required=True, help="output .onnx path")
-    p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
-    p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
+    export_arguments(p)
     p.add_argument(
         "--config", default=CONFIG, help="the training configuration, as the card names it"
     )
     args = p.parse_args(argv)
-    try:
+
+    def steps() -> dict:
         meta = export_descriptor_saliency(args.checkpoint, args.out)
         if args.weights_out:
             net, state = load_descriptor_checkpoint(args.checkpoint)
@@ -223,13 +221,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.card:
             card = Path(args.out).with_suffix(".md")
             write_descriptor_card(card, Path(args.checkpoint).parent, meta, args.config)
-    except (OSError, RuntimeError, KeyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    finally:  # a failed export leaves no half-written file behind
-        Path(args.out).with_name(Path(args.out).name + ".tmp").unlink(missing_ok=True)
-    print(json.dumps({k: meta[k] for k in ("s_ref", "parity_max_abs", "bytes", "sha256")}))
-    return 0
+        return meta
+
+    return run_export(args.out, steps, ("s_ref", "parity_max_abs", "bytes", "sha256"))
 
 
 if __name__ == "__main__":

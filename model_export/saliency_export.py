@@ -23,7 +23,7 @@ import onnx
 import torch
 
 from model_export.card import read_run, split_digest
-from model_export.export import finish_export, random_patches
+from model_export.export import export_arguments, finish_export, random_patches, run_export
 from model_export.parity import ParityReport, tie_aware_parity
 from training.checkpoint import read_checkpoint, save_checkpoint
 from training.model import ModelConfig
@@ -265,17 +265,15 @@ def write_saliency_card(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m model_export.saliency_export", description=__doc__)
-    p.add_argument("--checkpoint", required=True, help="saliency checkpoint or shipped .pt")
-    p.add_argument("--out", required=True, help="output .onnx path")
-    p.add_argument("--weights-out", help="also write the bare weights (.pt) here")
-    p.add_argument("--card", action="store_true", help="write the model card beside the .onnx")
+    export_arguments(p, "saliency checkpoint or shipped .pt")
     p.add_argument(
         "--config",
         default="training/configs/saliency.toml",
         help="the training configuration the run used, as the card names it",
     )
     args = p.parse_args(argv)
-    try:
+
+    def steps() -> dict:
         meta = export_saliency(args.checkpoint, args.out)
         if args.weights_out:
             net, state = load_saliency_checkpoint(args.checkpoint)
@@ -285,13 +283,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.card:
             card = Path(args.out).with_suffix(".md")
             write_saliency_card(card, Path(args.checkpoint).parent, meta, args.config)
-    except (OSError, RuntimeError, KeyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    finally:  # a failed export leaves no half-written file behind
-        Path(args.out).with_name(Path(args.out).name + ".tmp").unlink(missing_ok=True)
-    print(json.dumps({k: meta[k] for k in ("n", "s_ref", "parity_max_abs", "bytes", "sha256")}))
-    return 0
+        return meta
+
+    return run_export(args.out, steps, ("n", "s_ref", "parity_max_abs", "bytes", "sha256"))
 
 
 if __name__ == "__main__":
