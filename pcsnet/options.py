@@ -22,6 +22,8 @@ PROJECT = ("auto", "jet", "none")
 # the projection's fit averaging (pcsnet.project.average_heights): auto = where the support
 # reached its cap (noisy input), on = always after a projection, off = never
 FIT_AVERAGE = ("auto", "on", "off")
+# the merge's data filter (pcsnet.pipeline.merge_patches): auto = on noisy input, on, off
+DATA_FILTER = ("auto", "on", "off")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -101,8 +103,9 @@ def add_saliency_argument(parser) -> None:
 
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
-    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average`` and, with ``project``,
-    ``--project``; the defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
+    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter`` and, with
+    ``project``, ``--project``; the defaults are the pipeline's
+    (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 
     parser.add_argument(
@@ -131,6 +134,13 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         default="auto",
         help="after the projection, each point moved to the mean height of its neighbours' "
         "fits: auto = on noisy input (where the fits' support is at its cap), on, off",
+    )
+    parser.add_argument(
+        "--data-filter",
+        choices=DATA_FILTER,
+        default="auto",
+        help="the merge drops the network's points that lie far from every input point (over "
+        "a scan's holes, beside thin parts): auto = on noisy input, on, off",
     )
     if project:
         parser.add_argument(

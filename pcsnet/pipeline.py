@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
 from pcsnet.options import (
+    DATA_FILTER,
     FIT_AVERAGE,
     MESHERS,
     METHODS,
@@ -52,7 +53,7 @@ from pcsnet.sampling import (
 )
 
 if TYPE_CHECKING:
-    from pcsnet.project import Fits
+    from pcsnet.project import Fits, NoiseEstimate
     from pcsnet.simplifier import Simplifier
 
 Progress = Callable[[str, float], None]
@@ -62,6 +63,10 @@ SALIENCY_POINTS = 5000  # scale of the geometric ŝ in adaptive mode (training's
 # coarse ŝ, bench/saliency_eval.py) one gives 0.479, the mean of 8 0.640, at 0.07 s per
 # subsample per 150K points
 SALIENCY_DRAWS = 8
+# the merge's data filter: a candidate farther from the input than this many times the
+# candidates' median distance to it lies off the data (val, 12 meshes: scan p2f -3 to -4%,
+# 1% and 2% -1 to -2%; 3.5 keeps half of that, 2 costs triangles; the lab's data_filter.py)
+DATA_FILTER_FACTOR = 2.5
 
 
 # Default oversampling per mode (val-split figures: experiments/results-history.md). Uniform:
@@ -134,6 +139,12 @@ class SimplifyParams:
     # support reached its cap (noisy input: on the val meshes at 2% p2f -8%, on clean input
     # it would cost accuracy), "on" after every projection, "off" never
     fit_average: str = "auto"
+    # the merge's data filter (merge_patches): the network's candidates farther from every
+    # input point than DATA_FILTER_FACTOR times their median distance are dropped before the
+    # trim (a scan's holes, beside thin parts: the projection cannot bring those back).
+    # "auto" on noisy input (pcsnet.project.noisy: on clean input the points it drops are
+    # ones the projection corrects, and dropping them costs D_h), "on", "off"
+    data_filter: str = "auto"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -181,6 +192,10 @@ class SimplifyParams:
         if self.fit_average not in FIT_AVERAGE:
             raise ParameterError(
                 f"fit_average must be {choices(FIT_AVERAGE)}, got {self.fit_average!r}"
+            )
+        if self.data_filter not in DATA_FILTER:
+            raise ParameterError(
+                f"data_filter must be {choices(DATA_FILTER)}, got {self.data_filter!r}"
             )
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
@@ -324,17 +339,24 @@ def _baseline(
 
 
 def _project(
-    out: np.ndarray, unit: np.ndarray, params: SimplifyParams
+    out: np.ndarray,
+    unit: np.ndarray,
+    params: SimplifyParams,
+    noise: NoiseEstimate | None = None,
+    trees: list | None = None,
 ) -> tuple[np.ndarray, Fits | None, StageRecord]:
     """The projection stage (pcsnet.project) on ``out`` in the unit-sphere frame: the moved
     points, the :class:`pcsnet.project.Fits` they landed on (None when none) and the
     stage's record (its parameters under ``meta["project"]``). The fit averaging
     (``params.fit_average``) is part of this stage; its record is ``info["fit_average"]``:
-    the neighbours averaged and the median shift, or None when it did not run."""
+    the neighbours averaged and the median shift, or None when it did not run. ``noise``
+    and ``trees``: the input's noise estimate and search tree when the merge made them."""
     from pcsnet.project import fit_average, project_auto
 
     t = time.perf_counter()
-    out, info, fits = project_auto(out, unit, seed=params.seed, with_fits=True)
+    out, info, fits = project_auto(
+        out, unit, seed=params.seed, with_fits=True, noise=noise, trees=trees or None
+    )
     out, info["fit_average"] = fit_average(out, fits, info, params.fit_average)
     return out, fits, StageRecord("project", time.perf_counter() - t, {"project": info})
 
@@ -460,16 +482,20 @@ def _network(
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    merged, stats = merge_patches(unit, cand, owner, unit[seeds], m_target, params, radii)
+    distance, trees, estimate = _data_distance(unit, cand, params)
+    merged, stats = merge_patches(
+        unit, cand, owner, unit[seeds], m_target, params, radii, data_distance=distance
+    )
     stages.append(StageRecord("merge", time.perf_counter() - t))
     fits = noise = None
     if params.project in ("auto", "jet"):
         # before the relaxation, which then keeps every point on the fit it was projected
         # onto: the points stay on the input's surface while their spacing is evened out
         report("project", 0.0)
-        merged, fits, stage = _project(merged, unit, params)
+        merged, fits, stage = _project(merged, unit, params, estimate, trees)
         stages.append(stage)
         noise = stage.meta["project"]
+    del trees
     step = relax_step(params, noise)
     if params.relax:
         report("relax", 0.0)
@@ -485,6 +511,7 @@ def _network(
         "model_file": model.path.name,
         "providers": model.meta.get("providers"),
         "merge": stats,
+        "data_filter": distance is not None,
         "relax_iterations": params.relax,
         "relax_step": step,
         "rim_hold": params.rim_hold,
@@ -494,6 +521,26 @@ def _network(
     }
     normals = None if fits is None else fits.normals_at(merged)
     return merged, normals, stages, run_meta
+
+
+def _data_distance(unit: np.ndarray, cand: np.ndarray, params: SimplifyParams):
+    """The merge's data filter (``params.data_filter``): the distance ``(C,)`` of each
+    candidate in ``cand : (C, 3)`` to its nearest point of the unit cloud, or None where the
+    filter does not run; the search tree built for it, in a list the projection empties as it
+    frees the tree (empty when none was built); and the input's noise estimate when "auto"
+    measured it (the projection's own: the same function, seed and tree)."""
+    from pcsnet.project import estimate_noise, noisy, surface_tree
+
+    if params.data_filter == "off" or len(cand) == 0:
+        return None, [], None
+    tree = surface_tree(unit)
+    estimate = None
+    if params.data_filter == "auto":
+        estimate = estimate_noise(unit, seed=params.seed, tree=tree)
+        if not noisy(estimate):
+            return None, [tree], estimate
+    distance = tree.query(cand, k=1, workers=-1)[0]
+    return distance, [tree], estimate
 
 
 def relax_step(params: SimplifyParams, noise: dict | None) -> float:
@@ -551,12 +598,15 @@ def merge_patches(
     m_target: int,
     params: SimplifyParams,
     radii: np.ndarray | None = None,
+    data_distance: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Merge per-patch outputs ``cand : (K·m, 3)`` (``owner`` = patch of each) into exactly
-    ``m_target`` points: drop points that left their own cell (a neighbouring patch covers
-    that ground), drop near-duplicates (closer than 0.25× the median output spacing), then
-    remove the surplus (``params.trim``: weighted sample elimination or FPS) or fill by
-    farthest input points.
+    ``m_target`` points: with ``data_distance : (K·m,)``, each candidate's distance to its
+    nearest input point, drop the candidates farther than ``DATA_FILTER_FACTOR`` times the
+    median of it (the data filter; never below ``m_target`` candidates: the nearest stay);
+    drop points that left their own cell (a neighbouring patch covers that ground), drop
+    near-duplicates (closer than 0.25× the median output spacing), then remove the surplus
+    (``params.trim``: weighted sample elimination or FPS) or fill by farthest input points.
 
     Adaptive mode passes the seeds' Poisson-disk ``radii : (K,)``: cells are then the weighted
     Voronoi cells (argmin |p − s_j| / r_j), the near-duplicate distance shrinks with the
@@ -565,6 +615,13 @@ def merge_patches(
     (FPS would even it out). Returns the points and counts."""
     stats: dict[str, int] = {"candidates": int(len(cand))}
     rel = None if radii is None else radii / float(np.median(radii))
+    if data_distance is not None and len(cand) > m_target:
+        keep = data_distance <= DATA_FILTER_FACTOR * float(np.median(data_distance))
+        if keep.sum() < m_target:
+            keep = np.zeros(len(cand), dtype=bool)
+            keep[np.argsort(data_distance, kind="stable")[:m_target]] = True
+        stats["off_data"] = int((~keep).sum())
+        cand, owner = cand[keep], owner[keep]
     if params.keep_own_cell and len(seed_points) > 1:
         if radii is None:
             nearest = cKDTree(seed_points).query(cand, k=1, workers=-1)[1]

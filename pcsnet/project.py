@@ -56,6 +56,7 @@ BAND = 3.0  # the anchor band's half-width at the anchor, in noise σ
 # meshes at σ from 0.25% to 3% of the radius)
 _RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
 _TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
+SUPPORT_LEAST = 12  # the support support_size gives a clean surface sampled finely
 SUPPORT_MOST = 384  # the largest support support_size gives
 # average_heights: the fits averaged at each point (its own included), the least cosine
 # between a neighbour fit's normal and the point's own for that fit to count (about 26°: a
@@ -464,7 +465,13 @@ def project(
     return out
 
 
-def support_size(noise: NoiseEstimate, least: int = 12, most: int = SUPPORT_MOST) -> int:
+def noisy(noise: NoiseEstimate) -> bool:
+    """Whether a cloud of this noise is noisy: its support (:func:`support_size`) is above
+    the least, which a clean surface sampled finely gets."""
+    return support_size(noise) > SUPPORT_LEAST
+
+
+def support_size(noise: NoiseEstimate, least: int = SUPPORT_LEAST, most: int = SUPPORT_MOST) -> int:
     """Input points per fit for a cloud of this noise: ``least`` while σ / r (the noise over
     the radius of the estimate's fits) is under 0.05, a clean surface sampled finely, then
     15 more points per 0.01 of σ / r, up to ``most``: the fit's variance falls as 1 / k, its
@@ -526,12 +533,15 @@ def project_auto(
     workers: int = -1,
     with_fits: bool = False,
     blend: bool = True,
+    noise: NoiseEstimate | None = None,
+    trees: list | None = None,
 ):
     """:func:`project_support` with ``k`` from :func:`support_size` of
-    :func:`estimate_noise` of the ``surface``, the large fit's neighbours weighed by their
-    distance from the plane of a fit over ``ANCHOR_K`` points (a band of ``BAND`` times the
-    calibrated noise σ, widened by the anchor's curvature: :func:`fit_at`), and blended with
-    a small fit over k / GUARD_DIVISOR points (at least ``GUARD_K``).
+    :func:`estimate_noise` of the ``surface`` (``noise``, when the caller has it), the large
+    fit's neighbours weighed by their distance from the plane of a fit over ``ANCHOR_K``
+    points (a band of ``BAND`` times the calibrated noise σ, widened by the anchor's
+    curvature: :func:`fit_at`), and blended with a small fit over k / GUARD_DIVISOR points
+    (at least ``GUARD_K``).
 
     The blend: a large fit has less variance and more bias (curvature, thin parts and
     creases its support straddles) than a small one. With g the small fit's height above
@@ -546,7 +556,9 @@ def project_auto(
     the whole projection runs a second time from the moved points, its scale held to at most
     ``SECOND_PASS_SCALE``.
 
-    ``blend`` False leaves the large fits alone (the ablation's row). Returns the moved points
+    ``blend`` False leaves the large fits alone (the ablation's row). ``trees``: a list
+    holding one search tree of ``surface`` (:func:`surface_tree`) when the caller built one;
+    it is emptied as the tree is freed. Returns the moved points
     ``(M, 3)`` and the parameters used (the noise estimate, k, the mean blend weight and the
     variance scale of the last pass, the passes, the median move; after a second pass the
     first pass's scale and the one the second pass's median gap asked for), and with
@@ -559,8 +571,10 @@ def project_auto(
     surf = as_points(surface, "surface")
     # one search tree of the input serves the noise estimate and the first pass, which frees
     # it (``trees`` is emptied) before its fits to cell centroids
-    trees = [surface_tree(surf)] if len(surf) else []
-    noise = estimate_noise(surf, seed=seed, tree=trees[0] if trees else None)
+    if trees is None:
+        trees = [surface_tree(surf)] if len(surf) else []
+    if noise is None:
+        noise = estimate_noise(surf, seed=seed, tree=trees[0] if trees else None)
     k = support_size(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
     meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
