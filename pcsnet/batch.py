@@ -472,6 +472,7 @@ def cmd_batch(args) -> int:
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
+        data_filter=args.data_filter,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

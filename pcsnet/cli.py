@@ -225,6 +225,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
+        data_filter=args.data_filter,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

@@ -3,7 +3,7 @@
     pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
-                  [--fit-average auto|on|off]
+                  [--fit-average auto|on|off] [--data-filter auto|on|off]
                   [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
@@ -88,6 +88,7 @@ class Options:
     rim_hold: bool = True
     relax_step: float = 0.0
     fit_average: str = "auto"
+    data_filter: str = "auto"
 
     @property
     def format(self) -> str:
@@ -119,6 +120,8 @@ class Options:
             data["relax_step"] = repr(self.relax_step)
         if self.fit_average != "auto":
             data["fit_average"] = self.fit_average
+        if self.data_filter != "auto":
+            data["data_filter"] = self.data_filter
         return data
 
     def key(self) -> dict[str, Any]:
@@ -534,6 +537,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         rim_hold=options.rim_hold,
         relax_step=options.relax_step,
         fit_average=options.fit_average,
+        data_filter=options.data_filter,
     )
     try:
         cloud = read_points(task.source)
@@ -696,6 +700,7 @@ def main(argv: list[str] | None = None) -> int:
         rim_hold=args.rim_hold,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
+        data_filter=args.data_filter,
     )
     files, problems = expand_inputs(args.inputs)
     try:

@@ -23,6 +23,7 @@ from pcsnet.io import (
 )
 from pcsnet.options import (
     ATTRIBUTES,
+    DATA_FILTER,
     FIT_AVERAGE,
     MESH_FORMATS,
     METHODS,
@@ -67,6 +68,7 @@ class SimplifyRequest:
     relax_step: float = 0.0
     saliency: str = "geometric"  # adaptive mode's ŝ
     fit_average: str = "auto"
+    data_filter: str = "auto"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -109,6 +111,7 @@ class SimplifyRequest:
             rim_hold=self.rim_hold,
             relax_step=self.relax_step,
             fit_average=self.fit_average,
+            data_filter=self.data_filter,
         )
 
 
@@ -159,6 +162,13 @@ def simplify_form(
             "neighbours' fits: auto (on noisy input), on, off"
         ),
     ] = "auto",
+    data_filter: Annotated[
+        Literal[DATA_FILTER],
+        Form(
+            description="the merge drops the network's points far from every input point: "
+            "auto (on noisy input), on, off"
+        ),
+    ] = "auto",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -185,6 +195,7 @@ def simplify_form(
         relax_step=relax_step,
         saliency=saliency,
         fit_average=fit_average,
+        data_filter=data_filter,
     )
 
 

@@ -274,3 +274,24 @@ def test_cli_fit_average_switch_reaches_the_pipeline(tmp_path, torus):
     for setting, points in outs.items():
         want = simplify(cloud, SimplifyParams(points=400, fit_average=setting))
         np.testing.assert_allclose(points, want.points, atol=1e-9)
+
+
+def test_cli_data_filter_switch_reaches_the_pipeline(tmp_path, torus):
+    """``--data-filter``: on a clean torus auto does not filter and on does, so the two give
+    other points; each equals the library call with that setting."""
+    from pcsnet.cli import main
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    cloud = torus(4000, seed=7)
+    src = tmp_path / "in.ply"
+    pcsnet.write(src, cloud)
+    outs = {}
+    for setting in ("auto", "on"):
+        out = tmp_path / f"{setting}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "400", "--quiet"]
+        assert main([*argv, "--data-filter", setting]) == 0
+        outs[setting] = pcsnet.read(out).points
+    assert not np.array_equal(outs["auto"], outs["on"])
+    for setting, points in outs.items():
+        want = simplify(cloud, SimplifyParams(points=400, data_filter=setting))
+        np.testing.assert_allclose(points, want.points, atol=1e-9)

@@ -393,6 +393,15 @@ def test_fit_average_is_sent_only_when_not_the_default():
         pc._parser().parse_args([*base, "--fit-average", "always"])
 
 
+def test_data_filter_is_sent_only_when_not_the_default():
+    assert "data_filter" not in pc.Options(points=3).form()
+    assert pc.Options(points=3, data_filter="off").form()["data_filter"] == "off"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    assert pc._parser().parse_args([*base, "--data-filter", "on"]).data_filter == "on"
+    with pytest.raises(SystemExit):
+        pc._parser().parse_args([*base, "--data-filter", "always"])
+
+
 def test_saliency_source_is_sent_only_when_asked():
     assert "saliency" not in pc.Options(points=3, mode="adaptive").form()
     form = pc.Options(points=3, mode="adaptive", saliency="network").form()

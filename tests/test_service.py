@@ -146,10 +146,9 @@ def test_simplify_xyz_ratio_and_baseline(client, cloud):
 
 
 def test_classical_stages_are_switchable_over_http(client, cloud, torus, service_model):
-    """``project``, ``relax``, ``rim_hold``, ``relax_step`` and ``fit_average`` reach the
-    pipeline: each
-    setting gives the library call's points with the same setting, and turning the stages
-    off gives other points than the defaults."""
+    """``project``, ``relax``, ``rim_hold``, ``relax_step``, ``fit_average`` and
+    ``data_filter`` reach the pipeline: each setting gives the library call's points with the
+    same setting, and turning the stages off gives other points than the defaults."""
     from pcsnet.pipeline import SimplifyParams, simplify
 
     outs = {}
@@ -158,6 +157,7 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
         ("off", {"project": "none", "relax": "0"}),
         ("loose", {"rim_hold": "false", "relax_step": "0.6", "relax": "10"}),
         ("averaged", {"fit_average": "on"}),
+        ("filtered", {"data_filter": "on"}),
     ):
         data = {"points": "300", **fields}
         r = client.post("/v1/simplify", files={"file": ("torus.ply", cloud)}, data=data)
@@ -166,10 +166,12 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
     assert not np.array_equal(outs["default"], outs["off"])
     assert not np.array_equal(outs["default"], outs["loose"])
     assert not np.array_equal(outs["default"], outs["averaged"])
+    assert not np.array_equal(outs["default"], outs["filtered"])
     settings = {
         "off": {"project": "none", "relax": 0},
         "loose": {"rim_hold": False, "relax_step": 0.6, "relax": 10},
         "averaged": {"fit_average": "on"},
+        "filtered": {"data_filter": "on"},
     }
     for name, extra in settings.items():
         want = simplify(torus(3000), SimplifyParams(points=300, model=service_model, **extra))
@@ -246,6 +248,7 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "relax_step": "1.5"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "rim_hold": "maybe"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "fit_average": "always"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "data_filter": "always"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
