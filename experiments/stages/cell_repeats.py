@@ -63,9 +63,9 @@ def repeated_patch(unit, k, n, params, sal):
 def install() -> None:
     merge = pipeline.merge_patches
 
-    def merge_cells(unit, cand, owner, seed_points, m_target, params, radii=None):
+    def merge_cells(unit, cand, owner, seed_points, m_target, params, radii=None, **kw):
         owner = np.repeat(STATE["cell"], len(cand) // len(STATE["cell"]))
-        return merge(unit, cand, owner, seed_points, m_target, params, radii)
+        return merge(unit, cand, owner, seed_points, m_target, params, radii, **kw)
 
     pipeline._patch, pipeline.merge_patches = repeated_patch, merge_cells
 
