@@ -495,7 +495,7 @@ def _network(
         merged, fits, stage = _project(merged, unit, params, estimate, trees)
         stages.append(stage)
         noise = stage.meta["project"]
-    del trees
+    del trees  # the input's search tree, where no projection freed it, before the relaxation
     step = relax_step(params, noise)
     if params.relax:
         report("relax", 0.0)

@@ -255,12 +255,15 @@ def test_cli_relax_step_reaches_the_pipeline(tmp_path, torus):
         np.testing.assert_allclose(points, want.points, atol=1e-9)
 
 
-def test_cli_fit_average_switch_reaches_the_pipeline(tmp_path, torus):
-    """``--fit-average``: on a clean torus auto leaves the fits alone and on averages them,
-    so the two give other points; each equals the library call with that setting."""
+@pytest.mark.parametrize("flag", ["--fit-average", "--data-filter"])
+def test_cli_auto_on_switches_reach_the_pipeline(tmp_path, torus, flag):
+    """``--fit-average`` and ``--data-filter``: on a clean torus auto leaves the fits alone
+    (does not filter) and on averages them (filters), so the two give other points; each
+    equals the library call with that setting."""
     from pcsnet.cli import main
     from pcsnet.pipeline import SimplifyParams, simplify
 
+    field = flag.removeprefix("--").replace("-", "_")
     cloud = torus(4000, seed=7)
     src = tmp_path / "in.ply"
     pcsnet.write(src, cloud)
@@ -268,30 +271,9 @@ def test_cli_fit_average_switch_reaches_the_pipeline(tmp_path, torus):
     for setting in ("auto", "on"):
         out = tmp_path / f"{setting}.ply"
         argv = ["simplify", str(src), "-o", str(out), "--points", "400", "--quiet"]
-        assert main([*argv, "--fit-average", setting]) == 0
+        assert main([*argv, flag, setting]) == 0
         outs[setting] = pcsnet.read(out).points
     assert not np.array_equal(outs["auto"], outs["on"])
     for setting, points in outs.items():
-        want = simplify(cloud, SimplifyParams(points=400, fit_average=setting))
-        np.testing.assert_allclose(points, want.points, atol=1e-9)
-
-
-def test_cli_data_filter_switch_reaches_the_pipeline(tmp_path, torus):
-    """``--data-filter``: on a clean torus auto does not filter and on does, so the two give
-    other points; each equals the library call with that setting."""
-    from pcsnet.cli import main
-    from pcsnet.pipeline import SimplifyParams, simplify
-
-    cloud = torus(4000, seed=7)
-    src = tmp_path / "in.ply"
-    pcsnet.write(src, cloud)
-    outs = {}
-    for setting in ("auto", "on"):
-        out = tmp_path / f"{setting}.ply"
-        argv = ["simplify", str(src), "-o", str(out), "--points", "400", "--quiet"]
-        assert main([*argv, "--data-filter", setting]) == 0
-        outs[setting] = pcsnet.read(out).points
-    assert not np.array_equal(outs["auto"], outs["on"])
-    for setting, points in outs.items():
-        want = simplify(cloud, SimplifyParams(points=400, data_filter=setting))
+        want = simplify(cloud, SimplifyParams(points=400, **{field: setting}))
         np.testing.assert_allclose(points, want.points, atol=1e-9)

@@ -384,22 +384,15 @@ def test_stage_switches_reach_the_server_and_the_local_run(
     assert pc.main(["simplify", src, "-o", str(tmp_path), "--points", "3", "--relax", "200"]) == 2
 
 
-def test_fit_average_is_sent_only_when_not_the_default():
-    assert "fit_average" not in pc.Options(points=3).form()
-    assert pc.Options(points=3, fit_average="off").form()["fit_average"] == "off"
+@pytest.mark.parametrize("field", ["fit_average", "data_filter"])
+def test_auto_on_off_stage_is_sent_only_when_not_the_default(field):
+    flag = "--" + field.replace("_", "-")
+    assert field not in pc.Options(points=3).form()
+    assert pc.Options(points=3, **{field: "off"}).form()[field] == "off"
     base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
-    assert pc._parser().parse_args([*base, "--fit-average", "on"]).fit_average == "on"
+    assert getattr(pc._parser().parse_args([*base, flag, "on"]), field) == "on"
     with pytest.raises(SystemExit):
-        pc._parser().parse_args([*base, "--fit-average", "always"])
-
-
-def test_data_filter_is_sent_only_when_not_the_default():
-    assert "data_filter" not in pc.Options(points=3).form()
-    assert pc.Options(points=3, data_filter="off").form()["data_filter"] == "off"
-    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
-    assert pc._parser().parse_args([*base, "--data-filter", "on"]).data_filter == "on"
-    with pytest.raises(SystemExit):
-        pc._parser().parse_args([*base, "--data-filter", "always"])
+        pc._parser().parse_args([*base, flag, "always"])
 
 
 def test_saliency_source_is_sent_only_when_asked():

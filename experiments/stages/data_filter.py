@@ -2,9 +2,9 @@
 the whole pipeline with the filter off, auto (the shipped setting: on noisy input), or on at
 several factors (pcsnet.pipeline.DATA_FILTER_FACTOR: a candidate farther from the input than
 that many times the candidates' median distance to it is dropped); i.i.d. noisy and
-scan-like clouds (the clouds of pcsnet.bench.quality), each meshed with Co3Ne. Each row also
-carries the candidates dropped, the rms and the 99th percentile of the points' distances to
-the GT.
+scan-like clouds (variants.input_clouds: the clouds of pcsnet.bench.quality), each meshed
+with Co3Ne. Each row also carries the candidates dropped, the rms and the 99th percentile of
+the points' distances to the GT.
 
 .venv/bin/python experiments/stages/data_filter.py --noise 0 0.005 0.01 0.02 \
     --scan 0.005 0.01 --out experiments/rows/data-filter-val.json
@@ -22,30 +22,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from variants import DATA, keep_row, mesh_row  # noqa: E402
+from variants import input_clouds, keep_row, mesh_row  # noqa: E402
 
 import pcsnet.pipeline as pl  # noqa: E402
-from pcsnet.bench import manifest_meshes  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import point_to_surface_distances  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
-from pcsnet.scanner import ScanParams, scan  # noqa: E402
 
 KEYS = ("p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "components", "holes")
-
-
-def clouds(noises, scans, n=150_000):
-    """(input kind, mesh name, GT vertices, faces, cloud, noise) for every val mesh."""
-    for fi, f in enumerate(manifest_meshes(DATA, "val")):
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, fc, n, seed=fi)
-        for noise in noises:
-            rng = np.random.default_rng(1000 + fi)
-            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
-            yield "iid", f.stem, v, fc, cloud, noise
-        for noise in scans:
-            yield "scan", f.stem, v, fc, scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0], noise
 
 
 def run(cloud, spec: str, m: int):
@@ -67,7 +49,7 @@ def main():
     ap.add_argument("--out", default="/tmp/data-filter-val.json")
     a = ap.parse_args()
     rows = []
-    for kind, name, v, fc, cloud, noise in clouds(a.noise, a.scan):
+    for kind, _, name, v, fc, cloud, noise in input_clouds(a.noise, a.scan):
         for spec in a.settings:
             r = run(cloud, spec, 15000)
             d = point_to_surface_distances(r.points, v, fc)

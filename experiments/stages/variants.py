@@ -245,37 +245,53 @@ def mesh_row(points, v, fc, keys, **row) -> dict:
     return {**row, **{k: float(ev[k]) for k in keys}}
 
 
-def val_clouds(meshes, noises, n=150_000, m=15000):
-    """(mesh name, GT vertices, faces, noisy cloud, σ, the network's merged output) for the
-    val meshes whose names contain one of ``meshes`` (all when empty), at each σ of
-    ``noises``: the clouds of pcsnet.bench.quality."""
+def input_clouds(noises, scans=(), meshes=(), n=150_000):
+    """(input kind "iid" or "scan", mesh index, mesh name, GT vertices, faces, cloud, noise)
+    for the val meshes whose names contain one of ``meshes`` (all when empty): per mesh, the
+    i.i.d. cloud at each σ of ``noises``, then the scan-like cloud at each noise of
+    ``scans``; the clouds of pcsnet.bench.quality."""
     for fi, f in enumerate(manifest_meshes(DATA, "val")):
         if meshes and not any(s in f.stem for s in meshes):
             continue
         v, fc = read_mesh(f)
         v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, fc, n, seed=fi)
+        if noises:
+            clean, _ = sample_surface(v, fc, n, seed=fi)
         for noise in noises:
             rng = np.random.default_rng(1000 + fi)
             cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
-            yield f.stem, v, fc, cloud, noise, network_output(f.stem, fi, cloud, noise, m)
+            yield "iid", fi, f.stem, v, fc, cloud, noise
+        for noise in scans:
+            yield (
+                "scan",
+                fi,
+                f.stem,
+                v,
+                fc,
+                scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0],
+                noise,
+            )
+
+
+def val_clouds(meshes, noises, n=150_000, m=15000):
+    """(mesh name, GT vertices, faces, noisy cloud, σ, the network's merged output) for the
+    val meshes whose names contain one of ``meshes`` (all when empty), at each σ of
+    ``noises``: the clouds of pcsnet.bench.quality."""
+    for _, fi, name, v, fc, cloud, noise in input_clouds(noises, (), meshes, n):
+        yield name, v, fc, cloud, noise, network_output(name, fi, cloud, noise, m)
 
 
 def scan_clouds(noises, n=150_000, m=15000):
     """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)."""
     CACHE.mkdir(exist_ok=True)
-    for fi, f in enumerate(manifest_meshes(DATA, "val")):
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        for noise in noises:
-            cloud = scan(v, fc, n, ScanParams(noise=noise), seed=fi)[0]
-            cached = CACHE / f"{f.stem}-scan{noise:g}.npy"
-            if cached.exists():
-                q = np.load(cached)
-            else:
-                q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
-                np.save(cached, q)
-            yield f.stem, v, fc, cloud, noise, q
+    for _, _, name, v, fc, cloud, noise in input_clouds((), noises, (), n):
+        cached = CACHE / f"{name}-scan{noise:g}.npy"
+        if cached.exists():
+            q = np.load(cached)
+        else:
+            q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
+            np.save(cached, q)
+        yield name, v, fc, cloud, noise, q
 
 
 def val_and_scan_clouds(noises, scans):
