@@ -1,5 +1,5 @@
 """Build of the optional native extensions: ``pcsnet._co3ne`` (Co3Ne over geogram) and
-``pcsnet._fits`` (the projection's local fits, plain C).
+``pcsnet._fits`` (the projection's local fits and the grid neighbour search, plain C).
 
 The metadata lives in pyproject.toml; this file only adds the extensions. ``_co3ne`` links
 the static ``libgeogram.a`` and the TBB/OpenMP runtimes bundled in the ``geogram`` wheel,
@@ -144,7 +144,8 @@ def fits_extension() -> list[Extension]:
     return [
         Extension(
             FITS_NAME,
-            sources=[FITS_SOURCE],
+            sources=[FITS_SOURCE, "pcsnet/_fits/grid.c"],
+            depends=["pcsnet/_fits/grid.h"],
             extra_compile_args=["-O2", "-fvisibility=hidden", "-g0"],
         )
     ]

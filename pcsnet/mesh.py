@@ -31,6 +31,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import DependencyError, InputError, ParameterError
+from pcsnet.neighbours import Grid
 from pcsnet.options import MESHERS
 from pcsnet.sampling import as_points, nearest_neighbour_spacing
 
@@ -254,7 +255,7 @@ def map_to_input(
     rv = as_points(rec_vertices, "rec_vertices")
     rf = np.asarray(rec_faces, dtype=np.int64).reshape(-1, 3)
     if len(rv):
-        dist, nearest = cKDTree(pts).query(rv, k=1, workers=-1)
+        dist, nearest = Grid(pts).query(rv, k=1, workers=-1)
         hit = dist <= tol
     else:
         nearest = np.zeros(0, dtype=np.int64)

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import InputError, MeshError, ParameterError
+from pcsnet.neighbours import Grid
 from pcsnet.options import (
     DATA_FILTER,
     FIT_AVERAGE,
@@ -48,7 +49,6 @@ from pcsnet.sampling import (
     eliminate,
     exact_count,
     scaled_trim,
-    search_tree,
     unit_sphere_frame,
 )
 
@@ -631,7 +631,7 @@ def merge_patches(
         stats["outside_own_cell"] = int((~inside).sum())
         cand, owner = cand[inside], owner[inside]
     if len(cand) > 1:
-        spacing = float(np.median(search_tree(cand).query(cand, k=2)[0][:, 1]))
+        spacing = float(np.median(Grid(cand).query(cand, k=2, workers=-1)[0][:, 1]))
         tol = 0.25 * spacing * (1.0 if rel is None else min(1.0, float(rel.min())))
         keep = dedupe(cand, tol=tol)
         stats["near_duplicates"] = int(len(cand) - len(keep))

@@ -28,6 +28,7 @@ from itertools import repeat
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcsnet.neighbours import Grid
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
@@ -200,7 +201,7 @@ def estimate_noise(
     k: int = 32,
     samples: int = 2000,
     seed: int = 0,
-    tree: cKDTree | None = None,
+    tree: Grid | cKDTree | None = None,
 ) -> NoiseEstimate:
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
@@ -229,9 +230,11 @@ def estimate_noise(
     return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
 
 
-def surface_tree(points: np.ndarray) -> cKDTree:
-    """:func:`pcsnet.sampling.search_tree` of ``points``: quick to build at any size."""
-    return search_tree(points)
+def surface_tree(points: np.ndarray) -> Grid:
+    """The nearest-neighbour search of ``points`` the fits use: a
+    :class:`pcsnet.neighbours.Grid` (exact, the tree's distances to the bit, faster to
+    build and to query on a surface)."""
+    return Grid(points)
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
@@ -242,7 +245,24 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     pts = as_points(points)
     if not cell > 0:
         raise ValueError(f"cell must be > 0, got {cell}")
-    rel = pts - column_min(pts)
+    lo = column_min(pts)
+    if _NATIVE is not None and hasattr(_NATIVE, "cell_ranks") and len(pts):
+        # the same cells and order from the C build: floor((p - lo) / cell) is monotone in
+        # p, so the largest cell index of each axis is the one of its largest coordinate
+        dims = (np.floor((column_max(pts) - lo) / cell).astype(np.int64) + 1).tolist()
+        inverse = np.empty(len(pts), dtype=np.int64)
+        data = np.ascontiguousarray(pts, dtype=np.float64)
+        _NATIVE.cell_ranks(data, len(pts), *map(float, lo), float(cell), *dims, inverse)
+    else:
+        inverse = _cell_ranks(pts, lo, cell)
+    counts = np.bincount(inverse)
+    sums = np.stack([np.bincount(inverse, pts[:, d]) for d in range(3)], axis=1)
+    return sums / counts[:, None], counts.astype(np.float64)
+
+
+def _cell_ranks(pts: np.ndarray, lo: np.ndarray, cell: float) -> np.ndarray:
+    """Each point's cell of :func:`aggregate`, ranked in ascending key order."""
+    rel = pts - lo
     rel /= cell
     ijk = np.floor(rel, out=rel).astype(np.int64)
     del rel
@@ -259,9 +279,7 @@ def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
     inverse = np.empty(len(key), dtype=np.intp)
     inverse[order] = np.cumsum(first) - 1
-    counts = np.bincount(inverse)
-    sums = np.stack([np.bincount(inverse, pts[:, d]) for d in range(3)], axis=1)
-    return sums / counts[:, None], counts.astype(np.float64)
+    return inverse
 
 
 @dataclass(frozen=True)
@@ -347,7 +365,7 @@ def fit_at(
     k: int,
     workers: int = -1,
     weights: np.ndarray | None = None,
-    tree: cKDTree | None = None,
+    tree: Grid | cKDTree | None = None,
     anchor: Fits | None = None,
     band: float = 0.0,
     inner: int = 0,
@@ -370,10 +388,19 @@ def fit_at(
     surf = as_points(surface, "surface")
     tree = surface_tree(surf) if tree is None else tree
 
+    near = _NATIVE is not None and hasattr(_NATIVE, "fit_near")
+    counts = None if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+
     def block(start: int, off: int, dist_c: np.ndarray, idx_c: np.ndarray) -> tuple:
         dist, idx = dist_c[off : off + _BLOCK], idx_c[off : off + _BLOCK]
-        nb = surf[idx]
         at = pts[start + off : start + off + len(idx)]
+        if near:  # the C build reads the neighbourhoods from surf itself
+            lo = start + off
+            small = _fit_near(surf, idx, dist, inner, counts) if inner else None
+            banded = anchor is not None and band > 0
+            rows = anchor.rows(slice(lo, lo + len(idx))) if banded else None
+            return small, _fit_near(surf, idx, dist, k, counts, rows, band, at if spread else None)
+        nb = surf[idx]
         small = None
         if inner:
             small = _fit_rows(nb[:, :inner], dist[:, :inner], idx[:, :inner], weights, None, None)
@@ -412,6 +439,31 @@ def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
         w = w * extra
     centroid, tangents, normal, coef, _, spread = _fit(nb, w, False, at, noise)
     return centroid, tangents, normal, coef, dist[:, -1], spread
+
+
+def _fit_near(surf, idx, dist, k, counts, anchor=None, band=0.0, at=None) -> tuple:
+    """:func:`_fit_rows` of the first ``k`` neighbours ``idx, dist : (B, K)`` of each row,
+    the band about the ``anchor`` fits (one per row) when given, through the C build's
+    ``fit_near``: the (B, k, 3) neighbourhoods are read from ``surf`` there, not gathered
+    here. The same arithmetic as :func:`_fit_rows` and :func:`_band_weights` but for the
+    exponentials' last bit (the C library's against NumPy's)."""
+    b, stride = idx.shape
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    dist = np.ascontiguousarray(dist, dtype=np.float64)
+    rows = None
+    if anchor is not None:
+        co = anchor.coef
+        kappa = 2.0 * np.maximum(np.abs(co[:, 0]), np.abs(co[:, 2])) + np.abs(co[:, 1])
+        rows = np.ascontiguousarray(np.c_[anchor.centroid, anchor.normal, kappa])
+    at_ = None if at is None else np.ascontiguousarray(at, dtype=np.float64)
+    centroid, vecs = np.empty((b, 3)), np.empty((b, 3, 3))
+    coef, spread = np.empty((b, 6)), np.empty(b)
+    args = (surf, idx, dist, counts, rows, float(band), at_, centroid, vecs, coef, spread)
+    if _NATIVE.fit_near(b, k, stride, len(surf), *args):
+        raise np.linalg.LinAlgError("Singular matrix")
+    tangents = vecs[:, :, 1:].transpose(0, 2, 1)
+    reach = dist[:, k - 1]
+    return centroid, tangents, vecs[:, :, 0], coef, reach, spread if at is not None else None
 
 
 def _join(parts: list) -> Fits:
@@ -490,7 +542,7 @@ def fit_support(
     workers: int = -1,
     anchor: Fits | None = None,
     band: float = 0.0,
-    tree: cKDTree | None = None,
+    tree: Grid | cKDTree | None = None,
 ) -> Fits:
     """:func:`fit_at` over ``k`` input points; above 64, the fits are made to
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
@@ -586,7 +638,7 @@ def project_auto(
     # neighbour searches then walk the same part of the input's tree (twice as fast as a
     # scattered order at 96 neighbours). Each point's result does not depend on the order;
     # the results are put back in the points' own order at the end
-    order = surface_tree(pts).indices if len(pts) > 1 else np.arange(len(pts))
+    order = search_tree(pts).indices if len(pts) > 1 else np.arange(len(pts))
     start = pts[order]
     out, fits, meta["blend"], meta["blend_scale"], _ = _project_once(start, *args, trees=trees)
     if meta["blend_scale"] > REPASS_SCALE:
@@ -704,7 +756,7 @@ def average_heights(
     # fits are read from nearby rows; each point's result does not depend on the order
     order = search_tree(pts).indices
     placed = pts[order]
-    tree = search_tree(placed)
+    tree = Grid(placed)
     table = _fit_table(fits)[order]
     native = _NATIVE is not None and hasattr(_NATIVE, "heights")
 

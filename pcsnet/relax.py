@@ -20,6 +20,7 @@ from functools import partial
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcsnet.neighbours import Grid
 from pcsnet.sampling import as_points, search_tree
 
 _CHUNK = 131072
@@ -203,7 +204,7 @@ def _relax(
     def run(fn, items) -> list:
         return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
 
-    tree = search_tree(base)
+    tree = Grid(base)
     if surfaces is not None:
         centroid, tangents, normal, coef, reach = surfaces
     else:

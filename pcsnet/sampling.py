@@ -145,7 +145,7 @@ def farthest_point_sampling_naive(points: np.ndarray, k: int, seed: int) -> np.n
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """k nearest neighbours of each query among ``points`` (KD-tree).
+    """k nearest neighbours of each query among ``points`` (:class:`pcsnet.neighbours.Grid`).
 
     points : (N, 3), queries : (Q, 3). Returns ``dist : (Q, k) float64`` (Euclidean, not
     squared) and ``idx : (Q, k) int64``, sorted by distance. A query that is itself in
@@ -155,7 +155,9 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np
     q = as_points(queries, "queries")
     if not 0 < k <= len(pts):
         raise ValueError(f"k must be in [1, {len(pts)}], got {k}")
-    dist, idx = cKDTree(pts).query(q, k=k, workers=-1)
+    from pcsnet.neighbours import Grid  # it builds on this module
+
+    dist, idx = Grid(pts).query(q, k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     return dist, idx.astype(np.int64)

@@ -487,3 +487,54 @@ def test_native_heights_refuse_bad_arguments():
         pj._NATIVE.heights(2, 3, 4, *args, np.full(6, 9, dtype=np.int64), 0, 0.1, 0.9, 3.0, z(2))
     with pytest.raises(ValueError, match="table: expected 80"):
         pj._NATIVE.heights(2, 3, 4, z(79), *args[1:], z(6, dtype=np.int64), 0, 0.1, 0.9, 3.0, z(2))
+
+
+@pytest.mark.skipif(
+    pj._NATIVE is None or not hasattr(pj._NATIVE, "fit_near"), reason="pcsnet._fits not built"
+)
+@pytest.mark.parametrize("counted", [False, True])
+def test_fits_read_from_the_search_match_the_gathered_ones(monkeypatch, counted):
+    """fit_near (neighbourhoods read from the surface by index, weights and the anchor band
+    in C) gives the fits of a gather, _fit_rows and _band_weights, for a prefix of the
+    neighbour lists too (the inner fits)."""
+    rng = np.random.default_rng(11)
+    surf = _sphere(20000, 12) + rng.normal(0.0, 0.01, (20000, 3))
+    at = _sphere(500, 13) * 1.005
+    dist, idx = cKDTree(surf).query(at, k=40)
+    counts = rng.integers(1, 6, len(surf)).astype(np.float64) if counted else None
+    anchor = pj.fit_at(at, surf, 24, spread=False)
+    for k, anc, band, where in ((40, anchor, 0.02, at), (24, None, 0.0, None)):
+        got = pj._fit_near(surf, idx, dist, k, counts, anc, band, where)
+        nb = surf[idx[:, :k]]
+        extra = None if anc is None else pj._band_weights(nb, anc, slice(0, len(at)), band)
+        with monkeypatch.context() as m:
+            m.setattr(pj, "_NATIVE", None)
+            want = pj._fit_rows(nb, dist[:, :k], idx[:, :k], counts, extra, where)
+        np.testing.assert_allclose(got[0], want[0], atol=1e-12)
+        np.testing.assert_allclose(np.abs((got[2] * want[2]).sum(axis=1)), 1.0, atol=1e-9)
+        fits = [pj.Fits(r[0], r[1], r[2], r[3], r[4], r[5]) for r in (want, got)]
+        np.testing.assert_allclose(fits[1].apply(at), fits[0].apply(at), atol=1e-9)
+        assert np.array_equal(got[4], want[4])
+        if where is None:
+            assert got[5] is None
+        else:
+            np.testing.assert_allclose(got[5], want[5], rtol=1e-7, atol=1e-12)
+    bad = idx.copy()
+    bad[3, 5] = len(surf)
+    with pytest.raises(ValueError, match="outside surf"):
+        pj._fit_near(surf, bad, dist, 40, counts)
+
+
+@pytest.mark.skipif(
+    pj._NATIVE is None or not hasattr(pj._NATIVE, "cell_ranks"), reason="pcsnet._fits not built"
+)
+@pytest.mark.parametrize("cell", [0.003, 0.05, 3.0])
+def test_cell_centroids_are_the_same_to_the_bit_from_the_c_build(monkeypatch, cell):
+    rng = np.random.default_rng(14)
+    pts = np.concatenate([_sphere(50000, 15) * 2.0 + 7.0, rng.normal(-3.0, 0.1, (100, 3))])
+    got = pj.aggregate(pts, cell)
+    with monkeypatch.context() as m:
+        m.setattr(pj, "_NATIVE", None)
+        want = pj.aggregate(pts, cell)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert got[1].sum() == len(pts)

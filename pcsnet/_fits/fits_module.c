@@ -19,6 +19,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "grid.h"
+
 static void jacobi3(double a[3][3], double evals[3], double vecs[3][3]) {
     /* eigen-decomposition of the symmetric a (destroyed); vecs[r][c]: column c is the
      * eigenvector of evals[c]; sorted ascending */
@@ -267,6 +269,103 @@ static PyObject *fit(PyObject *self, PyObject *args) {
     return PyLong_FromSsize_t(singular);
 }
 
+/* The fits of pcsnet.project.fit_at straight from the neighbour search: for row i, the
+ * first k of its neighbours idx[i] (rows of surf, stride values a row) at distances
+ * dist[i], Gaussian weights exp(-d² / h²) with h the k-th distance (h² at least 1e-24), times
+ * counts[j] when counts are given (each neighbour then carries 1 / counts[j] of the noise
+ * variance), times the band weight exp(-(o / b)²) about an anchor when anchors are given
+ * (rows of centroid, normal and largest curvature κ: o the neighbour's offset from the
+ * anchor's plane, b = band + κ/2 · its squared distance along the plane, at least 1e-12),
+ * then fit_one. The neighbourhoods are read from surf as they are fitted, never copied out
+ * whole. */
+static PyObject *fit_near(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_ssize_t b, k, stride, n;
+    double band;
+    PyObject *o_surf, *o_idx, *o_dist, *o_counts, *o_anchor, *o_at, *o_c, *o_v, *o_coef,
+        *o_spread;
+    if (!PyArg_ParseTuple(args, "nnnnOOOOOdOOOOO", &b, &k, &stride, &n, &o_surf, &o_idx,
+                          &o_dist, &o_counts, &o_anchor, &band, &o_at, &o_c, &o_v, &o_coef,
+                          &o_spread))
+        return NULL;
+    if (b < 0 || k < 1 || stride < k || n < 1) {
+        PyErr_SetString(PyExc_ValueError, "need b >= 0, 1 <= k <= stride and n >= 1");
+        return NULL;
+    }
+    Py_buffer surf, idx, dist, counts, anchor, at, c, v, coef, spread;
+    int have_counts = o_counts != Py_None, have_anchor = o_anchor != Py_None;
+    int have_at = o_at != Py_None;
+    arg_t a[] = {
+        {o_surf, &surf, 0, 0, n * 3, "surf"},
+        {o_idx, &idx, 0, 0, b * stride, "idx"}, /* int64: 8 bytes a value, as float64 */
+        {o_dist, &dist, 0, 0, b * stride, "dist"},
+        {o_counts, &counts, 0, 1, n, "counts"},
+        {o_anchor, &anchor, 0, 1, b * 7, "anchor"},
+        {o_at, &at, 0, 1, b * 3, "at"},
+        {o_c, &c, 1, 0, b * 3, "centroid"},
+        {o_v, &v, 1, 0, b * 9, "vecs"},
+        {o_coef, &coef, 1, 0, b * 6, "coef"},
+        {o_spread, &spread, 1, 0, b, "spread"},
+    };
+    const int n_args = (int)(sizeof(a) / sizeof(a[0]));
+    if (get_all(a, n_args) < 0) return NULL;
+    double *scratch = (double *)PyMem_RawMalloc((size_t)k * 11 * sizeof(double));
+    if (scratch == NULL) {
+        release_all(a, n_args);
+        return PyErr_NoMemory();
+    }
+    Py_ssize_t singular = 0, bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    double *nb = scratch + 6 * k, *w = nb + 3 * k, *noise = w + k;
+    const double *ps = (const double *)surf.buf, *pd = (const double *)dist.buf;
+    const double *pc = (const double *)counts.buf, *pa = (const double *)anchor.buf;
+    const long long *pi = (const long long *)idx.buf;
+    for (Py_ssize_t i = 0; i < b && !bad; ++i) {
+        const long long *ix = pi + stride * i;
+        const double *dd = pd + stride * i;
+        double h2 = dd[k - 1] * dd[k - 1];
+        if (!(h2 > 1e-24)) h2 = 1e-24;
+        const double *an = have_anchor ? pa + 7 * i : NULL;
+        for (Py_ssize_t j = 0; j < k; ++j) {
+            long long r = ix[j];
+            if (r < 0 || r >= n) {
+                bad = 1;
+                break;
+            }
+            const double *p = ps + 3 * r;
+            nb[3 * j] = p[0], nb[3 * j + 1] = p[1], nb[3 * j + 2] = p[2];
+            double wj = exp(-(dd[j] * dd[j]) / h2);
+            if (have_counts) {
+                wj *= pc[r];
+                noise[j] = 1.0 / pc[r];
+            }
+            if (an != NULL) {
+                double r0 = p[0] - an[0], r1 = p[1] - an[1], r2 = p[2] - an[2];
+                double off = r0 * an[3] + r1 * an[4] + r2 * an[5];
+                double along2 = (r0 * r0 + r1 * r1 + r2 * r2) - off * off;
+                if (!(along2 > 0.0)) along2 = 0.0;
+                double bb = band + 0.5 * an[6] * along2;
+                double t = off / (bb > 1e-12 ? bb : 1e-12);
+                wj *= exp(-(t * t));
+            }
+            w[j] = wj;
+        }
+        if (bad) break;
+        singular += fit_one(nb, w, have_at ? (const double *)at.buf + 3 * i : NULL,
+                            have_counts ? noise : NULL, k, (double *)c.buf + 3 * i,
+                            (double *)v.buf + 9 * i, (double *)coef.buf + 6 * i,
+                            (double *)spread.buf + i, scratch);
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(scratch);
+    release_all(a, n_args);
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "idx: a neighbour row outside surf");
+        return NULL;
+    }
+    return PyLong_FromSsize_t(singular);
+}
+
 /* The fit averaging's heights (pcsnet.project.average_heights, one block of points): for
  * point i and each of its k neighbours j, the move fit j makes at the point along its own
  * normal n_j, (h_j(u, v) - w)·n_j (-w·n_j past the reach, none where |w| exceeds it too),
@@ -355,9 +454,18 @@ static PyObject *heights(PyObject *self, PyObject *args) {
 static PyMethodDef methods[] = {
     {"fit", fit, METH_VARARGS,
      "fit(b, k, nb, w, at, noise, centroid, vecs, coef, spread) -> singular systems"},
+    {"fit_near", fit_near, METH_VARARGS,
+     "fit_near(b, k, stride, n, surf, idx, dist, counts, anchor, band, at, centroid, vecs, "
+     "coef, spread) -> singular systems"},
     {"heights", heights, METH_VARARGS,
      "heights(b, k, m, table, at, axis, normal, spread, near, start, noise, cos_min, gate, "
      "out)"},
+    {"grid_build", grid_build, METH_VARARGS,
+     "grid_build(points, n, h, reach, most) -> (grid, cells): cells of edge h over points"},
+    {"grid_query", grid_query, METH_VARARGS,
+     "grid_query(grid, queries, m, k, dist, rows, resolved) -> unresolved queries"},
+    {"cell_ranks", cell_ranks, METH_VARARGS,
+     "cell_ranks(points, n, ox, oy, oz, cell, d0, d1, d2, ranks) -> occupied cells"},
     {NULL, NULL, 0, NULL},
 };
 

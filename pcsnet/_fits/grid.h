@@ -1,0 +1,11 @@
+/* The grid neighbour search and the cell ranks of aggregate (grid.c), registered by the
+ * _fits module. */
+#ifndef PCSNET_GRID_H
+#define PCSNET_GRID_H
+#include <Python.h>
+
+PyObject *grid_build(PyObject *self, PyObject *args);
+PyObject *grid_query(PyObject *self, PyObject *args);
+PyObject *cell_ranks(PyObject *self, PyObject *args);
+
+#endif

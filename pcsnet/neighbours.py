@@ -1,0 +1,131 @@
+"""Exact k-nearest-neighbour search over a grid of cells, for the pipeline's hot searches.
+
+:class:`Grid` answers ``query(x, k)`` as ``scipy.spatial.cKDTree.query`` does (distances
+ascending, rows; 1-D arrays for k = 1) through the C search of ``pcsnet._fits`` (grid.c):
+the points grouped by cell, each query visiting the cells around its own in the order of a
+lower bound of their distance and stopping once no cell can hold a nearer point. On the
+surface clouds of the pipeline it runs two to four times faster than the tree (150K points,
+k from 1 to 68). The neighbours are the exact k nearest, ties broken by the smaller row,
+and the distances are summed as the tree sums them, so they agree to the bit. A query the
+grid cannot resolve within its reach (a point far from every cell) is answered by a
+``cKDTree`` of the same points, built when first needed; so is every query when the C
+build is missing (``PCSNET_FITS=numpy``, or a build without the extension).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcsnet.sampling import as_points, column_max, column_min, search_tree
+
+# points per occupied cell the build aims at: the cells a query visits against the points
+# it measures (150K and 1.5M surface points, k from 1 to 68: within 10% of the best from 3
+# to 8)
+CELL_POINTS = 5.0
+REACH = 12  # the offsets a query may visit reach this many cells from its own
+BOX_CELLS = 1 << 24  # cells of the dense index over the points' box at most (64 MB)
+_QUERY_CHUNK = 8192  # queries per C call at most: the threads split the work in such chunks
+_QUERY_MIN = 256  # and at least this many, where there are that many
+
+
+def _native():
+    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
+        return None
+    try:
+        from pcsnet import _fits
+    except ImportError:
+        return None
+    return _fits if hasattr(_fits, "grid_build") else None
+
+
+_NATIVE = _native()
+
+
+class Grid:
+    """Exact k-nearest-neighbour search over ``points : (N, 3)`` (see the module
+    docstring). ``data`` is the points as float64, ``n`` their count."""
+
+    def __init__(self, points: np.ndarray, cell_points: float = CELL_POINTS):
+        self.data = np.ascontiguousarray(as_points(points), dtype=np.float64)
+        self.n = len(self.data)
+        self._tree: cKDTree | None = None
+        self._grid = None
+        self.cell = 0.0
+        self.cells = 0
+        if _NATIVE is None or self.n == 0:
+            return
+        lo, hi = column_min(self.data), column_max(self.data)
+        diag = float(np.linalg.norm(hi - lo))
+        if not diag > 0:
+            return
+        # a surface whose area is about its box's squared diagonal; the count of cells then
+        # corrects the edge once (on a surface the points per cell grow as the edge squared)
+        cell = diag * math.sqrt(cell_points / self.n)
+        # the least edge whose box has at most BOX_CELLS cells (floor(span / edge) + 1 per
+        # axis)
+        span = hi - lo
+        least = float(np.prod(np.maximum(span, diag * 1e-9)) / BOX_CELLS) ** (1.0 / 3.0)
+        while np.prod(np.floor(span / least) + 1.0) > BOX_CELLS:
+            least *= 1.05
+        for attempt in range(2):
+            cell = max(cell, least)
+            self._grid, self.cells = _NATIVE.grid_build(self.data, self.n, cell, REACH, BOX_CELLS)
+            self.cell = cell
+            per_cell = self.n / self.cells
+            wanted = max(cell * math.sqrt(cell_points / per_cell), least)
+            if attempt or 0.5 * cell_points <= per_cell <= 2.0 * cell_points or wanted == cell:
+                break
+            self._grid = None
+            cell = wanted
+
+    def _fallback(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = search_tree(self.data)
+        return self._tree
+
+    def query(self, x: np.ndarray, k: int = 1, workers: int = 1):
+        """Distances ``(Q, k)`` ascending and rows ``(Q, k)`` of the ``k`` points nearest
+        each of ``x : (Q, 3)`` (``(Q,)`` each for k = 1, as ``cKDTree.query`` gives them);
+        ``workers`` threads (-1: one per core). Needs 1 <= k <= N."""
+        q = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
+        k = int(k)
+        if not 1 <= k <= self.n:
+            raise ValueError(f"k must be from 1 to {self.n}, got {k}")
+        if self._grid is None:
+            return self._fallback().query(q, k=k, workers=workers)
+        dist = np.empty((len(q), k))
+        rows = np.empty((len(q), k), dtype=np.int64)
+        resolved = np.empty(len(q), dtype=np.uint8)
+
+        threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
+        # consecutive queries in one call: each starts from its predecessor's k-th distance
+        step = max(_QUERY_MIN, min(_QUERY_CHUNK, -(-len(q) // threads)))
+
+        def run(lo: int) -> int:
+            hi = min(lo + step, len(q))
+            args = (q[lo:hi], hi - lo, k, dist[lo:hi], rows[lo:hi], resolved[lo:hi])
+            return _NATIVE.grid_query(self._grid, *args)
+
+        starts = range(0, len(q), step)
+        if threads > 1 and len(starts) > 1:
+            with ThreadPoolExecutor(max_workers=min(threads, len(starts))) as pool:
+                unresolved = sum(pool.map(run, starts))
+        else:
+            unresolved = sum(map(run, starts))
+        if unresolved:
+            todo = np.flatnonzero(resolved == 0)
+            d, r = self._fallback().query(q[todo], k=k, workers=workers)
+            dist[todo], rows[todo] = np.reshape(d, (-1, k)), np.reshape(r, (-1, k))
+        if k == 1:
+            return dist[:, 0], rows[:, 0]
+        return dist, rows
+
+
+def knn_index(points: np.ndarray) -> Grid:
+    """A :class:`Grid` of ``points``."""
+    return Grid(points)

@@ -1,0 +1,112 @@
+"""The grid's k-nearest-neighbour search against scipy's tree and a brute-force scan."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pcsnet import neighbours
+from pcsnet.neighbours import Grid
+
+pytestmark = pytest.mark.skipif(neighbours._NATIVE is None, reason="pcsnet._fits not built")
+
+
+def _sphere(n: int, seed: int, noise: float = 0.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p + rng.normal(0.0, noise, p.shape)
+
+
+def _brute(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k smallest (squared distance, row) pairs of each query, summed axis by axis."""
+    d2 = np.zeros((len(queries), len(points)))
+    for a in range(3):
+        d2 += (queries[:, a, None] - points[None, :, a]) ** 2
+    rows = np.broadcast_to(np.arange(len(points)), d2.shape)
+    order = np.lexsort((rows, d2), axis=1)[:, :k]
+    return np.sqrt(np.take_along_axis(d2, order, axis=1)), order
+
+
+@pytest.mark.parametrize("k", [1, 2, 9, 24, 68])
+def test_the_tree_s_neighbours_and_distances_to_the_bit(k):
+    pts = _sphere(20_000, 0, noise=0.005)
+    queries = _sphere(3_000, 1, noise=0.02)
+    grid = Grid(pts)
+    assert grid.cells > 1
+    d0, i0 = cKDTree(pts).query(queries, k=k)
+    d1, i1 = grid.query(queries, k=k)
+    assert d1.shape == d0.shape and i1.shape == i0.shape  # (Q,) each for k = 1
+    assert np.array_equal(d1, d0)
+    assert np.array_equal(i1, i0)
+
+
+def test_ties_go_to_the_smaller_row_as_a_brute_force_scan_orders_them():
+    # a lattice: many points at exactly the same distance from a lattice query
+    axis = np.arange(8, dtype=np.float64)
+    pts = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    pts = pts[np.random.default_rng(2).permutation(len(pts))]
+    queries = np.array([[3.0, 3.0, 3.0], [0.0, 0.0, 0.0], [3.5, 3.5, 3.5], [7.0, 2.0, 5.0]])
+    for k in (1, 7, 19, 27, 64):
+        d, i = Grid(pts).query(queries, k=k)
+        bd, bi = _brute(pts, queries, k)
+        assert np.array_equal(np.reshape(d, bd.shape), bd)
+        assert np.array_equal(np.reshape(i, bi.shape), bi)
+
+
+def test_queries_far_from_every_cell_are_still_exact():
+    pts = _sphere(5_000, 3)
+    far = np.array([[40.0, 0.0, 0.0], [0.0, -300.0, 5.0], [1e6, 1e6, 1e6], [0.0, 0.0, 1.5]])
+    d0, i0 = cKDTree(pts).query(far, k=5)
+    d1, i1 = Grid(pts).query(far, k=5)
+    assert np.array_equal(d1, d0) and np.array_equal(i1, i0)
+
+
+def test_flat_collinear_and_tiny_inputs():
+    rng = np.random.default_rng(4)
+    plane = np.c_[rng.random((3_000, 2)), np.zeros(3_000)]
+    line = np.c_[rng.random(500), np.zeros(500), np.zeros(500)]
+    single = np.array([[0.5, -1.0, 2.0]])
+    for pts in (plane, line, single):
+        q = pts[: min(len(pts), 200)] + rng.normal(0.0, 0.01, (min(len(pts), 200), 3))
+        k = min(len(pts), 12)
+        d, i = Grid(pts).query(q, k=k)
+        bd, bi = _brute(pts, q, k)
+        assert np.array_equal(np.reshape(d, bd.shape), bd)
+        assert np.array_equal(np.reshape(i, bi.shape), bi)
+    d, i = Grid(single).query(single, k=1)
+    assert d.shape == (1,) and d[0] == 0.0 and i[0] == 0
+
+
+def test_threads_and_the_tree_fallback_give_the_same_answer(monkeypatch):
+    pts = _sphere(30_000, 5, noise=0.01)
+    q = _sphere(20_000, 6, noise=0.01)
+    one = Grid(pts).query(q, k=16, workers=1)
+    every = Grid(pts).query(q, k=16, workers=-1)
+    monkeypatch.setattr(neighbours, "_NATIVE", None)
+    fallback = Grid(pts)
+    assert fallback.cells == 0  # no grid: the tree answers
+    tree = fallback.query(q, k=16, workers=-1)
+    for a, b, c in zip(one, every, tree, strict=True):
+        assert np.array_equal(a, b) and np.array_equal(a, c)
+
+
+def test_the_cell_count_is_capped_over_a_wide_box(monkeypatch):
+    monkeypatch.setattr(neighbours, "BOX_CELLS", 4096)
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([_sphere(20_000, 8), rng.normal(0.0, 50.0, (20, 3))])
+    grid = Grid(pts)
+    assert grid.cells <= 4096
+    q = _sphere(500, 9)
+    d0, i0 = cKDTree(pts).query(q, k=10)
+    d1, i1 = grid.query(q, k=10)
+    assert np.array_equal(d1, d0) and np.array_equal(i1, i0)
+
+
+def test_a_k_outside_the_points_is_refused():
+    grid = Grid(_sphere(100, 10))
+    with pytest.raises(ValueError, match="k must be from 1 to 100"):
+        grid.query(np.zeros((1, 3)), k=101)
+    with pytest.raises(ValueError, match="k must be from 1 to 100"):
+        grid.query(np.zeros((1, 3)), k=0)
