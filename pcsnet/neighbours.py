@@ -60,8 +60,9 @@ class Grid:
         if _NATIVE is None or self.n == 0:
             return
         lo, hi = column_min(self.data), column_max(self.data)
-        diag = float(np.linalg.norm(hi - lo))
-        if not diag > 0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            diag = float(np.linalg.norm(hi - lo))
+        if not (diag > 0 and math.isfinite(diag)):  # one point, or coordinates the tree takes
             return
         # a surface whose area is about its box's squared diagonal; the count of cells then
         # corrects the edge once (on a surface the points per cell grow as the edge squared)

@@ -110,3 +110,14 @@ def test_a_k_outside_the_points_is_refused():
         grid.query(np.zeros((1, 3)), k=101)
     with pytest.raises(ValueError, match="k must be from 1 to 100"):
         grid.query(np.zeros((1, 3)), k=0)
+
+
+def test_coincident_or_unbounded_points_fall_back_to_the_tree():
+    same = np.ones((50, 3))
+    wide = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1e308, 0.0, 0.0], [-1e308, 1.0, 0.0]])
+    for pts in (same, wide):
+        grid = Grid(pts)
+        q = pts[:3] + 0.5
+        d0, i0 = cKDTree(pts).query(q, k=2)
+        d1, i1 = grid.query(q, k=2)
+        assert np.array_equal(d1, d0) and np.array_equal(i1, i0)
