@@ -144,7 +144,7 @@ def fits_extension() -> list[Extension]:
     return [
         Extension(
             FITS_NAME,
-            sources=[FITS_SOURCE, "pcsnet/_fits/grid.c"],
+            sources=[FITS_SOURCE, "pcsnet/_fits/grid.c", "pcsnet/_fits/elimination.c"],
             depends=["pcsnet/_fits/grid.h"],
             extra_compile_args=["-O2", "-fvisibility=hidden", "-g0"],
         )

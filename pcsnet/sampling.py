@@ -1,11 +1,13 @@
 """Point sampling primitives: normalization, surface sampling, farthest point sampling, kNN.
 
-NumPy/SciPy only (fpsample, a compiled FPS, is used when importable). Every random
-function takes an explicit ``seed``.
+NumPy/SciPy (fpsample, a compiled FPS, is used when importable; the elimination's rounds
+run in ``pcsnet._fits`` when it is built). Every random function takes an explicit
+``seed``.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -305,7 +307,9 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
     # original index ``ident``
     ident = tree.indices.astype(np.int64)
     ordered = cand[ident]
-    spacing = float(np.median(tree.query(ordered, k=2, workers=-1)[0][:, 1]))
+    from pcsnet.neighbours import Grid  # it builds on this module
+
+    spacing = float(np.median(Grid(ordered).query(ordered, k=2, workers=-1)[0][:, 1]))
     r = max(spacing * np.sqrt(c / m), 1e-12)
     pairs = tree.query_pairs(2 * r, output_type="ndarray")
     slot = np.empty(c, dtype=np.int64)
@@ -325,12 +329,16 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)
     left = c
+    native = _native_kernels()
     while left > m:
         # a point is a local maximum when no living neighbour outranks it (weight, then index)
-        wa, wb = w[a], w[b]
-        a_wins = (wa > wb) | ((wa == wb) & a_later)
         top = alive.copy()
-        top[np.where(a_wins, b, a)] = False
+        if native is not None:  # the same marks and sums in C, one pass over the pairs
+            native.elim_losers(len(a), c, a, b, w, a_later, top)
+        else:
+            wa, wb = w[a], w[b]
+            a_wins = (wa > wb) | ((wa == wb) & a_later)
+            top[np.where(a_wins, b, a)] = False
         # ... and among the `surplus` heaviest (weight, then index): the one-at-a-time
         # greedy would take them before any lighter point (a lighter local maximum may still
         # drop out of the top once its crowded neighbours have gone); the surplus-th heaviest
@@ -349,10 +357,26 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
         # only the pairs of two living points stay; the weights are summed afresh over them:
         # subtracting the removed points' shares leaves rounding residues that break exact
         # ties (an isolated pair, a point left without neighbours), which go by index
+        if native is not None:
+            kept = native.elim_compact(len(a), c, a, b, wv, a_later, alive, w)
+            a, b, wv, a_later = a[:kept], b[:kept], wv[:kept], a_later[:kept]
+            continue
         keep = alive[a] & alive[b]
         a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
         w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     return np.sort(ident[alive])
+
+
+def _native_kernels():
+    """``pcsnet._fits`` when it has the elimination's rounds (and ``PCSNET_FITS`` does not
+    ask for NumPy), else None."""
+    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
+        return None
+    try:
+        from pcsnet import _fits
+    except ImportError:
+        return None
+    return _fits if hasattr(_fits, "elim_compact") else None
 
 
 def _pairwise(points: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
-/* The grid neighbour search and the cell ranks of aggregate (grid.c), registered by the
- * _fits module. */
+/* The grid neighbour search and the cell ranks of aggregate (grid.c) and the rounds of the
+ * weighted sample elimination (elimination.c), registered by the _fits module. */
 #ifndef PCSNET_GRID_H
 #define PCSNET_GRID_H
 #include <Python.h>
@@ -7,5 +7,7 @@
 PyObject *grid_build(PyObject *self, PyObject *args);
 PyObject *grid_query(PyObject *self, PyObject *args);
 PyObject *cell_ranks(PyObject *self, PyObject *args);
+PyObject *elim_losers(PyObject *self, PyObject *args);
+PyObject *elim_compact(PyObject *self, PyObject *args);
 
 #endif
