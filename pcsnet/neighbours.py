@@ -4,8 +4,9 @@
 ascending, rows; 1-D arrays for k = 1) through the C search of ``pcsnet._fits`` (grid.c):
 the points grouped by cell, each query visiting the cells around its own in the order of a
 lower bound of their distance and stopping once no cell can hold a nearer point. On the
-surface clouds of the pipeline it runs two to four times faster than the tree (150K points,
-k from 1 to 68). The neighbours are the exact k nearest, ties broken by the smaller row,
+surface clouds of the pipeline, queried in spatial order, it runs 1.2 to 2 times as fast as
+the tree (150K and 10M points, k from 1 to 68) and builds 2 to 4 times as fast; queries in
+random order gain nothing. The neighbours are the exact k nearest, ties broken by the smaller row,
 and the distances are summed as the tree sums them, so they agree to the bit. A query the
 grid cannot resolve within its reach (a point far from every cell) is answered by a
 ``cKDTree`` of the same points, built when first needed; so is every query when the C
@@ -24,8 +25,8 @@ from scipy.spatial import cKDTree
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 # points per occupied cell the build aims at: the cells a query visits against the points
-# it measures (150K and 1.5M surface points, k from 1 to 68: within 10% of the best from 3
-# to 8)
+# it measures (150K points, k from 1 to 68: 4 to 12 within the machine's noise of one
+# another; 10M, the projection's queries: 5 ahead of 10 and 16)
 CELL_POINTS = 5.0
 REACH = 12  # the offsets a query may visit reach this many cells from its own
 BOX_CELLS = 1 << 24  # cells of the dense index over the points' box at most (64 MB)

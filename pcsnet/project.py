@@ -210,7 +210,8 @@ def estimate_noise(
     (cubic terms), far below the spacing; with Gaussian noise of std σ it is about σ while σ
     is well below the fits' radius, and falls short of it as σ nears that radius (the fit
     absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
-    the points' units. ``tree``: a ``cKDTree`` of ``points`` when one is at hand."""
+    the points' units. ``tree``: a search of ``points`` (:func:`surface_tree`) when one is at
+    hand."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
@@ -548,8 +549,8 @@ def fit_support(
     :func:`aggregate` centroids of cells sized from ``radius`` (the distance to the 32nd
     neighbour, :class:`NoiseEstimate`; widened once if they hold too few) that hold about
     k / 64 points each, weighted by their counts, so a fit costs about 64 neighbours
-    whatever k. ``anchor``, ``band``: see :func:`fit_at`; ``tree``: a ``cKDTree`` of
-    ``surface`` when one is at hand."""
+    whatever k. ``anchor``, ``band``: see :func:`fit_at`; ``tree``: a search of ``surface``
+    (:func:`surface_tree`) when one is at hand."""
     surf = as_points(surface, "surface")
     if not _on_centroids(k, radius):
         kk = min(int(k), len(surf))
