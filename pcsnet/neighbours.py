@@ -5,7 +5,7 @@ ascending, rows; 1-D arrays for k = 1) through the C search of ``pcsnet._fits`` 
 the points grouped by cell, each query visiting the cells around its own in the order of a
 lower bound of their distance and stopping once no cell can hold a nearer point. On the
 surface clouds of the pipeline, queried in spatial order, it runs 1.2 to 2 times as fast as
-the tree (150K and 10M points, k from 1 to 68) and builds 2 to 4 times as fast; queries in
+the tree (150K and 10M points, k from 1 to 68) and builds 1.7 to 4 times as fast; queries in
 random order gain nothing. The neighbours are the exact k nearest, ties broken by the smaller row,
 and the distances are summed as the tree sums them, so they agree to the bit. A query the
 grid cannot resolve within its reach (a point far from every cell) is answered by a
@@ -22,11 +22,12 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcsnet.native import fits_module
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 # points per occupied cell the build aims at: the cells a query visits against the points
 # it measures (150K points, k from 1 to 68: 4 to 12 within the machine's noise of one
-# another; 10M, the projection's queries: 5 ahead of 10 and 16)
+# another; 10M, the projection's queries: 5 no slower than 10 and 16)
 CELL_POINTS = 5.0
 REACH = 12  # the offsets a query may visit reach this many cells from its own
 BOX_CELLS = 1 << 24  # cells of the dense index over the points' box at most (64 MB)
@@ -34,17 +35,7 @@ _QUERY_CHUNK = 8192  # queries per C call at most: the threads split the work in
 _QUERY_MIN = 256  # and at least this many, where there are that many
 
 
-def _native():
-    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
-        return None
-    try:
-        from pcsnet import _fits
-    except ImportError:
-        return None
-    return _fits if hasattr(_fits, "grid_build") else None
-
-
-_NATIVE = _native()
+_NATIVE = fits_module("grid_build")
 
 
 class Grid:
@@ -52,7 +43,7 @@ class Grid:
     docstring). ``data`` is the points as float64, ``n`` their count."""
 
     def __init__(self, points: np.ndarray, cell_points: float = CELL_POINTS):
-        self.data = np.ascontiguousarray(as_points(points), dtype=np.float64)
+        self.data = as_points(points)
         self.n = len(self.data)
         self._tree: cKDTree | None = None
         self._grid = None
@@ -126,8 +117,3 @@ class Grid:
         if k == 1:
             return dist[:, 0], rows[:, 0]
         return dist, rows
-
-
-def knn_index(points: np.ndarray) -> Grid:
-    """A :class:`Grid` of ``points``."""
-    return Grid(points)

@@ -28,6 +28,7 @@ from itertools import repeat
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcsnet.native import fits_module
 from pcsnet.neighbours import Grid
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
@@ -102,20 +103,8 @@ def _frames(nb: np.ndarray, w: np.ndarray):
     return centroid, np.linalg.eigh(cov)[1]
 
 
-def _native_fits():
-    """The C build of :func:`_fit` and of :func:`average_heights`'s heights
-    (``pcsnet._fits``), or None when it is not built or ``PCSNET_FITS=numpy`` asks for the
-    NumPy arithmetic."""
-    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
-        return None
-    try:
-        from pcsnet import _fits
-    except ImportError:
-        return None
-    return _fits
-
-
-_NATIVE = _native_fits()
+# the C build of _fit, fit_near, the cell ranks and average_heights' heights, or None
+_NATIVE = fits_module()
 
 
 def _fit(

@@ -18,7 +18,6 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pcsnet.neighbours import Grid
 from pcsnet.sampling import as_points, search_tree
@@ -37,7 +36,7 @@ NOISY_STEP = 0.5
 NOISY_RATIO = (0.05, 0.2)  # σ / r of the input's noise estimate over which the step ramps
 
 
-def _local_surfaces(surface: np.ndarray, tree: cKDTree, at: np.ndarray, k: int, workers: int):
+def _local_surfaces(surface: np.ndarray, tree: Grid, at: np.ndarray, k: int, workers: int):
     """Quadratic height fields of the k surface points nearest each row of ``at : (M, 3)``:
     the frame (centroid ``(M, 3)``, tangents ``(M, 2, 3)``, normal ``(M, 3)``, from PCA) and
     the coefficients ``(M, 6)`` of h = a·u² + b·uv + c·v² + d·u + e·v + f in it (least

@@ -7,11 +7,14 @@ run in ``pcsnet._fits`` when it is built). Every random function takes an explic
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from pcsnet.native import fits_module
+
+_NATIVE = fits_module("elim_compact")  # the elimination's rounds in C, or None
 
 
 def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
@@ -329,7 +332,7 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
     w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     alive = np.ones(c, dtype=bool)
     left = c
-    native = _native_kernels()
+    native = _NATIVE
     while left > m:
         # a point is a local maximum when no living neighbour outranks it (weight, then index)
         top = alive.copy()
@@ -365,18 +368,6 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
         a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
         w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
     return np.sort(ident[alive])
-
-
-def _native_kernels():
-    """``pcsnet._fits`` when it has the elimination's rounds (and ``PCSNET_FITS`` does not
-    ask for NumPy), else None."""
-    if os.environ.get("PCSNET_FITS", "").lower() == "numpy":
-        return None
-    try:
-        from pcsnet import _fits
-    except ImportError:
-        return None
-    return _fits if hasattr(_fits, "elim_compact") else None
 
 
 def _pairwise(points: np.ndarray) -> np.ndarray:

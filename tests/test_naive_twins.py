@@ -229,13 +229,13 @@ def test_orientation_flips_equal_the_parent_by_parent_loop(seed):
     assert 0 < flip.sum() < len(order)  # the case flips some nodes, not all
 
 
-@pytest.mark.skipif(sampling._native_kernels() is None, reason="pcsnet._fits not built")
+@pytest.mark.skipif(sampling._NATIVE is None, reason="pcsnet._fits not built")
 def test_eliminate_rounds_in_c_give_the_numpy_rounds_result(monkeypatch):
     pts = _surface(20_000, 7)
     pts = pts[np.random.default_rng(8).permutation(len(pts))]
     for m in (18_000, 9_000, 2_500):
         fast = sampling.eliminate(pts, m)
         with monkeypatch.context() as mp:
-            mp.setattr(sampling, "_native_kernels", lambda: None)
+            mp.setattr(sampling, "_NATIVE", None)
             slow = sampling.eliminate(pts, m)
         np.testing.assert_array_equal(fast, slow, err_msg=f"m={m}")

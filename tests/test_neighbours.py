@@ -117,6 +117,7 @@ def test_coincident_or_unbounded_points_fall_back_to_the_tree():
     wide = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1e308, 0.0, 0.0], [-1e308, 1.0, 0.0]])
     for pts in (same, wide):
         grid = Grid(pts)
+        assert grid.cells == 0  # no grid was built: the tree answers
         q = pts[:3] + 0.5
         d0, i0 = cKDTree(pts).query(q, k=2)
         d1, i1 = grid.query(q, k=2)

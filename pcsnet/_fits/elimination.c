@@ -9,23 +9,6 @@
 
 #include "grid.h"
 
-static int views(PyObject **objs, Py_buffer *v, const Py_ssize_t *want, const int *writable,
-                 int n) {
-    for (int i = 0; i < n; ++i) {
-        int flags = PyBUF_C_CONTIGUOUS | (writable[i] ? PyBUF_WRITABLE : 0);
-        if (PyObject_GetBuffer(objs[i], &v[i], flags) < 0) {
-            for (int j = 0; j < i; ++j) PyBuffer_Release(&v[j]);
-            return -1;
-        }
-        if (v[i].len != want[i]) {
-            for (int j = 0; j <= i; ++j) PyBuffer_Release(&v[j]);
-            PyErr_SetString(PyExc_ValueError, "elimination: a buffer of the wrong size");
-            return -1;
-        }
-    }
-    return 0;
-}
-
 /* elim_losers(p, c, a, b, w, a_later, top): for each pair, the point that does not outrank
  * the other (weight, then a_later: a is the later of the two) is no local maximum:
  * top[loser] = 0. */
@@ -38,7 +21,7 @@ PyObject *elim_losers(PyObject *self, PyObject *args) {
     Py_buffer v[5];
     const Py_ssize_t want[5] = {p * 8, p * 8, c * 8, p, c};
     const int writable[5] = {0, 0, 0, 0, 1};
-    if (p < 0 || c < 0 || views(o, v, want, writable, 5) < 0) return NULL;
+    if (p < 0 || c < 0 || get_views(o, v, want, writable, 5, "elim_losers") < 0) return NULL;
     const int64_t *a = (const int64_t *)v[0].buf, *b = (const int64_t *)v[1].buf;
     const double *w = (const double *)v[2].buf;
     const uint8_t *later = (const uint8_t *)v[3].buf;
@@ -76,7 +59,7 @@ PyObject *elim_compact(PyObject *self, PyObject *args) {
     Py_buffer v[6];
     const Py_ssize_t want[6] = {p * 8, p * 8, p * 8, p, c, c * 8};
     const int writable[6] = {1, 1, 1, 1, 0, 1};
-    if (p < 0 || c < 0 || views(o, v, want, writable, 6) < 0) return NULL;
+    if (p < 0 || c < 0 || get_views(o, v, want, writable, 6, "elim_compact") < 0) return NULL;
     int64_t *a = (int64_t *)v[0].buf, *b = (int64_t *)v[1].buf;
     double *wv = (double *)v[2].buf, *w = (double *)v[5].buf;
     uint8_t *later = (uint8_t *)v[3].buf;

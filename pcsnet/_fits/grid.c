@@ -268,6 +268,26 @@ static int query_one(const grid_t *g, const double *q, int64_t k, double t0, buf
     return 1;
 }
 
+/* C-contiguous views of objs[0..n) (writable where asked), each of want[i] bytes; on a
+ * failure the views taken are released and -1 returned with the error set (name: the
+ * caller, for the message). */
+int get_views(PyObject **objs, Py_buffer *v, const Py_ssize_t *want, const int *writable, int n,
+              const char *name) {
+    for (int i = 0; i < n; ++i) {
+        int flags = PyBUF_C_CONTIGUOUS | (writable[i] ? PyBUF_WRITABLE : 0);
+        if (PyObject_GetBuffer(objs[i], &v[i], flags) < 0) {
+            for (int j = 0; j < i; ++j) PyBuffer_Release(&v[j]);
+            return -1;
+        }
+        if (v[i].len != want[i]) {
+            for (int j = 0; j <= i; ++j) PyBuffer_Release(&v[j]);
+            PyErr_Format(PyExc_ValueError, "%s: a buffer of the wrong size", name);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 static void destroy(PyObject *capsule) {
     grid_free((grid_t *)PyCapsule_GetPointer(capsule, "pcsnet.grid"));
 }
@@ -341,28 +361,18 @@ PyObject *grid_query(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "need m >= 0 and 1 <= k <= the grid's points");
         return NULL;
     }
-    Py_buffer q, d, r, ok;
-    Py_buffer *views[4] = {&q, &d, &r, &ok};
+    Py_buffer v[4]; /* queries, distances, rows, resolved */
     PyObject *objs[4] = {o_q, o_d, o_r, o_ok};
     const Py_ssize_t want[4] = {m * 3 * 8, m * k * 8, m * k * 8, m};
-    for (int i = 0; i < 4; ++i) {
-        int flags = PyBUF_C_CONTIGUOUS | (i ? PyBUF_WRITABLE : 0);
-        if (PyObject_GetBuffer(objs[i], views[i], flags) < 0 || views[i]->len != want[i]) {
-            if (!PyErr_Occurred()) {
-                PyBuffer_Release(views[i]);
-                PyErr_SetString(PyExc_ValueError, "grid_query: a buffer of the wrong size");
-            }
-            for (int j = 0; j < i; ++j) PyBuffer_Release(views[j]);
-            return NULL;
-        }
-    }
+    const int writable[4] = {0, 1, 1, 1};
+    if (get_views(objs, v, want, writable, 4, "grid_query") < 0) return NULL;
     Py_ssize_t unresolved = 0;
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
-    const double *pq = (const double *)q.buf;
-    double *pd = (double *)d.buf;
-    int64_t *pr = (int64_t *)r.buf;
-    uint8_t *pok = (uint8_t *)ok.buf;
+    const double *pq = (const double *)v[0].buf;
+    double *pd = (double *)v[1].buf;
+    int64_t *pr = (int64_t *)v[2].buf;
+    uint8_t *pok = (uint8_t *)v[3].buf;
     buffer_t buf = {NULL, 0};
     const double *prev = NULL;
     double prev_r = 0.0;
@@ -398,7 +408,7 @@ PyObject *grid_query(PyObject *self, PyObject *args) {
     }
     free(buf.a);
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 4; ++i) PyBuffer_Release(views[i]);
+    for (int i = 0; i < 4; ++i) PyBuffer_Release(&v[i]);
     if (failed) return PyErr_NoMemory();
     return PyLong_FromSsize_t(unresolved);
 }
@@ -468,26 +478,19 @@ PyObject *cell_ranks(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "need n >= 0, cell > 0 and dims >= 1");
         return NULL;
     }
-    Py_buffer pv, iv;
-    if (PyObject_GetBuffer(o_pts, &pv, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    if (PyObject_GetBuffer(o_inv, &iv, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
-        PyBuffer_Release(&pv);
-        return NULL;
-    }
-    if (pv.len != n * 3 * 8 || iv.len != n * 8) {
-        PyBuffer_Release(&pv);
-        PyBuffer_Release(&iv);
-        PyErr_SetString(PyExc_ValueError, "cell_ranks: n × 3 float64 points, n int64 ranks");
-        return NULL;
-    }
+    Py_buffer v[2]; /* points, ranks */
+    PyObject *objs[2] = {o_pts, o_inv};
+    const Py_ssize_t want[2] = {n * 3 * 8, n * 8};
+    const int writable[2] = {0, 1};
+    if (get_views(objs, v, want, writable, 2, "cell_ranks") < 0) return NULL;
     const double origin[3] = {ox, oy, oz};
     const int64_t dims[3] = {d0, d1, d2};
     int64_t cells;
     Py_BEGIN_ALLOW_THREADS
-    cells = rank_cells((const double *)pv.buf, n, origin, cell, dims, (int64_t *)iv.buf);
+    cells = rank_cells((const double *)v[0].buf, n, origin, cell, dims, (int64_t *)v[1].buf);
     Py_END_ALLOW_THREADS
-    PyBuffer_Release(&pv);
-    PyBuffer_Release(&iv);
+    PyBuffer_Release(&v[0]);
+    PyBuffer_Release(&v[1]);
     if (cells < 0) return PyErr_NoMemory();
     return PyLong_FromLongLong(cells);
 }

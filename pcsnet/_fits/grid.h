@@ -4,6 +4,8 @@
 #define PCSNET_GRID_H
 #include <Python.h>
 
+int get_views(PyObject **objs, Py_buffer *v, const Py_ssize_t *want, const int *writable, int n,
+              const char *name);
 PyObject *grid_build(PyObject *self, PyObject *args);
 PyObject *grid_query(PyObject *self, PyObject *args);
 PyObject *cell_ranks(PyObject *self, PyObject *args);
