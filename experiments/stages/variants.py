@@ -245,12 +245,12 @@ def mesh_row(points, v, fc, keys, **row) -> dict:
     return {**row, **{k: float(ev[k]) for k in keys}}
 
 
-def input_clouds(noises, scans=(), meshes=(), n=150_000):
+def input_clouds(noises, scans=(), meshes=(), n=150_000, split="val"):
     """(input kind "iid" or "scan", mesh index, mesh name, GT vertices, faces, cloud, noise)
-    for the val meshes whose names contain one of ``meshes`` (all when empty): per mesh, the
-    i.i.d. cloud at each σ of ``noises``, then the scan-like cloud at each noise of
+    for the ``split`` meshes whose names contain one of ``meshes`` (all when empty): per
+    mesh, the i.i.d. cloud at each σ of ``noises``, then the scan-like cloud at each noise of
     ``scans``; the clouds of pcsnet.bench.quality."""
-    for fi, f in enumerate(manifest_meshes(DATA, "val")):
+    for fi, f in enumerate(manifest_meshes(DATA, split)):
         if meshes and not any(s in f.stem for s in meshes):
             continue
         v, fc = read_mesh(f)
@@ -281,10 +281,11 @@ def val_clouds(meshes, noises, n=150_000, m=15000):
         yield name, v, fc, cloud, noise, network_output(name, fi, cloud, noise, m)
 
 
-def scan_clouds(noises, n=150_000, m=15000):
-    """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)."""
+def scan_clouds(noises, n=150_000, m=15000, split="val"):
+    """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)
+    for the ``split`` meshes."""
     CACHE.mkdir(exist_ok=True)
-    for _, _, name, v, fc, cloud, noise in input_clouds((), noises, (), n):
+    for _, _, name, v, fc, cloud, noise in input_clouds((), noises, (), n, split):
         cached = CACHE / f"{name}-scan{noise:g}.npy"
         if cached.exists():
             q = np.load(cached)
