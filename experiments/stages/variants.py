@@ -41,9 +41,11 @@ DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 CACHE = Path("/tmp/stage-cache")
 
 
-def network_output(name, fi, cloud, noise, m):
+def network_output(name, fi, cloud, noise, m, kind=""):
+    """The network's merged output for ``cloud``, cached under the mesh name, ``kind``
+    ("" for i.i.d. noise, "scan" for the scanner's clouds) and the noise."""
     CACHE.mkdir(exist_ok=True)
-    f = CACHE / f"{name}-{noise:g}.npy"
+    f = CACHE / f"{name}-{kind}{noise:g}.npy"
     if f.exists():
         return np.load(f)
     r = simplify(cloud, SimplifyParams(points=m, project="none", relax=0))
