@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "stages"))
 
 import variants  # noqa: E402
-from variants import input_clouds, network_output  # noqa: E402
+from variants import network_clouds  # noqa: E402
 
 from pcsnet.pipeline import SimplifyParams, _project  # noqa: E402
 
@@ -70,8 +70,7 @@ def main():
     variants.CACHE = Path(a.cache)
     xs, ys, feats, names = [], [], [], []
     rng = np.random.default_rng(0)
-    for kind, fi, name, v, fc, cloud, noise in input_clouds(a.noise, a.scan, split=a.split):
-        q = network_output(name, fi, cloud, noise, 15000, "" if kind == "iid" else "scan")
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, split=a.split):
         out, fits, meta = shipped_projection(q, cloud)
         if fits is None:
             continue

@@ -10,7 +10,6 @@ and jetwlop.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -26,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import variants  # noqa: E402
 from data import frames, shipped_projection  # noqa: E402
 from train import HeightNet  # noqa: E402
-from variants import input_clouds, keep_row, mesh_row, network_output  # noqa: E402
+from variants import cloud_parser, keep_row, mesh_row, network_clouds, parse_cloud_args  # noqa: E402
 
 from pcsnet.pipeline import SimplifyParams, _relax, relax_step  # noqa: E402
 
@@ -65,25 +64,16 @@ def corrected(q, cloud, model, gains):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = cloud_parser("/tmp/learned-step-val.json", noise=[0.0, 0.005, 0.01, 0.02])
     ap.add_argument("--model", required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--noise", nargs="*", type=float, default=[0.0, 0.005, 0.01, 0.02])
-    ap.add_argument("--scan", nargs="*", type=float, default=[0.005, 0.01])
     ap.add_argument("--gains", nargs="+", type=float, default=[0.0, 0.5, 1.0])
-    ap.add_argument("--cache", default="/tmp/stage-cache-current")
-    ap.add_argument("--out", default="/tmp/learned-step-val.json")
-    a = ap.parse_args()
+    a = parse_cloud_args(ap)
     torch.set_num_threads(1)
-    variants.CACHE = Path(a.cache)
     model = HeightNet()
     model.load_state_dict(torch.load(a.model))
     model.eval()
     rows = []
-    clouds = input_clouds(a.noise, a.scan, a.meshes, split=a.split)
-    for kind, fi, name, v, fc, cloud, noise in clouds:
-        q = network_output(name, fi, cloud, noise, 15000, "" if kind == "iid" else "scan")
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         base = dict(mesh=name, input=kind, noise=noise)
         keep_row(rows, mesh_row(variants.jetwlop(q, cloud), v, fc, KEYS, **base, method="jetwlop"))
         for gain, out in corrected(q, cloud, model, a.gains).items():

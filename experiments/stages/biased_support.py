@@ -12,7 +12,6 @@ without the test split.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -22,9 +21,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import variants  # noqa: E402
 from scan_support import stages  # noqa: E402
-from variants import input_clouds, keep_row, mesh_row, network_output  # noqa: E402
+from variants import cloud_parser, keep_row, mesh_row, network_clouds, parse_cloud_args  # noqa: E402
 
 import pcsnet.project as pj  # noqa: E402
 from pcsnet.metrics import point_to_surface_distances  # noqa: E402
@@ -33,21 +31,14 @@ KEYS = ("p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "compon
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--noise", nargs="*", type=float, default=[0.01, 0.02])
-    ap.add_argument("--scan", nargs="*", type=float, default=[])
+    ap = cloud_parser(
+        "/tmp/biased-support.json", [0.01, 0.02], [], "train", "/tmp/stage-cache-train"
+    )
     ap.add_argument("--factors", nargs="+", type=float, default=[1.0, 0.5, 0.25])
     ap.add_argument("--mesh-all", action="store_true", help="mesh measures for every cloud")
-    ap.add_argument("--cache", default="/tmp/stage-cache-train")
-    ap.add_argument("--out", default="/tmp/biased-support.json")
-    a = ap.parse_args()
-    variants.CACHE = Path(a.cache)
+    a = parse_cloud_args(ap)
     rows = []
-    clouds = input_clouds(a.noise, a.scan, a.meshes, split=a.split)
-    for kind, fi, name, v, fc, cloud, noise in clouds:
-        q = network_output(name, fi, cloud, noise, 15000, "" if kind == "iid" else "scan")
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         outs = {}
         for factor in a.factors:
             out, meta = stages(q, cloud, factor)

@@ -13,21 +13,26 @@ beside the shipped stages and jetwlop.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import variants  # noqa: E402
-from seek_stages import KEYS, stages  # noqa: E402
-from variants import input_clouds, keep_row, mesh_row, network_output  # noqa: E402
+from seek_stages import KEYS  # noqa: E402
+from variants import (  # noqa: E402
+    cloud_parser,
+    keep_row,
+    local_noise,
+    mesh_row,
+    network_clouds,
+    parse_cloud_args,
+    reference_rows,
+)
 
 import pcsnet.project as pj  # noqa: E402
 from pcsnet.pipeline import SimplifyParams, _relax, relax_step  # noqa: E402
@@ -38,17 +43,14 @@ SAMPLES = 30000
 
 def local_supports(points, cloud, k=32, seed=0):
     """The support :func:`pcsnet.project.support_size` gives each of ``points`` from the
-    noise estimate's residuals around it."""
-    rng = np.random.default_rng(seed)
-    at = cloud[rng.choice(len(cloud), size=min(SAMPLES, len(cloud)), replace=False)]
-    dist, idx = cKDTree(cloud).query(at, k=k + 1, workers=-1)
-    res = np.median(np.abs(pj._fit(cloud[idx[:, 1:]], np.ones((len(at), k)))[4]), axis=1)
-    nn = cKDTree(at).query(points, k=NEAR, workers=-1)[1]
-    sigma = 1.4826 * np.median(res[nn], axis=1) * math.sqrt(k / (k - 6))
-    radius = np.median(dist[:, -1][nn], axis=1)
-    ratio = sigma / np.maximum(radius, 1e-12)
-    raw = pj.SUPPORT_LEAST + 1500.0 * np.maximum(0.0, ratio - 0.05)
-    return np.clip(np.round(raw), pj.SUPPORT_LEAST, pj.SUPPORT_MOST).astype(int)
+    noise estimate's residuals around it (:func:`variants.local_noise`)."""
+    sigma, radius = local_noise(cloud, points, k, SAMPLES, NEAR, seed)
+    return np.array(
+        [
+            pj.support_size(pj.NoiseEstimate(s, 0.0, r, k, SAMPLES))
+            for s, r in zip(sigma, radius, strict=True)
+        ]
+    )
 
 
 def local_stages(q, cloud):
@@ -58,18 +60,18 @@ def local_stages(q, cloud):
     # groups: supports rounded to powers of √2 of the least
     level = np.round(np.log(ks / pj.SUPPORT_LEAST) / math.log(math.sqrt(2))).astype(int)
     out = np.empty_like(q)
-    parts, order, metas = [], [], []
+    parts, order = [], []
     size = pj.support_size
     for lv in np.unique(level):
         rows = np.flatnonzero(level == lv)
         k = int(min(pj.SUPPORT_MOST, round(pj.SUPPORT_LEAST * math.sqrt(2) ** lv)))
         pj.support_size = lambda _n, least=pj.SUPPORT_LEAST, most=pj.SUPPORT_MOST, k=k: k
         try:
-            moved, meta, fits = pj.project_auto(q[rows], cloud, with_fits=True)
+            moved, _, fits = pj.project_auto(q[rows], cloud, with_fits=True)
         finally:
             pj.support_size = size
         out[rows] = moved
-        parts.append(fits), order.append(rows), metas.append((len(rows), meta))
+        parts.append(fits), order.append(rows)
     back = np.argsort(np.concatenate(order))
     joined = pj._join(
         [
@@ -87,22 +89,11 @@ def local_stages(q, cloud):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--noise", nargs="*", type=float, default=[0.01])
-    ap.add_argument("--scan", nargs="*", type=float, default=[0.005, 0.01])
-    ap.add_argument("--cache", default="/tmp/stage-cache-current")
-    ap.add_argument("--out", default="/tmp/local-support-val.json")
-    a = ap.parse_args()
-    variants.CACHE = Path(a.cache)
+    a = parse_cloud_args(cloud_parser("/tmp/local-support-val.json", noise=[0.01]))
     rows = []
-    clouds = input_clouds(a.noise, a.scan, a.meshes, split=a.split)
-    for kind, fi, name, v, fc, cloud, noise in clouds:
-        q = network_output(name, fi, cloud, noise, 15000, "" if kind == "iid" else "scan")
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         base = dict(mesh=name, input=kind, noise=noise)
-        keep_row(rows, mesh_row(variants.jetwlop(q, cloud), v, fc, KEYS, **base, method="jetwlop"))
-        keep_row(rows, mesh_row(stages(q, cloud), v, fc, KEYS, **base, method="shipped"))
+        reference_rows(rows, q, cloud, v, fc, KEYS, **base)
         out, ks = local_stages(q, cloud)
         row = mesh_row(out, v, fc, KEYS, **base, method="local")
         row["k_quantiles"] = [int(x) for x in np.quantile(ks, [0.1, 0.5, 0.9])]

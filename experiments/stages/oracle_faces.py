@@ -10,7 +10,6 @@ face of a thin part) is what fails, not their distance to the surface.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import variants  # noqa: E402
 from seek_stages import KEYS, stages  # noqa: E402
-from variants import input_clouds, keep_row, mesh_row, network_output  # noqa: E402
+from variants import cloud_parser, keep_row, mesh_row, network_clouds, parse_cloud_args  # noqa: E402
 
 
 def closest_on_gt(points, v, fc):
@@ -37,17 +36,9 @@ def closest_on_gt(points, v, fc):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--noise", nargs="*", type=float, default=[0.0, 0.01])
-    ap.add_argument("--cache", default="/tmp/stage-cache-current")
-    ap.add_argument("--out", default="/tmp/oracle-faces.json")
-    a = ap.parse_args()
-    variants.CACHE = Path(a.cache)
+    a = parse_cloud_args(cloud_parser("/tmp/oracle-faces.json", noise=[0.0, 0.01], scan=[]))
     rows = []
-    for kind, fi, name, v, fc, cloud, noise in input_clouds(a.noise, [], a.meshes, split=a.split):
-        q = network_output(name, fi, cloud, noise, 15000)
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         base = dict(mesh=name, input=kind, noise=noise)
         jw = variants.jetwlop(q, cloud)
         out = stages(q, cloud)

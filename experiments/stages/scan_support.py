@@ -23,11 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import variants  # noqa: E402
-from variants import keep_row, mesh_row, val_and_scan_clouds  # noqa: E402
+from variants import keep_row, local_noise, mesh_row, shipped_stages, val_and_scan_clouds  # noqa: E402
 
 import pcsnet.project as pj  # noqa: E402
 from pcsnet.metrics import point_to_surface_distances  # noqa: E402
-from pcsnet.pipeline import SimplifyParams, _project, _relax, relax_step  # noqa: E402
 
 KEYS = ("p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "components", "holes")
 
@@ -35,7 +34,6 @@ KEYS = ("p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "compon
 def stages(q, cloud, factor: float):
     """The shipped projection and relaxation of the merged output ``q`` with the support
     scaled by ``factor``."""
-    params = SimplifyParams(points=len(q))
     size = pj.support_size
 
     def scaled(noise, least=pj.SUPPORT_LEAST, most=pj.SUPPORT_MOST):
@@ -44,29 +42,17 @@ def stages(q, cloud, factor: float):
 
     pj.support_size = scaled
     try:
-        out, fits, stage = _project(q, cloud, params)
+        return shipped_stages(q, cloud)
     finally:
         pj.support_size = size
-    meta = stage.meta["project"]
-    out, _ = _relax(out, None, None, fits, params, relax_step(params, meta))
-    return out, meta
 
 
 def local_spread(cloud, k=32, samples=30000, near=64, seed=0):
     """Quantiles (10, 50, 90%) of a local σ / r over the cloud: the estimate's residuals at
     ``samples`` points, each one's σ the median over its ``near`` nearest sampled points
     of their fits' median absolute residuals, over the median radius of their fits."""
-    rng = np.random.default_rng(seed)
-    tree = pj.surface_tree(cloud)
-    at = cloud[rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)]
-    dist, idx = tree.query(at, k=k + 1, workers=-1)
-    res = np.median(np.abs(pj._fit(cloud[idx[:, 1:]], np.ones((len(at), k)))[4]), axis=1)
-    from scipy.spatial import cKDTree
-
-    _, nn = cKDTree(at).query(at, k=near, workers=-1)
-    sigma = 1.4826 * np.median(res[nn], axis=1) * np.sqrt(k / (k - 6))
-    ratio = sigma / np.median(dist[:, -1][nn], axis=1)
-    return [float(x) for x in np.quantile(ratio, [0.1, 0.5, 0.9])]
+    sigma, radius = local_noise(cloud, None, k, samples, near, seed)
+    return [float(x) for x in np.quantile(sigma / radius, [0.1, 0.5, 0.9])]
 
 
 def main():

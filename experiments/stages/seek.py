@@ -44,12 +44,14 @@ def heights(fits: pj.Fits, p: np.ndarray) -> np.ndarray:
     return h - quad - co[:, 5]
 
 
-def seek(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+def seek_moves(points: np.ndarray, cloud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sought points and each one's move along its large fit's normal, in calibrated σ
+    (zeros where the support is at its least: nothing is sought)."""
     noise = pj.estimate_noise(cloud)
     k = pj.support_size(noise)
     sigma = noise.calibrated_sigma()
     if k <= pj.ANCHOR_K:
-        return points
+        return points, np.zeros(len(points))
     large = pj.fit_support(points, cloud, k, noise.radius)
     dist, idx = cKDTree(cloud).query(points, k=SEEK_K, workers=-1)
     h = heights(large, cloud[idx]) / (WIDTH * sigma)
@@ -59,7 +61,12 @@ def seek(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     for _ in range(STEPS):
         w = np.exp(log_near - 0.5 * (h - t[:, None]) ** 2)
         t = (w * h).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-300)
-    return points + ((t - start) * WIDTH * sigma)[:, None] * large.normal
+    move = (t - start) * WIDTH
+    return points + (move * sigma)[:, None] * large.normal, np.abs(move)
+
+
+def seek(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    return seek_moves(points, cloud)[0]
 
 
 def shipped(start: np.ndarray, cloud: np.ndarray) -> np.ndarray:

@@ -19,20 +19,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import variants  # noqa: E402
 from seek import seek  # noqa: E402
-from variants import keep_row, mesh_row, val_and_scan_clouds  # noqa: E402
-
-from pcsnet.pipeline import SimplifyParams, _project, _relax, relax_step  # noqa: E402
+from variants import keep_row, mesh_row, shipped_stages, val_and_scan_clouds  # noqa: E402
 
 KEYS = ("p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "components", "holes")
 
 
 def stages(q, cloud):
     """The shipped projection (with its fit averaging) and relaxation of ``q``."""
-    params = SimplifyParams(points=len(q))
-    out, fits, stage = _project(q, cloud, params)
-    meta = stage.meta["project"]
-    out, _ = _relax(out, None, None, fits, params, relax_step(params, meta))
-    return out
+    return shipped_stages(q, cloud)[0]
 
 
 def main():

@@ -10,7 +10,6 @@ on noisy input it carries the input's noise into the projection's start.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -20,28 +19,23 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import variants  # noqa: E402
 from seek_stages import KEYS, stages  # noqa: E402
-from variants import input_clouds, keep_row, mesh_row, network_output  # noqa: E402
+from variants import (  # noqa: E402
+    cloud_parser,
+    keep_row,
+    mesh_row,
+    network_clouds,
+    parse_cloud_args,
+    reference_rows,
+)
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--noise", nargs="*", type=float, default=[0.0, 0.005, 0.01, 0.02])
-    ap.add_argument("--scan", nargs="*", type=float, default=[0.005, 0.01])
-    ap.add_argument("--cache", default="/tmp/stage-cache-current")
-    ap.add_argument("--out", default="/tmp/snap-input-val.json")
-    a = ap.parse_args()
-    variants.CACHE = Path(a.cache)
+    a = parse_cloud_args(cloud_parser("/tmp/snap-input-val.json", noise=[0.0, 0.005, 0.01, 0.02]))
     rows = []
-    clouds = input_clouds(a.noise, a.scan, a.meshes, split=a.split)
-    for kind, fi, name, v, fc, cloud, noise in clouds:
-        q = network_output(name, fi, cloud, noise, 15000, "" if kind == "iid" else "scan")
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         base = dict(mesh=name, input=kind, noise=noise)
-        keep_row(rows, mesh_row(variants.jetwlop(q, cloud), v, fc, KEYS, **base, method="jetwlop"))
-        keep_row(rows, mesh_row(stages(q, cloud), v, fc, KEYS, **base, method="shipped"))
+        reference_rows(rows, q, cloud, v, fc, KEYS, **base)
         snapped = cloud[cKDTree(cloud).query(q, workers=-1)[1]]
         keep_row(rows, mesh_row(stages(snapped, cloud), v, fc, KEYS, **base, method="snap"))
     Path(a.out).write_text(json.dumps(rows, indent=1))

@@ -10,7 +10,6 @@ them on parts thinner than the feature bench's threshold, at 35.6e-4 from the GT
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -21,9 +20,8 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import variants  # noqa: E402
 from seek_stages import KEYS, stages  # noqa: E402
-from variants import input_clouds, keep_row, network_output  # noqa: E402
+from variants import cloud_parser, keep_row, network_clouds, parse_cloud_args  # noqa: E402
 
 import pcsnet.project as pj  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
@@ -37,16 +35,9 @@ def row_of(points, mr, v, fc, **base):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--meshes", nargs="*", default=[])
-    ap.add_argument("--cache", default="/tmp/stage-cache-current")
-    ap.add_argument("--out", default="/tmp/unused-snap.json")
-    a = ap.parse_args()
-    variants.CACHE = Path(a.cache)
+    a = parse_cloud_args(cloud_parser("/tmp/unused-snap.json", noise=[0.0], scan=[]))
     rows = []
-    for kind, fi, name, v, fc, cloud, noise in input_clouds([0.0], [], a.meshes, split=a.split):
-        q = network_output(name, fi, cloud, noise, 15000)
+    for kind, name, v, fc, cloud, noise, q in network_clouds(a.noise, a.scan, a.meshes, a.split):
         out = stages(q, cloud)
         mr = reconstruct(out)
         base = dict(mesh=name, input=kind, noise=noise)

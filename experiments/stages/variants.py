@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -28,7 +29,7 @@ from pcsnet.feature_metrics import (  # noqa: E402
 from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
 from pcsnet.metrics import evaluate, point_to_face  # noqa: E402
-from pcsnet.pipeline import SimplifyParams, relax_step, simplify  # noqa: E402
+from pcsnet.pipeline import SimplifyParams, _project, _relax, relax_step, simplify  # noqa: E402
 from pcsnet.project import fit_average, project_auto  # noqa: E402
 from pcsnet.relax import relax  # noqa: E402
 from pcsnet.sampling import (
@@ -41,11 +42,11 @@ DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 CACHE = Path("/tmp/stage-cache")
 
 
-def network_output(name, fi, cloud, noise, m, kind=""):
-    """The network's merged output for ``cloud``, cached under the mesh name, ``kind``
-    ("" for i.i.d. noise, "scan" for the scanner's clouds) and the noise."""
+def network_output(name, fi, cloud, noise, m, kind="iid"):
+    """The network's merged output for ``cloud``, cached under the mesh name, the input
+    ``kind`` ("iid" or "scan", :func:`input_clouds`) and the noise."""
     CACHE.mkdir(exist_ok=True)
-    f = CACHE / f"{name}-{kind}{noise:g}.npy"
+    f = CACHE / f"{name}-{'' if kind == 'iid' else kind}{noise:g}.npy"
     if f.exists():
         return np.load(f)
     r = simplify(cloud, SimplifyParams(points=m, project="none", relax=0))
@@ -286,15 +287,76 @@ def val_clouds(meshes, noises, n=150_000, m=15000):
 def scan_clouds(noises, n=150_000, m=15000, split="val"):
     """(mesh name, GT vertices, faces, scan-like cloud, noise, the network's merged output)
     for the ``split`` meshes."""
-    CACHE.mkdir(exist_ok=True)
-    for _, _, name, v, fc, cloud, noise in input_clouds((), noises, (), n, split):
-        cached = CACHE / f"{name}-scan{noise:g}.npy"
-        if cached.exists():
-            q = np.load(cached)
-        else:
-            q = simplify(cloud, SimplifyParams(points=m, project="none", relax=0)).points
-            np.save(cached, q)
-        yield name, v, fc, cloud, noise, q
+    for _, fi, name, v, fc, cloud, noise in input_clouds((), noises, (), n, split):
+        yield name, v, fc, cloud, noise, network_output(name, fi, cloud, noise, m, "scan")
+
+
+def network_clouds(noises, scans=(), meshes=(), split="val", n=150_000, m=15000):
+    """(input kind, mesh name, GT vertices, faces, cloud, noise, the network's merged
+    output) for the clouds of :func:`input_clouds`."""
+    for kind, fi, name, v, fc, cloud, noise in input_clouds(noises, scans, meshes, n, split):
+        yield kind, name, v, fc, cloud, noise, network_output(name, fi, cloud, noise, m, kind)
+
+
+def cloud_parser(
+    out,
+    noise=(0.005, 0.01, 0.02),
+    scan=(0.005, 0.01),
+    split="val",
+    cache="/tmp/stage-cache-current",
+):
+    """An argument parser for a lab run over :func:`network_clouds`: ``--split``,
+    ``--meshes``, ``--noise``, ``--scan``, ``--cache`` (the network outputs' cache folder)
+    and ``--out`` (the rows' file), with these defaults; :func:`parse_cloud_args` reads it."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--split", default=split)
+    ap.add_argument("--meshes", nargs="*", default=[])
+    ap.add_argument("--noise", nargs="*", type=float, default=list(noise))
+    ap.add_argument("--scan", nargs="*", type=float, default=list(scan))
+    ap.add_argument("--cache", default=cache)
+    ap.add_argument("--out", default=out)
+    return ap
+
+
+def parse_cloud_args(ap):
+    """``ap``'s arguments, with the network outputs' cache set to ``--cache``."""
+    global CACHE
+    a = ap.parse_args()
+    CACHE = Path(a.cache)
+    return a
+
+
+def reference_rows(rows, q, cloud, v, fc, keys, **base):
+    """The jetwlop row and the shipped stages' row of the cloud, kept in ``rows``."""
+    keep_row(rows, mesh_row(jetwlop(q, cloud), v, fc, keys, **base, method="jetwlop"))
+    keep_row(rows, mesh_row(shipped_stages(q, cloud)[0], v, fc, keys, **base, method="shipped"))
+
+
+def shipped_stages(q, cloud):
+    """The shipped projection (with its fit averaging) and relaxation of the merged output
+    ``q`` against ``cloud``: the points and the projection's record."""
+    params = SimplifyParams(points=len(q))
+    out, fits, stage = _project(q, cloud, params)
+    meta = stage.meta["project"]
+    out, _ = _relax(out, None, None, fits, params, relax_step(params, meta))
+    return out, meta
+
+
+def local_noise(cloud, points=None, k=32, samples=30000, near=64, seed=0):
+    """A local noise estimate: the median absolute residual of the noise estimate's fits
+    (``k`` neighbours, :func:`pcsnet.project.estimate_noise`) at ``samples`` points of
+    ``cloud``; at each of ``points`` (None: the sampled points themselves) σ from the
+    median over its ``near`` nearest sampled points, corrected for the fitted coefficients,
+    and r the median radius of their fits. Returns (σ, r), one each per point."""
+    import pcsnet.project as pj
+
+    rng = np.random.default_rng(seed)
+    at = cloud[rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)]
+    dist, idx = pj.surface_tree(cloud).query(at, k=k + 1, workers=-1)
+    res = np.median(np.abs(pj._fit(cloud[idx[:, 1:]], np.ones((len(at), k)))[4]), axis=1)
+    nn = cKDTree(at).query(at if points is None else points, k=near, workers=-1)[1]
+    sigma = 1.4826 * np.median(res[nn], axis=1) * np.sqrt(k / (k - 6))
+    return sigma, np.median(dist[:, -1][nn], axis=1)
 
 
 def val_and_scan_clouds(noises, scans):
