@@ -473,6 +473,7 @@ def cmd_batch(args) -> int:
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,
+        wedge=args.wedge,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

@@ -226,6 +226,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,
+        wedge=args.wedge,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

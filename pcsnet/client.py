@@ -4,7 +4,7 @@
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
                   [--fit-average auto|on|off] [--data-filter auto|on|off]
-                  [--concurrency C] [--force]
+                  [--wedge on|off] [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
 submitted as a job (POST /v1/jobs), polled and downloaded. Outputs are named
@@ -89,6 +89,7 @@ class Options:
     relax_step: float = 0.0
     fit_average: str = "auto"
     data_filter: str = "auto"
+    wedge: str = "off"
 
     @property
     def format(self) -> str:
@@ -122,6 +123,8 @@ class Options:
             data["fit_average"] = self.fit_average
         if self.data_filter != "auto":
             data["data_filter"] = self.data_filter
+        if self.wedge != "off":
+            data["wedge"] = self.wedge
         return data
 
     def key(self) -> dict[str, Any]:
@@ -538,6 +541,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         relax_step=options.relax_step,
         fit_average=options.fit_average,
         data_filter=options.data_filter,
+        wedge=options.wedge,
     )
     try:
         cloud = read_points(task.source)
@@ -701,6 +705,7 @@ def main(argv: list[str] | None = None) -> int:
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,
+        wedge=args.wedge,
     )
     files, problems = expand_inputs(args.inputs)
     try:

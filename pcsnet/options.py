@@ -24,6 +24,8 @@ PROJECT = ("auto", "jet", "none")
 FIT_AVERAGE = ("auto", "on", "off")
 # the merge's data filter (pcsnet.pipeline.merge_patches): auto = on noisy input, on, off
 DATA_FILTER = ("auto", "on", "off")
+# the wedge stage at sharp edges (pcsnet.wedge): off (the default), on
+WEDGE = ("off", "on")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -36,26 +38,28 @@ OUTPUT_FORMATS = tuple(dict.fromkeys(POINT_FORMATS + MESH_FORMATS))
 # in percent (shares as measured on a 60K-point torus simplified to 6K and meshed). "read" is
 # the caller's parse, "write" the caller's encoding; the pipeline reports the rest through
 # its ``progress(stage, fraction)`` callback and "done" when its part is over (= the start of
-# "write"). A stage that does not run (no mesh, no relaxation) is skipped over.
+# "write"). A stage that does not run (no mesh, no relaxation, no wedge) is skipped over.
 STAGES: dict[str, tuple[tuple[str, int], ...]] = {
     "uniform": (
         ("read", 5),
         ("patch", 12),
-        ("infer", 43),
+        ("infer", 40),
         ("merge", 3),
         ("project", 10),
         ("relax", 15),
+        ("wedge", 3),
         ("mesh", 7),
         ("write", 5),
     ),
     "adaptive": (
         ("read", 5),
         ("saliency", 3),
-        ("patch", 30),
+        ("patch", 27),
         ("infer", 40),
         ("merge", 5),
         ("project", 3),
         ("relax", 5),
+        ("wedge", 3),
         ("mesh", 4),
         ("write", 5),
     ),
@@ -103,7 +107,8 @@ def add_saliency_argument(parser) -> None:
 
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
-    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter`` and, with
+    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``
+    and, with
     ``project``, ``--project``; the defaults are the pipeline's
     (pcsnet.pipeline.SimplifyParams)."""
     import argparse
@@ -141,6 +146,14 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         default="auto",
         help="the merge drops the network's points that lie far from every input point (over "
         "a scan's holes, beside thin parts): auto = on noisy input, on, off",
+    )
+    parser.add_argument(
+        "--wedge",
+        choices=WEDGE,
+        default="off",
+        help="after the relaxation, points near a sharp edge moved onto the plane of their "
+        "side of a two-plane fit of the input: closer to the faces, at a cost in triangle "
+        "quality there (default: off)",
     )
     if project:
         parser.add_argument(

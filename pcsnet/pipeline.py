@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +32,7 @@ from pcsnet.options import (
     REFINE,
     SALIENCY_SOURCES,
     TRIMS,
+    WEDGE,
     choices,
 )
 from pcsnet.patches import (
@@ -145,6 +146,11 @@ class SimplifyParams:
     # "auto" on noisy input (pcsnet.project.noisy: on clean input the points it drops are
     # ones the projection corrects, and dropping them costs D_h), "on", "off"
     data_filter: str = "auto"
+    # after the relaxation, the points near a sharp edge moved from the rounded fit onto the
+    # plane of their side of a two-plane wedge fitted to the input (pcsnet.wedge): "on", or
+    # "off" (the default: on the val meshes at 1% p2f -4%, but 2.2% of the triangles under
+    # 30° against 0.37%; experiments/results-history.md)
+    wedge: str = "off"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -197,6 +203,8 @@ class SimplifyParams:
             raise ParameterError(
                 f"data_filter must be {choices(DATA_FILTER)}, got {self.data_filter!r}"
             )
+        if self.wedge not in WEDGE:
+            raise ParameterError(f"wedge must be {choices(WEDGE)}, got {self.wedge!r}")
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -501,6 +509,11 @@ def _network(
         report("relax", 0.0)
         merged, stage = _relax(merged, unit[seeds], radii, fits, params, step)
         stages.append(stage)
+    edge_normals = None
+    if fits is not None and params.wedge == "on":
+        report("wedge", 0.0)
+        merged, edge_normals, stage = _wedge(merged, unit, noise, params)
+        stages.append(stage)
     run_meta = {
         "patches": int(k),
         "patch_points": n,
@@ -520,7 +533,29 @@ def _network(
         **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
     }
     normals = None if fits is None else fits.normals_at(merged)
+    if edge_normals is not None:
+        moved = np.any(edge_normals != 0, axis=1)
+        normals[moved] = edge_normals[moved]
     return merged, normals, stages, run_meta
+
+
+def _wedge(
+    merged: np.ndarray, unit: np.ndarray, noise: dict, params: SimplifyParams
+) -> tuple[np.ndarray, np.ndarray, StageRecord]:
+    """The wedge stage (pcsnet.wedge) on the relaxed points: the moved points, the planes'
+    normals of those it moved (zero rows elsewhere) and the stage's record (the support, σ
+    and the points moved under ``meta["wedge"]``)."""
+    from pcsnet.project import NoiseEstimate
+    from pcsnet.wedge import support, wedge_fits
+
+    t = time.perf_counter()
+    estimate = NoiseEstimate(**{f.name: noise[f.name] for f in fields(NoiseEstimate)})
+    sigma = estimate.calibrated_sigma()
+    k = support(int(noise["k"]))
+    workers = params.threads or -1
+    out, moved, normals = wedge_fits(merged, unit, k, sigma, workers=workers)
+    info = {"k": k, "sigma": sigma, "moved": int(moved.sum())}
+    return out, normals, StageRecord("wedge", time.perf_counter() - t, {"wedge": info})
 
 
 def _data_distance(unit: np.ndarray, cand: np.ndarray, params: SimplifyParams):

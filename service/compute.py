@@ -33,6 +33,7 @@ from pcsnet.options import (
     POINT_FORMATS,
     PROJECT,
     SALIENCY_SOURCES,
+    WEDGE,
     choices,
 )
 from pcsnet.pipeline import MIN_POINTS, Progress, Result, SimplifyParams, simplify
@@ -69,6 +70,7 @@ class SimplifyRequest:
     saliency: str = "geometric"  # adaptive mode's ŝ
     fit_average: str = "auto"
     data_filter: str = "auto"
+    wedge: str = "off"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -112,6 +114,7 @@ class SimplifyRequest:
             relax_step=self.relax_step,
             fit_average=self.fit_average,
             data_filter=self.data_filter,
+            wedge=self.wedge,
         )
 
 
@@ -169,6 +172,13 @@ def simplify_form(
             "auto (on noisy input), on, off"
         ),
     ] = "auto",
+    wedge: Annotated[
+        Literal[WEDGE],
+        Form(
+            description="after the relaxation, points near a sharp edge moved onto the plane "
+            "of their side of a two-plane fit of the input: off (the default), on"
+        ),
+    ] = "off",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -196,6 +206,7 @@ def simplify_form(
         saliency=saliency,
         fit_average=fit_average,
         data_filter=data_filter,
+        wedge=wedge,
     )
 
 

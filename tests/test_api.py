@@ -277,3 +277,29 @@ def test_cli_auto_on_switches_reach_the_pipeline(tmp_path, torus, flag):
     for setting, points in outs.items():
         want = simplify(cloud, SimplifyParams(points=400, **{field: setting}))
         np.testing.assert_allclose(points, want.points, atol=1e-9)
+
+
+def test_cli_wedge_reaches_the_pipeline(tmp_path):
+    """``--wedge on`` on a noisy cube moves points near its edges: other points than the
+    default, and the library call's with that setting."""
+    import trimesh
+
+    from pcsnet.cli import main
+    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.sampling import sample_surface
+
+    box = trimesh.creation.box()
+    cloud, _ = sample_surface(box.vertices, box.faces, 8000, seed=0)
+    cloud += np.random.default_rng(0).normal(0.0, 0.01, cloud.shape)
+    src = tmp_path / "cube.ply"
+    pcsnet.write(src, cloud)
+    cloud = pcsnet.read(src).points
+    outs = {}
+    for setting in ("off", "on"):
+        out = tmp_path / f"{setting}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet"]
+        assert main([*argv, "--wedge", setting]) == 0
+        outs[setting] = pcsnet.read(out).points
+    assert not np.array_equal(outs["off"], outs["on"])
+    want = simplify(cloud, SimplifyParams(points=800, wedge="on"))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)

@@ -395,6 +395,15 @@ def test_auto_on_off_stage_is_sent_only_when_not_the_default(field):
         pc._parser().parse_args([*base, flag, "always"])
 
 
+def test_wedge_is_sent_only_when_on():
+    assert "wedge" not in pc.Options(points=3).form()
+    assert pc.Options(points=3, wedge="on").form()["wedge"] == "on"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    assert pc._parser().parse_args([*base, "--wedge", "on"]).wedge == "on"
+    with pytest.raises(SystemExit):
+        pc._parser().parse_args([*base, "--wedge", "auto"])
+
+
 def test_saliency_source_is_sent_only_when_asked():
     assert "saliency" not in pc.Options(points=3, mode="adaptive").form()
     form = pc.Options(points=3, mode="adaptive", saliency="network").form()

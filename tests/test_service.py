@@ -178,6 +178,30 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
         np.testing.assert_allclose(outs[name], want.points, atol=1e-9)
 
 
+def test_wedge_is_switchable_over_http(client, service_model):
+    """``wedge=on`` reaches the pipeline: on a noisy cube it moves points near the edges
+    (other points than the default) and gives the library call's points."""
+    import trimesh
+
+    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.sampling import sample_surface
+
+    box = trimesh.creation.box()
+    pts, _ = sample_surface(box.vertices, box.faces, 8000, seed=0)
+    pts += np.random.default_rng(0).normal(0.0, 0.01, pts.shape)
+    body = points_to_bytes(pts, "ply")
+    outs = {}
+    for setting in ("off", "on"):
+        data = {"points": "800", "wedge": setting}
+        r = client.post("/v1/simplify", files={"file": ("cube.ply", body)}, data=data)
+        assert r.status_code == 200, r.text
+        outs[setting] = read_points_bytes(r.content, "out.ply").points
+    assert not np.array_equal(outs["off"], outs["on"])
+    cube = read_points_bytes(body, "cube.ply").points
+    want = simplify(cube, SimplifyParams(points=800, model=service_model, wedge="on"))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+
+
 @pytest.mark.parametrize("fmt", ["ply", "obj"])
 def test_simplify_mesh(client, cloud, fmt):
     r = client.post(
@@ -249,6 +273,7 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "rim_hold": "maybe"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "fit_average": "always"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "data_filter": "always"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "wedge": "auto"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
