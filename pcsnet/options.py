@@ -108,8 +108,7 @@ def add_saliency_argument(parser) -> None:
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
     ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``
-    and, with
-    ``project``, ``--project``; the defaults are the pipeline's
+    and, with ``project``, ``--project``; the defaults are the pipeline's
     (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 

@@ -146,8 +146,9 @@ class SimplifyParams:
     # "auto" on noisy input (pcsnet.project.noisy: on clean input the points it drops are
     # ones the projection corrects, and dropping them costs D_h), "on", "off"
     data_filter: str = "auto"
-    # after the relaxation, the points near a sharp edge moved from the rounded fit onto the
-    # plane of their side of a two-plane wedge fitted to the input (pcsnet.wedge): "on", or
+    # on the network's path, after the relaxation, the points near a sharp edge moved from the
+    # rounded fit onto the plane of their side of a two-plane wedge fitted to the input
+    # (pcsnet.wedge): "on", or
     # "off" (the default: on the val meshes at 1% p2f -4%, but 2.2% of the triangles under
     # 30° against 0.37%; experiments/results-history.md)
     wedge: str = "off"
