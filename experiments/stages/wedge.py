@@ -5,7 +5,10 @@ clouds, each meshed with Co3Ne; the shipped stages and jetwlop beside them.
 - ``normal``: the same after the relaxation, but each moved point moved only by the part of
   its move along the normal of the fit it was relaxed on (its spacing along the surface kept);
 - ``before``: the wedge between the projection and the relaxation, each moved point then
-  kept on its plane by the relaxation (its fit replaced by the plane).
+  kept on its plane by the relaxation (its fit replaced by the plane);
+- ``offset``: the wedge between the projection and the relaxation, each moved point's fit
+  shifted along its normal by the part of the move along it, and the relaxation on the
+  shifted fits (the spacing evened again, the points kept near the planes).
 
 ``--sweep K,... --accept A,...`` instead measures the points' error right after the
 projection, with and without the wedge, for each support K and acceptance A (the share of
@@ -56,6 +59,12 @@ def wedge_stages(q, cloud, where="after"):
     out, fits, stage = _project(q, cloud, params)
     meta = stage.meta["project"]
     k, sigma = wg.support(meta["k"]), _sigma(meta)
+    if where == "offset":
+        moved_to, moved, _ = wg.wedge_fits(out, cloud, k, sigma)
+        if fits is not None and moved.any():
+            shift = ((moved_to - out) * fits.normal).sum(axis=1) * moved
+            fits.coef[:, 5] += shift
+            out = out + shift[:, None] * fits.normal
     if where == "before":
         out, moved, normals = wg.wedge_fits(out, cloud, k, sigma)
         if fits is not None and moved.any():
@@ -98,7 +107,7 @@ def sweep_rows(rows, q, cloud, v, fc, ks, accepts, **base):
 
 def main():
     ap = cloud_parser("/tmp/wedge-val.json", noise=[0.0, 0.005, 0.01, 0.02])
-    ap.add_argument("--where", nargs="+", default=["after", "normal", "before"])
+    ap.add_argument("--where", nargs="+", default=["after", "normal", "before", "offset"])
     ap.add_argument("--sweep", nargs="*", type=int, default=[])
     ap.add_argument("--accept", nargs="*", type=float, default=[wg.ACCEPT])
     a = parse_cloud_args(ap)
