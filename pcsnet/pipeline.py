@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -510,10 +510,10 @@ def _network(
         report("relax", 0.0)
         merged, stage = _relax(merged, unit[seeds], radii, fits, params, step)
         stages.append(stage)
-    edge_normals = None
+    wedged = None
     if fits is not None and params.wedge == "on":
         report("wedge", 0.0)
-        merged, edge_normals, stage = _wedge(merged, unit, noise, params)
+        merged, wedged, stage = _wedge(merged, unit, noise, params)
         stages.append(stage)
     run_meta = {
         "patches": int(k),
@@ -534,29 +534,27 @@ def _network(
         **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
     }
     normals = None if fits is None else fits.normals_at(merged)
-    if edge_normals is not None:
-        moved = np.any(edge_normals != 0, axis=1)
-        normals[moved] = edge_normals[moved]
+    if wedged is not None:  # the moved points take their planes' normals
+        moved, plane_normals = wedged
+        normals[moved] = plane_normals[moved]
     return merged, normals, stages, run_meta
 
 
 def _wedge(
     merged: np.ndarray, unit: np.ndarray, noise: dict, params: SimplifyParams
-) -> tuple[np.ndarray, np.ndarray, StageRecord]:
-    """The wedge stage (pcsnet.wedge) on the relaxed points: the moved points, the planes'
-    normals of those it moved (zero rows elsewhere) and the stage's record (the support, σ
-    and the points moved under ``meta["wedge"]``)."""
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], StageRecord]:
+    """The wedge stage (pcsnet.wedge) on the relaxed points, ``noise`` the projection's
+    record: the points, (which moved, their planes' normals) and the stage's record (the
+    support, σ and the points moved under ``meta["wedge"]``)."""
     from pcsnet.project import NoiseEstimate
     from pcsnet.wedge import support, wedge_fits
 
     t = time.perf_counter()
-    estimate = NoiseEstimate(**{f.name: noise[f.name] for f in fields(NoiseEstimate)})
-    sigma = estimate.calibrated_sigma()
+    sigma = NoiseEstimate.from_record(noise).calibrated_sigma()
     k = support(int(noise["k"]))
-    workers = params.threads or -1
-    out, moved, normals = wedge_fits(merged, unit, k, sigma, workers=workers)
+    out, moved, normals = wedge_fits(merged, unit, k, sigma, workers=params.threads or -1)
     info = {"k": k, "sigma": sigma, "moved": int(moved.sum())}
-    return out, normals, StageRecord("wedge", time.perf_counter() - t, {"wedge": info})
+    return out, (moved, normals), StageRecord("wedge", time.perf_counter() - t, {"wedge": info})
 
 
 def _data_distance(unit: np.ndarray, cand: np.ndarray, params: SimplifyParams):

@@ -83,6 +83,12 @@ class NoiseEstimate:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_record(cls, record: dict) -> NoiseEstimate:
+        """The estimate held in a record that carries :meth:`as_dict`'s keys (the
+        projection's, :func:`project_auto`)."""
+        return cls(**{f.name: record[f.name] for f in fields(cls)})
+
     def calibrated_sigma(self) -> float:
         """σ of the Gaussian noise this estimate comes from: ``sigma`` corrected by the
         measured ratio of the two at this σ / r."""
@@ -828,7 +834,6 @@ def fit_average(
     run = setting == "on" or (setting == "auto" and meta["k"] >= SUPPORT_MOST)
     if fits is None or not run:
         return points, None
-    noise = NoiseEstimate(**{f.name: meta[f.name] for f in fields(NoiseEstimate)})
-    sigma = noise.calibrated_sigma() * math.sqrt(meta["blend_scale"])
+    sigma = NoiseEstimate.from_record(meta).calibrated_sigma() * math.sqrt(meta["blend_scale"])
     out, shift = average_heights(points, fits, sigma, workers=workers)
     return out, {"k": AVERAGE_K, "median_shift": float(np.median(np.abs(shift)))}

@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from pcsnet.neighbours import Grid
+from pcsnet.project import _fit
 from pcsnet.sampling import as_points
 
 K_RANGE = (64, 192)  # input points per fit: the projection's support over K_DIVISOR, in range
@@ -50,20 +51,16 @@ def _planes(nb: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _block(x: np.ndarray, nb: np.ndarray, dist: np.ndarray, sigma: float, spacing: float):
     """The wedge test and move for one block: points ``x : (B, 3)``, their neighbourhoods
-    ``nb : (B, k, 3)`` and distances ``dist : (B, k)``. Returns (moved, keep, normals,
-    residual ratio), the last three per point (normals and ratio only meaningful where
-    ``keep``)."""
-    from pcsnet.project import _fit
-
+    ``nb : (B, k, 3)`` and distances ``dist : (B, k)``. Returns (moved, keep, normals), the
+    last two per point (normals zero where not ``keep``)."""
     b = len(x)
-    moved, keep = x.copy(), np.zeros(b, dtype=bool)
-    normals, ratio = np.zeros((b, 3)), np.ones(b)
+    moved, keep, normals = x.copy(), np.zeros(b, dtype=bool), np.zeros((b, 3))
     w = np.exp(-(dist**2) / np.maximum(dist[:, -1:] ** 2, 1e-24))
     c, t, n, coef, res, _ = _fit(nb, w)
     v1 = (w * res * res).sum(axis=1) / w.sum(axis=1)
     flag = np.flatnonzero(v1 > RATIO * sigma**2)
     if len(flag) == 0:
-        return moved, keep, normals, ratio
+        return moved, keep, normals
     nbf, wf, cf, tf, co = nb[flag], w[flag], c[flag], t[flag], coef[flag]
     # the direction in which the quadratic bends most: the cut runs across it
     a2, b2, c2 = co[:, 0], co[:, 1], co[:, 2]
@@ -91,7 +88,6 @@ def _block(x: np.ndarray, nb: np.ndarray, dist: np.ndarray, sigma: float, spacin
         best[0][better] = np.stack([ca, cb], 1)[better]
         best[1][better] = np.stack([na, nbn], 1)[better]
         best[2][better] = cut[better]
-    ratio[flag] = best_var / v1[flag]
     ok = (best_var < ACCEPT * v1[flag]) & (np.abs(sx - best[2]) < OFFSET * spacing)
     side = (sx > best[2]).astype(int)  # 0: the plane of the points at or below the cut
     centre, normal = best[0][rows, side], best[1][rows, side]
@@ -99,7 +95,7 @@ def _block(x: np.ndarray, nb: np.ndarray, dist: np.ndarray, sigma: float, spacin
     moved[flag[ok]] = on[ok]
     keep[flag[ok]] = True
     normals[flag[ok]] = normal[ok]
-    return moved, keep, normals, ratio
+    return moved, keep, normals
 
 
 def wedge_fits(
@@ -108,7 +104,6 @@ def wedge_fits(
     k: int,
     sigma: float,
     workers: int = -1,
-    tree: Grid | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``points : (M, 3)`` moved onto the wedges of ``surface : (N, 3)`` (the input) where a
     wedge of two planes over the ``k`` input points nearest each explains them better than a
@@ -122,7 +117,7 @@ def wedge_fits(
     k = int(min(k, len(surf)))
     if m < 2 or k < 8:
         return pts.copy(), np.zeros(m, dtype=bool), np.zeros((m, 3))
-    tree = Grid(surf) if tree is None else tree
+    tree = Grid(surf)
     spacing = float(np.median(Grid(pts).query(pts, k=2, workers=workers)[0][:, 1]))
     threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
 

@@ -47,18 +47,13 @@ from pcsnet.pipeline import SimplifyParams, _project, _relax, relax_step  # noqa
 from pcsnet.project import NoiseEstimate  # noqa: E402
 
 
-def _sigma(meta: dict) -> float:
-    fields = NoiseEstimate.__dataclass_fields__
-    return NoiseEstimate(**{f: meta[f] for f in fields}).calibrated_sigma()
-
-
 def wedge_stages(q, cloud, where="after"):
     """The shipped projection and relaxation with the wedge ``where`` (module docstring);
     returns the points and how many the wedge moved."""
     params = SimplifyParams(points=len(q))
     out, fits, stage = _project(q, cloud, params)
     meta = stage.meta["project"]
-    k, sigma = wg.support(meta["k"]), _sigma(meta)
+    k, sigma = wg.support(meta["k"]), NoiseEstimate.from_record(meta).calibrated_sigma()
     if where == "offset":
         moved_to, moved, _ = wg.wedge_fits(out, cloud, k, sigma)
         if fits is not None and moved.any():
@@ -89,7 +84,7 @@ def sweep_rows(rows, q, cloud, v, fc, ks, accepts, **base):
     at each support in ``ks`` and acceptance in ``accepts``."""
     params = SimplifyParams(points=len(q))
     out, _, stage = _project(q, cloud, params)
-    sigma = _sigma(stage.meta["project"])
+    sigma = NoiseEstimate.from_record(stage.meta["project"]).calibrated_sigma()
     row = {**base, "projected": float(point_to_surface_distances(out, v, fc).mean())}
     keep = wg.ACCEPT
     try:
