@@ -54,7 +54,7 @@ def test_shipped_checkpoints_read_as_the_configs_that_made_them():
     a resume compares them."""
     for toml, weights in (
         ("uniform", "pcsnet-uniform-v1"),
-        ("uniform-base", "pcsnet-uniform-strata24-base"),
+        ("uniform-base", "pcsnet-uniform-slim-base"),
         ("uniform-refine", "pcsnet-uniform"),
     ):
         state = read_checkpoint(ROOT / "models" / f"{weights}.pt")

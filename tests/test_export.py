@@ -273,7 +273,7 @@ def test_shipped_refinement_sits_on_the_unchanged_base_network(refined_path):
     run = refined["config"]["run"]
     assert run["train_only"] == "refine."
     base = torch.load(ROOT / run["init_from"], weights_only=False)
-    assert refined["model_config"]["refine"] == 2 and "refine" not in base["model_config"]
+    assert refined["model_config"]["refine"] == 2 and not base["model_config"].get("refine")
     assert {k for k in refined["model"] if not k.startswith("refine.")} == set(base["model"])
     for name, value in base["model"].items():
         assert torch.equal(refined["model"][name], value), name
