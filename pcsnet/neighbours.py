@@ -29,6 +29,10 @@ from pcsnet.sampling import as_points, column_max, column_min, search_tree
 # it measures (150K points, k from 1 to 68: 4 to 12 within the machine's noise of one
 # another; 10M, the projection's queries: 5 no slower than 10 and 16)
 CELL_POINTS = 5.0
+# a search built for one k: cells of about k / 2 points (within CELL_POINTS and
+# CELL_POINTS_MOST) visit fewer cells per query (150K points, in spatial order: k = 42
+# 24% and k = 83 over the projection's cell centroids 40% faster than at CELL_POINTS)
+CELL_POINTS_MOST = 64.0
 REACH = 12  # the offsets a query may visit reach this many cells from its own
 BOX_CELLS = 1 << 24  # cells of the dense index over the points' box at most (64 MB)
 _QUERY_CHUNK = 8192  # queries per C call at most: the threads split the work in such chunks
@@ -36,6 +40,12 @@ _QUERY_MIN = 256  # and at least this many, where there are that many
 
 
 _NATIVE = fits_module("grid_build")
+
+
+def cell_points_for(k: int) -> float:
+    """Points per cell for a :class:`Grid` queried with ``k`` neighbours (0: not known, the
+    default :data:`CELL_POINTS`)."""
+    return float(min(CELL_POINTS_MOST, max(CELL_POINTS, 0.5 * k)))
 
 
 class Grid:

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.native import fits_module
-from pcsnet.neighbours import Grid
+from pcsnet.neighbours import Grid, cell_points_for
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
@@ -226,11 +226,12 @@ def estimate_noise(
     return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
 
 
-def surface_tree(points: np.ndarray) -> Grid:
+def surface_tree(points: np.ndarray, k: int = 0) -> Grid:
     """The nearest-neighbour search of ``points`` the fits use: a
     :class:`pcsnet.neighbours.Grid` (exact, the tree's distances to the bit, faster to
-    build and to query on a surface)."""
-    return Grid(points)
+    build and to query on a surface), its cells sized for queries of ``k`` neighbours when
+    that is known (0: a search shared by queries of several k)."""
+    return Grid(points, cell_points_for(k))
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
@@ -382,7 +383,7 @@ def fit_at(
     inverse per fit)."""
     pts = as_points(points).astype(np.float64)
     surf = as_points(surface, "surface")
-    tree = surface_tree(surf) if tree is None else tree
+    tree = surface_tree(surf, k) if tree is None else tree
 
     near = _NATIVE is not None and hasattr(_NATIVE, "fit_near")
     counts = None if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
@@ -506,7 +507,7 @@ def project(
     k = min(int(k), len(surf))
     if k < 6:  # a quadratic needs six points
         return pts.copy()
-    tree = surface_tree(surf)
+    tree = surface_tree(surf, k)
     out = pts.copy()
     for _ in range(iterations):
         out = fit_at(out, surf, k, workers, weights, tree).apply(out)
@@ -709,8 +710,8 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False, tr
 def _neighbour_means(points: np.ndarray, values: np.ndarray, workers: int) -> np.ndarray:
     """Mean ``(M, C)`` of ``values : (M, C)`` over each point's ``BLEND_NEIGHBOURS`` nearest
     points (itself included), searched in chunks so the neighbour lists stay small."""
-    tree = surface_tree(points)
     k = min(BLEND_NEIGHBOURS, len(points))
+    tree = surface_tree(points, k)
     out = np.empty_like(values)
     for lo in range(0, len(points), 16 * _CHUNK):
         near = tree.query(points[lo : lo + 16 * _CHUNK], k=k, workers=workers)[1]

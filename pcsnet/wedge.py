@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from pcsnet.neighbours import Grid
+from pcsnet.neighbours import Grid, cell_points_for
 from pcsnet.project import _fit
 from pcsnet.sampling import as_points
 
@@ -117,7 +117,7 @@ def wedge_fits(
     k = int(min(k, len(surf)))
     if m < 2 or k < 8:
         return pts.copy(), np.zeros(m, dtype=bool), np.zeros((m, 3))
-    tree = Grid(surf)
+    tree = Grid(surf, cell_points_for(k))
     spacing = float(np.median(Grid(pts).query(pts, k=2, workers=workers)[0][:, 1]))
     threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
 

@@ -42,6 +42,28 @@ def test_the_tree_s_neighbours_and_distances_to_the_bit(k):
     assert np.array_equal(i1, i0)
 
 
+@pytest.mark.parametrize("k", [24, 83, 192])
+def test_cells_sized_for_k_give_the_same_neighbours(k):
+    """A grid built for queries of k neighbours (larger cells) answers exactly as the default
+    one and the tree, in spatial and in random query order."""
+    pts = _sphere(20_000, 2, noise=0.005)
+    queries = _sphere(2_000, 3, noise=0.01)
+    ordered = queries[cKDTree(queries).indices]
+    sized = Grid(pts, neighbours.cell_points_for(k))
+    assert sized.cells < Grid(pts).cells
+    for q in (queries, ordered):
+        d0, i0 = cKDTree(pts).query(q, k=k)
+        d1, i1 = sized.query(q, k=k)
+        assert np.array_equal(d1, d0) and np.array_equal(i1, i0)
+
+
+def test_cell_points_for_k_stay_within_their_bounds():
+    assert neighbours.cell_points_for(0) == neighbours.CELL_POINTS
+    assert neighbours.cell_points_for(4) == neighbours.CELL_POINTS
+    assert neighbours.cell_points_for(42) == 21.0
+    assert neighbours.cell_points_for(10_000) == neighbours.CELL_POINTS_MOST
+
+
 def test_ties_go_to_the_smaller_row_as_a_brute_force_scan_orders_them():
     # a lattice: many points at exactly the same distance from a lattice query
     axis = np.arange(8, dtype=np.float64)
