@@ -161,9 +161,12 @@ def _features_line(model_cfg: dict) -> list[str]:
         else "MPU-style dense edge layers (`training/model.py` DenseEdgeBlock)"
     )
     search = "one search per extractor" if model_cfg.get("share_knn") else "one search per block"
+    blocks = model_cfg.get("blocks")
     return [
-        f"- features: {model_cfg.get('blocks')} blocks of {model_cfg.get('layers')} {layers}, "
-        f"growth {model_cfg.get('growth')}; neighbourhoods in feature space: {hood}, {search}"
+        f"- features: {blocks} block{'' if blocks == 1 else 's'} of {model_cfg.get('layers')} "
+        f"{layers} on a {model_cfg.get('base')}-channel stem, growth {model_cfg.get('growth')}, "
+        f"score head of width {model_cfg.get('head')}; neighbourhoods in feature space: "
+        f"{hood}, {search}"
     ]
 
 
