@@ -144,9 +144,10 @@ def fits_extension() -> list[Extension]:
     return [
         Extension(
             FITS_NAME,
-            sources=[FITS_SOURCE, "pcsnet/_fits/grid.c", "pcsnet/_fits/elimination.c"],
+            sources=[FITS_SOURCE, *(f"pcsnet/_fits/{n}.c" for n in ("grid", "elimination", "relax"))],
             depends=["pcsnet/_fits/grid.h"],
-            extra_compile_args=["-O2", "-fvisibility=hidden", "-g0"],
+            # no fused multiply-adds: the relaxation's steps match NumPy's arithmetic to the bit
+            extra_compile_args=["-O2", "-fvisibility=hidden", "-g0", "-ffp-contract=off"],
         )
     ]
 

@@ -13,6 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -454,6 +455,19 @@ def _network(
     projection's fits at them (None without the projection), the records of its stages in
     the order they ran, and the run's description (patches, model, merge counts) for
     ``Result.meta``."""
+    # the input's search tree and noise estimate depend on the input alone: they are built
+    # on a second thread while the single-threaded patching runs (the same calls, so the same
+    # results), and collected by the merge's data filter
+    with ThreadPoolExecutor(1, thread_name_prefix="pcsnet-input") as side:
+        prepared = side.submit(_input_search, unit, params)
+        merged, normals, stages, run_meta = _network_stages(
+            unit, m_target, params, report, simplifier, prepared
+        )
+    return merged, normals, stages, run_meta
+
+
+def _network_stages(unit, m_target, params, report, simplifier, prepared):
+    """The body of :func:`_network`; ``prepared``: the future of :func:`_input_search`."""
     from pcsnet.runtime import run_lanes
 
     stages: list[StageRecord] = []
@@ -491,7 +505,7 @@ def _network(
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    distance, trees, estimate = _data_distance(unit, cand, params)
+    distance, trees, estimate = _data_distance(cand, params, prepared.result())
     merged, stats = merge_patches(
         unit, cand, owner, unit[seeds], m_target, params, radii, data_distance=distance
     )
@@ -557,22 +571,36 @@ def _wedge(
     return out, (moved, normals), StageRecord("wedge", time.perf_counter() - t, {"wedge": info})
 
 
-def _data_distance(unit: np.ndarray, cand: np.ndarray, params: SimplifyParams):
-    """The merge's data filter (``params.data_filter``): the distance ``(C,)`` of each
-    candidate in ``cand : (C, 3)`` to its nearest point of the unit cloud, or None where the
-    filter does not run; the search tree built for it, in a list the projection empties as it
-    frees the tree (empty when none was built); and the input's noise estimate when "auto"
-    measured it (the projection's own: the same function, seed and tree)."""
-    from pcsnet.project import estimate_noise, noisy, surface_tree
+def _input_search(unit: np.ndarray, params: SimplifyParams) -> tuple[Grid | None, Any]:
+    """The input's search tree for the merge's data filter and the projection (None when the
+    filter is off) and, when the filter is "auto", the input's noise estimate (else None)."""
+    from pcsnet.project import estimate_noise, surface_tree
 
-    if params.data_filter == "off" or len(cand) == 0:
-        return None, [], None
+    if params.data_filter == "off":
+        return None, None
     tree = surface_tree(unit)
     estimate = None
     if params.data_filter == "auto":
         estimate = estimate_noise(unit, seed=params.seed, tree=tree)
-        if not noisy(estimate):
-            return None, [tree], estimate
+    return tree, estimate
+
+
+def _data_distance(cand: np.ndarray, params: SimplifyParams, prepared: tuple):
+    """The merge's data filter (``params.data_filter``): the distance ``(C,)`` of each
+    candidate in ``cand : (C, 3)`` to its nearest point of the unit cloud, or None where the
+    filter does not run; the search tree of :func:`_input_search` (``prepared``), in a list
+    the projection empties as it frees the tree (empty when none was built); and the input's
+    noise estimate when "auto" measured it (the projection's own: the same function, seed
+    and tree)."""
+    from pcsnet.project import noisy
+
+    tree, estimate = prepared
+    if tree is None:
+        return None, [], None
+    if estimate is not None and not noisy(estimate):
+        return None, [tree], estimate
+    if len(cand) == 0:
+        return None, [tree], estimate
     distance = tree.query(cand, k=1, workers=-1)[0]
     return distance, [tree], estimate
 

@@ -19,8 +19,12 @@ from functools import partial
 
 import numpy as np
 
+from pcsnet.native import fits_module
 from pcsnet.neighbours import Grid
 from pcsnet.sampling import as_points, search_tree
+
+# the loop's two steps in C (float32, the same arithmetic as the NumPy steps below), or None
+_NATIVE = fits_module("relax_move")
 
 _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
@@ -258,6 +262,12 @@ def _relax(
     if outward is not None:
         outward, free = outward.T.astype(ftype), free.astype(ftype)
     s = s.astype(ftype)
+    # the C steps read coordinate rows (3, M) laid out row by row
+    native = _NATIVE if ftype is np.float32 else None
+    if native is not None:
+        c0, t0, t1, nrm, cf, start = map(np.ascontiguousarray, (c0, t0, t1, nrm, cf, start))
+        if outward is not None:
+            outward = np.ascontiguousarray(outward)
     # the rows are cut into blocks of about _BLOCK rows, shared out among the workers; a
     # block's step reads every row's position of the last iteration and writes its own rows
     # of the next, so the blocks only meet at the global median spacing h: same arithmetic
@@ -277,9 +287,24 @@ def _relax(
         distances (in units of the wanted spacing)."""
         r = blocks[i]
         if refresh:  # points move ≤ step·h per iteration: neighbours change slowly
-            c = cand[r]
-            gap2 = sum((x[r, None] - x.take(c)) ** 2 for x in p)
-            idx[:, r] = _nearest_candidates(c, gap2, neighbours).T
+            rows = r
+            if native is not None and cand.dtype == np.int32:
+                # the rows whose k-th nearest candidate ties with another are left to NumPy
+                tied = np.empty(r.stop - r.start, dtype=np.int64)
+                args = (r.start, r.stop, m, cand.shape[1], neighbours, p, cand, idx, tied)
+                rows = tied[: native.relax_refresh(*args)]
+            if native is None or len(rows):
+                c = cand[rows]
+                gap2 = sum((x[rows, None] - x.take(c)) ** 2 for x in p)
+                idx[:, rows] = _nearest_candidates(c, gap2, neighbours).T
+        if native is not None:
+            rel = np.empty((neighbours, r.stop - r.start), dtype=ftype)
+            mins = np.empty(r.stop - r.start, dtype=ftype)
+            native.relax_near(
+                r.start, r.stop, m, neighbours, p, idx, None if scale is None else s, rel, mins
+            )
+            away[i] = rel
+            return mins
         ix = idx[:, r]
         off = [x[r] - x.take(ix) for x in p]  # (k, rows) per coordinate
         d = np.sqrt(off[0] ** 2 + off[1] ** 2 + off[2] ** 2)
@@ -289,6 +314,16 @@ def _relax(
 
     def move_step(i: int, h: float, first: bool) -> None:
         r = blocks[i]
+        if first:
+            cap = max_shift[r] if np.ndim(max_shift) else max_shift
+            limit[r] = cap * h * s[r]  # in the spacing of the first iteration
+        if native is not None:
+            w = np.exp(-((away[i] / h) ** 2))
+            native.relax_move(
+                r.start, r.stop, m, neighbours, np.float32(step * h), p, idx, w, s,
+                c0, t0, t1, nrm, cf, start, limit, outward, free, nxt,
+            )  # fmt: skip
+            return
         off, d, rel = away[i]
         w = np.exp(-((rel / h) ** 2))
         # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
@@ -300,9 +335,6 @@ def _relax(
         n_r, c_r, a_r, b_r, f_r = nrm[:, r], c0[:, r], t0[:, r], t1[:, r], cf[:, r]
         push -= (push * n_r).sum(axis=0) * n_r
         moved = p[:, r] + (step * h) * s[r] * push - c_r
-        if first:
-            cap = max_shift[r] if np.ndim(max_shift) else max_shift
-            limit[r] = cap * h * s[r]  # in the spacing of the first iteration
         if outward is not None:
             # a rim point's outward travel from its start, cut to its share of the limit
             g_r = outward[:, r]

@@ -5,6 +5,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+import pcsnet.relax as relax_module
 from pcsnet.relax import relax
 from pcsnet.sampling import sample_surface, spacing_cv
 
@@ -158,3 +159,33 @@ def test_relax_takes_a_travel_limit_per_point(sphere_cloud):
         relax(sphere_cloud, iterations=2, max_shift=np.ones(3))
     with pytest.raises(ValueError, match="max_shift"):
         relax(sphere_cloud, iterations=2, max_shift=-np.ones(len(sphere_cloud)))
+
+
+@pytest.mark.skipif(relax_module._NATIVE is None, reason="pcsnet._fits not built")
+def test_relax_steps_in_c_give_the_numpy_steps_result(monkeypatch, sphere_cloud):
+    """The C steps (offsets, moves, candidate re-ranking) against the NumPy steps, bit for
+    bit: on the projection's surfaces with the rim hold (an open hemisphere), with a
+    relative spacing and per-point shift limits, and on a lattice, whose equal distances
+    tie the re-ranking (those rows are left to NumPy)."""
+    from pcsnet.project import project_auto
+
+    rng = np.random.default_rng(5)
+    half = sphere_cloud[sphere_cloud[:, 2] > 0]
+    noisy = half + rng.normal(0, 0.01, half.shape)
+    out, _, fits = project_auto(noisy[::2], noisy, with_fits=True)
+    g = np.arange(70) * 0.01
+    lattice = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    lattice = np.c_[lattice, 0.002 * np.sin(7 * lattice[:, 0])]
+    cases = [
+        (out, {"surfaces": fits.surfaces()}),
+        (half, {"scale": rng.uniform(0.6, 1.6, len(half)), "edge": None}),
+        (half, {"max_shift": rng.uniform(0.2, 1.5, len(half))}),
+        (lattice, {"workers": 1}),
+    ]
+    for pts, kw in cases:
+        fast = relax(pts, iterations=12, step=0.45, **kw)
+        with monkeypatch.context() as mp:
+            mp.setattr(relax_module, "_NATIVE", None)
+            slow = relax(pts, iterations=12, step=0.45, **kw)
+        np.testing.assert_array_equal(fast, slow, err_msg=str(sorted(kw)))
+        assert not np.array_equal(fast, pts)  # the points moved

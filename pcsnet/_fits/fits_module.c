@@ -468,6 +468,13 @@ static PyMethodDef methods[] = {
      "elim_losers(p, c, a, b, w, a_later, top): top[loser of each pair] = 0"},
     {"elim_compact", elim_compact, METH_VARARGS,
      "elim_compact(p, c, a, b, wv, a_later, alive, w) -> pairs kept, w summed over them"},
+    {"relax_near", relax_near, METH_VARARGS,
+     "relax_near(lo, hi, m, k, p, idx, s, rel, mins): offsets' lengths of rows [lo, hi)"},
+    {"relax_move", relax_move, METH_VARARGS,
+     "relax_move(lo, hi, m, k, step_h, p, idx, w, s, centroid, t0, t1, normal, coef, start, "
+     "limit, outward, free, out): the move of rows [lo, hi)"},
+    {"relax_refresh", relax_refresh, METH_VARARGS,
+     "relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: the k nearest candidates"},
     {"cell_ranks", cell_ranks, METH_VARARGS,
      "cell_ranks(points, n, ox, oy, oz, cell, d0, d1, d2, ranks) -> occupied cells"},
     {NULL, NULL, 0, NULL},

@@ -1,5 +1,6 @@
-/* The grid neighbour search and the cell ranks of aggregate (grid.c) and the rounds of the
- * weighted sample elimination (elimination.c), registered by the _fits module. */
+/* The grid neighbour search and the cell ranks of aggregate (grid.c), the rounds of the
+ * weighted sample elimination (elimination.c) and the relaxation's steps (relax.c),
+ * registered by the _fits module. */
 #ifndef PCSNET_GRID_H
 #define PCSNET_GRID_H
 #include <Python.h>
@@ -11,5 +12,8 @@ PyObject *grid_query(PyObject *self, PyObject *args);
 PyObject *cell_ranks(PyObject *self, PyObject *args);
 PyObject *elim_losers(PyObject *self, PyObject *args);
 PyObject *elim_compact(PyObject *self, PyObject *args);
+PyObject *relax_near(PyObject *self, PyObject *args);
+PyObject *relax_move(PyObject *self, PyObject *args);
+PyObject *relax_refresh(PyObject *self, PyObject *args);
 
 #endif
