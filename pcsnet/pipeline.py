@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -69,6 +70,9 @@ SALIENCY_DRAWS = 8
 # candidates' median distance to it lies off the data (val, 12 meshes: scan p2f -3 to -4%,
 # 1% and 2% -1 to -2%; 3.5 keeps half of that, 2 costs triangles; the lab's data_filter.py)
 DATA_FILTER_FACTOR = 2.5
+# inputs up to this many points get their search tree and noise estimate built beside the
+# patching (pcsnet.pipeline._network)
+EARLY_SEARCH_POINTS = 2_000_000
 
 
 # Default oversampling per mode (val-split figures: experiments/results-history.md). Uniform:
@@ -455,19 +459,21 @@ def _network(
     projection's fits at them (None without the projection), the records of its stages in
     the order they ran, and the run's description (patches, model, merge counts) for
     ``Result.meta``."""
-    # the input's search tree and noise estimate depend on the input alone: they are built
-    # on a second thread while the single-threaded patching runs (the same calls, so the same
-    # results), and collected by the merge's data filter
+    # the input's search tree and noise estimate depend on the input alone: up to
+    # EARLY_SEARCH_POINTS they are built on a second thread while the single-threaded
+    # patching runs (the same calls, so the same results); above it, by the merge (the
+    # tree would sit beside the patches and the network's buffers: at 10M points it raised
+    # the peak by 380 MB)
+    if len(unit) > EARLY_SEARCH_POINTS:
+        prepared = partial(_input_search, unit, params)
+        return _network_stages(unit, m_target, params, report, simplifier, prepared)
     with ThreadPoolExecutor(1, thread_name_prefix="pcsnet-input") as side:
-        prepared = side.submit(_input_search, unit, params)
-        merged, normals, stages, run_meta = _network_stages(
-            unit, m_target, params, report, simplifier, prepared
-        )
-    return merged, normals, stages, run_meta
+        prepared = side.submit(_input_search, unit, params).result
+        return _network_stages(unit, m_target, params, report, simplifier, prepared)
 
 
 def _network_stages(unit, m_target, params, report, simplifier, prepared):
-    """The body of :func:`_network`; ``prepared``: the future of :func:`_input_search`."""
+    """The body of :func:`_network`; ``prepared()`` gives :func:`_input_search`'s result."""
     from pcsnet.runtime import run_lanes
 
     stages: list[StageRecord] = []
@@ -505,7 +511,7 @@ def _network_stages(unit, m_target, params, report, simplifier, prepared):
     cand = (q * scale + center).reshape(-1, 3)
     owner = np.repeat(np.arange(k), m)
     report("merge", 0.0)
-    distance, trees, estimate = _data_distance(cand, params, prepared.result())
+    distance, trees, estimate = _data_distance(cand, params, prepared())
     merged, stats = merge_patches(
         unit, cand, owner, unit[seeds], m_target, params, radii, data_distance=distance
     )

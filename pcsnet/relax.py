@@ -262,18 +262,18 @@ def _relax(
     if outward is not None:
         outward, free = outward.T.astype(ftype), free.astype(ftype)
     s = s.astype(ftype)
-    # the C steps read coordinate rows (3, M) laid out row by row
-    native = _NATIVE if ftype is np.float32 else None
-    if native is not None:
-        c0, t0, t1, nrm, cf, start = map(np.ascontiguousarray, (c0, t0, t1, nrm, cf, start))
-        if outward is not None:
-            outward = np.ascontiguousarray(outward)
     # the rows are cut into blocks of about _BLOCK rows, shared out among the workers; a
     # block's step reads every row's position of the last iteration and writes its own rows
     # of the next, so the blocks only meet at the global median spacing h: same arithmetic
     # per row as one block, bit for bit
     cuts = np.linspace(0, m, max(lanes, -(-m // _BLOCK)) + 1).astype(int)
     blocks = [slice(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
+    if _NATIVE is not None and ftype is np.float32 and cand.dtype == np.int32:
+        surf = (c0, t0, t1, nrm, cf, start, s, free, outward)
+        p = _native_loop(iterations, step, neighbours, scale is not None, max_shift, run, blocks)(
+            cand, *surf
+        )
+        return p.astype(np.float64) + origin
     p = start.copy()
     nxt = np.empty_like(p)
     # neighbour tables are (k, rows): the sums over the k neighbours are then k-1 adds of
@@ -287,24 +287,9 @@ def _relax(
         distances (in units of the wanted spacing)."""
         r = blocks[i]
         if refresh:  # points move ≤ step·h per iteration: neighbours change slowly
-            rows = r
-            if native is not None and cand.dtype == np.int32:
-                # the rows whose k-th nearest candidate ties with another are left to NumPy
-                tied = np.empty(r.stop - r.start, dtype=np.int64)
-                args = (r.start, r.stop, m, cand.shape[1], neighbours, p, cand, idx, tied)
-                rows = tied[: native.relax_refresh(*args)]
-            if native is None or len(rows):
-                c = cand[rows]
-                gap2 = sum((x[rows, None] - x.take(c)) ** 2 for x in p)
-                idx[:, rows] = _nearest_candidates(c, gap2, neighbours).T
-        if native is not None:
-            rel = np.empty((neighbours, r.stop - r.start), dtype=ftype)
-            mins = np.empty(r.stop - r.start, dtype=ftype)
-            native.relax_near(
-                r.start, r.stop, m, neighbours, p, idx, None if scale is None else s, rel, mins
-            )
-            away[i] = rel
-            return mins
+            c = cand[r]
+            gap2 = sum((x[r, None] - x.take(c)) ** 2 for x in p)
+            idx[:, r] = _nearest_candidates(c, gap2, neighbours).T
         ix = idx[:, r]
         off = [x[r] - x.take(ix) for x in p]  # (k, rows) per coordinate
         d = np.sqrt(off[0] ** 2 + off[1] ** 2 + off[2] ** 2)
@@ -317,13 +302,6 @@ def _relax(
         if first:
             cap = max_shift[r] if np.ndim(max_shift) else max_shift
             limit[r] = cap * h * s[r]  # in the spacing of the first iteration
-        if native is not None:
-            w = np.exp(-((away[i] / h) ** 2))
-            native.relax_move(
-                r.start, r.stop, m, neighbours, np.float32(step * h), p, idx, w, s,
-                c0, t0, t1, nrm, cf, start, limit, outward, free, nxt,
-            )  # fmt: skip
-            return
         off, d, rel = away[i]
         w = np.exp(-((rel / h) ** 2))
         # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
@@ -363,3 +341,67 @@ def _relax(
         run(partial(move_step, h=h, first=it == 0), range(len(blocks)))
         p, nxt = nxt, p
     return p.T.astype(np.float64) + origin
+
+
+def _native_loop(iterations, step, neighbours, scaled, max_shift, run, blocks):
+    """The loop of :func:`_relax` through the C steps (``pcsnet._fits``): the same
+    arithmetic on the same float32 values, laid out for them one row per point (positions
+    ``(M, 3)``, neighbour table ``(M, k)``, one record of the point's surface, start, spacing
+    and rim hold), so that a step reads a few streams instead of one per coordinate. Returns
+    a function of the candidates and the loop's ``(3, M)`` arrays that gives the final
+    positions ``(M, 3) float32``."""
+
+    def loop(cand, c0, t0, t1, nrm, cf, start, s, free, outward):
+        m = len(s)
+        rec = np.zeros((m, 26), dtype=np.float32)  # the layout relax.c reads
+        for col, part in ((0, c0), (3, t0), (6, t1), (9, nrm), (12, cf), (18, start)):
+            rec[:, col : col + len(part)] = part.T
+        rec[:, 21] = s
+        held = outward is not None
+        if held:
+            rec[:, 22] = free
+            rec[:, 23:26] = outward.T
+        p = np.ascontiguousarray(start.T)
+        nxt = np.empty_like(p)
+        idx = np.empty((m, neighbours), dtype=np.int64)
+        limit = np.empty(m, dtype=np.float32)
+        rel: list = [None] * len(blocks)
+
+        def near_step(i: int, refresh: bool) -> np.ndarray:
+            r = blocks[i]
+            rows = r.stop - r.start
+            if refresh:
+                # the rows whose k-th nearest candidate ties with another are re-ranked by
+                # NumPy, as the NumPy loop does
+                tied = np.empty(rows, dtype=np.int64)
+                args = (r.start, r.stop, m, cand.shape[1], neighbours, p, cand, idx, tied)
+                ties = tied[: _NATIVE.relax_refresh(*args)]
+                if len(ties):
+                    c = cand[ties]
+                    gap2 = sum((x[ties, None] - x.take(c)) ** 2 for x in p.T)
+                    idx[ties] = _nearest_candidates(c, gap2, neighbours)
+            rel[i] = np.empty((rows, neighbours), dtype=np.float32)
+            mins = np.empty(rows, dtype=np.float32)
+            sc = s if scaled else None
+            _NATIVE.relax_near(r.start, r.stop, m, neighbours, p, idx, sc, rel[i], mins)
+            return mins
+
+        def move_step(i: int, h: float, first: bool) -> None:
+            r = blocks[i]
+            if first:
+                cap = max_shift[r] if np.ndim(max_shift) else max_shift
+                limit[r] = cap * h * s[r]
+            w = np.exp(-((rel[i] / h) ** 2))
+            args = (r.start, r.stop, m, neighbours, np.float32(step * h), int(held), p, idx)
+            _NATIVE.relax_move(*args, w, rec, limit, nxt)
+
+        for it in range(iterations):
+            mins = run(partial(near_step, refresh=it % _REFRESH == 0), range(len(blocks)))
+            h = float(np.median(np.concatenate(mins)))
+            if h <= 0:
+                break
+            run(partial(move_step, h=h, first=it == 0), range(len(blocks)))
+            p, nxt = nxt, p
+        return p
+
+    return loop

@@ -94,3 +94,21 @@ def test_auto_leaves_clean_input_alone(torus):
 def test_bad_setting_is_refused():
     with pytest.raises(ParameterError, match="data_filter"):
         SimplifyParams(points=10, data_filter="always").check()
+
+
+def test_the_search_built_beside_the_patching_gives_the_merges_result(monkeypatch):
+    """Small inputs get the input's search tree and noise estimate on a second thread while
+    the patches are cut, large ones in the merge: the same output either way, for each
+    filter setting."""
+    import pcsnet.pipeline as pipeline
+
+    cloud = _torus_scan()
+    for setting in ("auto", "on", "off"):
+        params = SimplifyParams(points=2000, threads=1, data_filter=setting, mesh=True)
+        beside = simplify(cloud, params)
+        with monkeypatch.context() as mp:
+            mp.setattr(pipeline, "EARLY_SEARCH_POINTS", 0)
+            after = simplify(cloud, params)
+        assert beside.points.tobytes() == after.points.tobytes(), setting
+        assert beside.faces.tobytes() == after.faces.tobytes(), setting
+        assert beside.meta["data_filter"] == after.meta["data_filter"]

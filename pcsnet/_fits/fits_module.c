@@ -471,8 +471,8 @@ static PyMethodDef methods[] = {
     {"relax_near", relax_near, METH_VARARGS,
      "relax_near(lo, hi, m, k, p, idx, s, rel, mins): offsets' lengths of rows [lo, hi)"},
     {"relax_move", relax_move, METH_VARARGS,
-     "relax_move(lo, hi, m, k, step_h, p, idx, w, s, centroid, t0, t1, normal, coef, start, "
-     "limit, outward, free, out): the move of rows [lo, hi)"},
+     "relax_move(lo, hi, m, k, step_h, held, p, idx, w, rec, limit, out): the move of rows "
+     "[lo, hi)"},
     {"relax_refresh", relax_refresh, METH_VARARGS,
      "relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: the k nearest candidates"},
     {"cell_ranks", cell_ranks, METH_VARARGS,

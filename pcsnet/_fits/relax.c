@@ -1,11 +1,14 @@
-/* The two steps of one iteration of pcsnet.relax's loop for one block of rows [lo, hi), in
- * float32: the same operations in the same order as the NumPy version there, so the same
+/* The steps of one iteration of pcsnet.relax's loop for one block of rows [lo, hi), in
+ * float32: the same operations in the same order as the NumPy steps there, so the same
  * results to the bit (the module is compiled without contraction into fused multiply-adds).
- * Positions and the per-point surfaces are coordinate rows (3, m); the neighbour table is
- * (k, m); the block's distances and weights are (k, hi - lo).
+ * One row per point: positions (m, 3), the neighbour table (m, k) int64, the block's
+ * distances and weights (hi - lo, k), and a record of REC values per point: its surface
+ * (centroid, two tangents, normal, six coefficients), its start, its wanted relative spacing
+ * s, and the rim hold's share free and outward direction.
  *
- * relax_near: each row's offsets to its k neighbours, their lengths d, d / s (the wanted
- * relative spacing, when given) into rel, and the smallest of them per row.
+ * relax_refresh: each row's k nearest of its candidates, in candidate order.
+ * relax_near: the lengths d of each row's offsets to its k neighbours, d / s into rel (d
+ * when s is None), and the smallest per row.
  * relax_move: with the weights w = exp(-(rel / h)²) (NumPy's exp), the push (a weighted mean
  * of the unit directions away from the neighbours, its normal part removed), the move of
  * step·h·s along it, the rim hold (outward travel from the start cut to its share of the
@@ -18,7 +21,10 @@
 
 #include "grid.h"
 
-/* NumPy's minimum and maximum: NaN wins */
+enum { C0 = 0, T0 = 3, T1 = 6, NRM = 9, COEF = 12, START = 18, SCALE = 21, FREE = 22, OUT = 23,
+       REC = 26 };
+
+/* NumPy's maximum: NaN wins */
 static inline float np_max(float a, float b) { return (a >= b || a != a) ? a : b; }
 
 /* relax_near(lo, hi, m, k, p, idx, s, rel, mins): s may be None */
@@ -35,8 +41,8 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
     }
     Py_ssize_t r = hi - lo;
     int scaled = o_s != Py_None;
-    PyObject *objs[5] = {o_p, o_idx, o_rel, o_min, scaled ? o_s : o_p};
-    const Py_ssize_t want[5] = {3 * m * 4, k * m * 8, k * r * 4, r * 4, scaled ? m * 4 : 3 * m * 4};
+    PyObject *objs[5] = {o_p, o_idx, o_rel, o_min, scaled ? o_s : o_min};
+    const Py_ssize_t want[5] = {3 * m * 4, m * k * 8, r * k * 4, r * 4, scaled ? m * 4 : r * 4};
     const int writable[5] = {0, 0, 1, 1, 0};
     Py_buffer v[5];
     if (get_views(objs, v, want, writable, 5, "relax_near") < 0) return NULL;
@@ -45,19 +51,21 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
     const float *p = (const float *)v[0].buf, *s = (const float *)v[4].buf;
     const int64_t *idx = (const int64_t *)v[1].buf;
     float *rel = (float *)v[2].buf, *mins = (float *)v[3].buf;
-    const float *x = p, *y = p + m, *z = p + 2 * m;
     for (Py_ssize_t i = lo; i < hi && !bad; ++i) {
-        float mn = 0.0f;
+        const float *pi = p + 3 * i;
+        const int64_t *ix = idx + k * i;
+        float *ri = rel + k * (i - lo), mn = 0.0f;
         for (Py_ssize_t j = 0; j < k; ++j) {
-            int64_t q = idx[j * m + i];
+            int64_t q = ix[j];
             if (q < 0 || q >= m) {
                 bad = 1;
                 break;
             }
-            float o0 = x[i] - x[q], o1 = y[i] - y[q], o2 = z[i] - z[q];
+            const float *pq = p + 3 * q;
+            float o0 = pi[0] - pq[0], o1 = pi[1] - pq[1], o2 = pi[2] - pq[2];
             float d = sqrtf(o0 * o0 + o1 * o1 + o2 * o2);
             float e = scaled ? d / s[i] : d;
-            rel[j * r + (i - lo)] = e;
+            ri[j] = e;
             if (j == 0 || (mn == mn && !(e >= mn))) mn = e;
         }
         mins[i - lo] = mn;
@@ -71,104 +79,85 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
-/* relax_move(lo, hi, m, k, step_h, p, idx, w, s, centroid, t0, t1, normal, coef, start,
- * limit, outward, free, out): step_h = float32(step·h); outward and free may be None (no
- * rim hold); out receives the block's new positions. */
+/* relax_move(lo, hi, m, k, step_h, held, p, idx, w, rec, limit, out): step_h =
+ * float32(step·h); held: whether the rim hold applies; out receives the block's new
+ * positions. */
 PyObject *relax_move(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t lo, hi, m, k;
     float sh;
-    PyObject *o[15];
-    if (!PyArg_ParseTuple(args, "nnnnfOOOOOOOOOOOOOO", &lo, &hi, &m, &k, &sh, &o[0], &o[1],
-                          &o[2], &o[3], &o[4], &o[5], &o[6], &o[7], &o[8], &o[9], &o[10],
-                          &o[11], &o[12], &o[13]))
+    int held;
+    PyObject *o[6];
+    if (!PyArg_ParseTuple(args, "nnnnfpOOOOOO", &lo, &hi, &m, &k, &sh, &held, &o[0], &o[1],
+                          &o[2], &o[3], &o[4], &o[5]))
         return NULL;
     if (lo < 0 || hi < lo || hi > m || k < 1) {
         PyErr_SetString(PyExc_ValueError, "relax_move: need 0 <= lo <= hi <= m and k >= 1");
         return NULL;
     }
     Py_ssize_t r = hi - lo;
-    int held = o[11] != Py_None && o[12] != Py_None;
-    if (!held) o[11] = o[12] = NULL;
-    /* p, idx, w, s, centroid, t0, t1, normal, coef, start, limit, [outward, free], out */
-    PyObject *objs[14];
-    Py_ssize_t want[14];
-    int writable[14];
-    const Py_ssize_t sizes[14] = {3 * m * 4, k * m * 8, k * r * 4, m * 4, 3 * m * 4, 3 * m * 4,
-                                  3 * m * 4, 3 * m * 4, 6 * m * 4, 3 * m * 4, m * 4, 3 * m * 4,
-                                  m * 4, 3 * m * 4};
-    int n = 0;
-    for (int i = 0; i < 14; ++i) {
-        if (o[i] == NULL) continue;
-        objs[n] = o[i];
-        want[n] = sizes[i];
-        writable[n] = i == 13;
-        ++n;
-    }
-    Py_buffer v[14];
-    if (get_views(objs, v, want, writable, n, "relax_move") < 0) return NULL;
-    const float *p = (const float *)v[0].buf, *w = (const float *)v[2].buf;
-    const int64_t *idx = (const int64_t *)v[1].buf;
-    const float *s = (const float *)v[3].buf, *c = (const float *)v[4].buf;
-    const float *a = (const float *)v[5].buf, *b = (const float *)v[6].buf;
-    const float *nr = (const float *)v[7].buf, *f = (const float *)v[8].buf;
-    const float *st = (const float *)v[9].buf, *limit = (const float *)v[10].buf;
-    const float *g = held ? (const float *)v[11].buf : NULL;
-    const float *fr = held ? (const float *)v[12].buf : NULL;
-    float *out = (float *)v[n - 1].buf;
+    const Py_ssize_t want[6] = {3 * m * 4, m * k * 8, r * k * 4, m * REC * 4, m * 4, 3 * m * 4};
+    const int writable[6] = {0, 0, 0, 0, 0, 1};
+    Py_buffer v[6];
+    if (get_views(o, v, want, writable, 6, "relax_move") < 0) return NULL;
     int bad = 0;
     Py_BEGIN_ALLOW_THREADS
+    const float *p = (const float *)v[0].buf, *w = (const float *)v[2].buf;
+    const int64_t *idx = (const int64_t *)v[1].buf;
+    const float *rec = (const float *)v[3].buf, *limit = (const float *)v[4].buf;
+    float *out = (float *)v[5].buf;
     for (Py_ssize_t i = lo; i < hi && !bad; ++i) {
+        const float *pi = p + 3 * i, *wi = w + k * (i - lo), *ri = rec + REC * i;
+        const int64_t *ix = idx + k * i;
         float wsum = 0.0f, push[3] = {0.0f, 0.0f, 0.0f};
         for (Py_ssize_t j = 0; j < k; ++j) {
-            int64_t q = idx[j * m + i];
+            int64_t q = ix[j];
             if (q < 0 || q >= m) {
                 bad = 1;
                 break;
             }
-            float off[3] = {p[i] - p[q], p[m + i] - p[m + q], p[2 * m + i] - p[2 * m + q]};
+            const float *pq = p + 3 * q;
+            float off[3] = {pi[0] - pq[0], pi[1] - pq[1], pi[2] - pq[2]};
             float d = sqrtf(off[0] * off[0] + off[1] * off[1] + off[2] * off[2]);
-            float wj = w[j * r + (i - lo)];
-            float wn = wj / np_max(d, 1e-12f);
-            wsum = j == 0 ? wj : wsum + wj;
+            float wn = wi[j] / np_max(d, 1e-12f);
+            wsum = j == 0 ? wi[j] : wsum + wi[j];
             for (int e = 0; e < 3; ++e) push[e] = j == 0 ? wn * off[e] : push[e] + wn * off[e];
         }
         if (bad) break;
         wsum = np_max(wsum, 1e-12f);
         for (int e = 0; e < 3; ++e) push[e] = push[e] / wsum;
-        float nv[3] = {nr[i], nr[m + i], nr[2 * m + i]};
+        const float *c = ri + C0, *a = ri + T0, *b = ri + T1, *nv = ri + NRM, *f = ri + COEF;
+        const float *st = ri + START;
         float along = push[0] * nv[0] + push[1] * nv[1] + push[2] * nv[2];
         for (int e = 0; e < 3; ++e) push[e] = push[e] - along * nv[e];
-        float moved[3], gain = sh * s[i];
-        for (int e = 0; e < 3; ++e) moved[e] = (p[e * m + i] + gain * push[e]) - c[e * m + i];
-        if (g != NULL) {
-            float go[3] = {g[i], g[m + i], g[2 * m + i]}, t[3];
-            for (int e = 0; e < 3; ++e) t[e] = ((moved[e] + c[e * m + i]) - st[e * m + i]) * go[e];
-            float excess = (t[0] + t[1] + t[2]) - fr[i] * limit[i];
+        float moved[3], gain = sh * ri[SCALE];
+        for (int e = 0; e < 3; ++e) moved[e] = (pi[e] + gain * push[e]) - c[e];
+        if (held) {
+            const float *g = ri + OUT;
+            float t[3];
+            for (int e = 0; e < 3; ++e) t[e] = ((moved[e] + c[e]) - st[e]) * g[e];
+            float excess = (t[0] + t[1] + t[2]) - ri[FREE] * limit[i];
             excess = np_max(excess, 0.0f);
-            for (int e = 0; e < 3; ++e) moved[e] = moved[e] - excess * go[e];
+            for (int e = 0; e < 3; ++e) moved[e] = moved[e] - excess * g[e];
         }
-        float av[3] = {a[i], a[m + i], a[2 * m + i]}, bv[3] = {b[i], b[m + i], b[2 * m + i]};
-        float u = moved[0] * av[0] + moved[1] * av[1] + moved[2] * av[2];
-        float vv = moved[0] * bv[0] + moved[1] * bv[1] + moved[2] * bv[2];
-        const float *fi = f + i;
-        float height = fi[0] * u * u + fi[m] * u * vv + fi[2 * m] * vv * vv + fi[3 * m] * u +
-                       fi[4 * m] * vv;
-        height = height + fi[5 * m];
+        float u = moved[0] * a[0] + moved[1] * a[1] + moved[2] * a[2];
+        float vv = moved[0] * b[0] + moved[1] * b[1] + moved[2] * b[2];
+        float height = f[0] * u * u + f[1] * u * vv + f[2] * vv * vv + f[3] * u + f[4] * vv;
+        height = height + f[5];
         float qv[3], shift[3];
         for (int e = 0; e < 3; ++e) {
-            qv[e] = c[e * m + i] + u * av[e] + vv * bv[e] + height * nv[e];
-            shift[e] = qv[e] - st[e * m + i];
+            qv[e] = c[e] + u * a[e] + vv * b[e] + height * nv[e];
+            shift[e] = qv[e] - st[e];
         }
         float norm = sqrtf(shift[0] * shift[0] + shift[1] * shift[1] + shift[2] * shift[2]);
         if (norm > limit[i]) {
             float cut = limit[i] / norm;
-            for (int e = 0; e < 3; ++e) qv[e] = st[e * m + i] + shift[e] * cut;
+            for (int e = 0; e < 3; ++e) qv[e] = st[e] + shift[e] * cut;
         }
-        for (int e = 0; e < 3; ++e) out[e * m + i] = qv[e];
+        for (int e = 0; e < 3; ++e) out[3 * i + e] = qv[e];
     }
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < n; ++i) PyBuffer_Release(&v[i]);
+    for (int i = 0; i < 6; ++i) PyBuffer_Release(&v[i]);
     if (bad) {
         PyErr_SetString(PyExc_ValueError, "relax_move: a neighbour index outside the points");
         return NULL;
@@ -177,10 +166,10 @@ PyObject *relax_move(PyObject *self, PyObject *args) {
 }
 
 /* relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: for each row of [lo, hi) the
- * k of its c candidates (cand: (m, c) int32) nearest its position in p, in candidate order:
- * those whose squared distance is at most the row's k-th smallest, written to idx (k, m).
- * A row where more than k candidates reach that distance (a tie) is left for the caller:
- * its index goes to tied and the count of such rows is returned. */
+ * k of its c candidates (cand: (m, c) int32) nearest its position, in candidate order:
+ * those whose squared distance is at most the row's k-th smallest, written to its row of
+ * idx. A row where more than k candidates reach that distance (a tie) is left for the
+ * caller: its index goes to tied and the count of such rows is returned. */
 PyObject *relax_refresh(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t lo, hi, m, c, k;
@@ -194,7 +183,7 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *objs[4] = {o_p, o_cand, o_idx, o_tied};
-    const Py_ssize_t want[4] = {3 * m * 4, m * c * 4, k * m * 8, (hi - lo) * 8};
+    const Py_ssize_t want[4] = {3 * m * 4, m * c * 4, m * k * 8, (hi - lo) * 8};
     const int writable[4] = {0, 0, 1, 1};
     Py_buffer v[4];
     if (get_views(objs, v, want, writable, 4, "relax_refresh") < 0) return NULL;
@@ -207,13 +196,15 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
     int64_t *idx = (int64_t *)v[2].buf, *tied = (int64_t *)v[3].buf;
     for (Py_ssize_t i = lo; i < hi && !bad; ++i) {
         const int32_t *ci = cand + c * i;
+        const float *pi = p + 3 * i;
         for (Py_ssize_t j = 0; j < c; ++j) {
             int32_t q = ci[j];
             if (q < 0 || q >= m) {
                 bad = 1;
                 break;
             }
-            float d0 = p[i] - p[q], d1 = p[m + i] - p[m + q], d2 = p[2 * m + i] - p[2 * m + q];
+            const float *pq = p + 3 * (Py_ssize_t)q;
+            float d0 = pi[0] - pq[0], d1 = pi[1] - pq[1], d2 = pi[2] - pq[2];
             gap[j] = d0 * d0 + d1 * d1 + d2 * d2;
         }
         if (bad) break;
@@ -236,9 +227,10 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
             tied[ties++] = i;
             continue;
         }
+        int64_t *row = idx + k * i;
         found = 0;
         for (Py_ssize_t j = 0; j < c; ++j)
-            if (gap[j] <= kth) idx[found++ * m + i] = ci[j];
+            if (gap[j] <= kth) row[found++] = ci[j];
     }
     Py_END_ALLOW_THREADS
     for (int i = 0; i < 4; ++i) PyBuffer_Release(&v[i]);
