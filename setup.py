@@ -1,5 +1,6 @@
 """Build of the optional native extensions: ``pcsnet._co3ne`` (Co3Ne over geogram) and
-``pcsnet._fits`` (the projection's local fits and the grid neighbour search, plain C).
+``pcsnet._fits`` (the projection's local fits, the grid neighbour search, the elimination's
+rounds and the relaxation's steps, plain C).
 
 The metadata lives in pyproject.toml; this file only adds the extensions. ``_co3ne`` links
 the static ``libgeogram.a`` and the TBB/OpenMP runtimes bundled in the ``geogram`` wheel,

@@ -1,5 +1,6 @@
 """The optional C build ``pcsnet._fits`` (the projection's fits, the grid neighbour search,
-the cell ranks, the elimination's rounds), loaded once for the modules that use it."""
+the cell ranks, the elimination's rounds, the relaxation's steps), loaded once for the
+modules that use it."""
 
 from __future__ import annotations
 
