@@ -145,7 +145,8 @@ def fits_extension() -> list[Extension]:
     return [
         Extension(
             FITS_NAME,
-            sources=[FITS_SOURCE, *(f"pcsnet/_fits/{n}.c" for n in ("grid", "elimination", "relax"))],
+            sources=[FITS_SOURCE]
+            + [f"pcsnet/_fits/{n}.c" for n in ("grid", "elimination", "relax")],
             depends=["pcsnet/_fits/grid.h"],
             # no fused multiply-adds: the relaxation's steps match NumPy's arithmetic to the bit
             extra_compile_args=["-O2", "-fvisibility=hidden", "-g0", "-ffp-contract=off"],
