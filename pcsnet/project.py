@@ -60,6 +60,11 @@ _RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
 _TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
 SUPPORT_LEAST = 12  # the support support_size gives a clean surface sampled finely
 SUPPORT_MOST = 384  # the largest support support_size gives
+# the queries the input's shared search (surface_tree(points)) answers take 1 (the merge's
+# data filter), 33 (the noise estimate) and 12 to 64 neighbours (the anchor, small and raw
+# fits): cells sized for 32 answer each of them faster than the smallest cells (150K points:
+# 20-45% for k = 1 to 64)
+SHARED_K = 32
 # average_heights: the fits averaged at each point (its own included), the least cosine
 # between a neighbour fit's normal and the point's own for that fit to count (about 26°: a
 # fit across a crease does not)
@@ -230,8 +235,8 @@ def surface_tree(points: np.ndarray, k: int = 0) -> Grid:
     """The nearest-neighbour search of ``points`` the fits use: a
     :class:`pcsnet.neighbours.Grid` (exact, the tree's distances to the bit, faster to
     build and to query on a surface), its cells sized for queries of ``k`` neighbours when
-    that is known (0: a search shared by queries of several k)."""
-    return Grid(points, cell_points_for(k))
+    that is known (0: a search shared by queries of several k, sized for ``SHARED_K``)."""
+    return Grid(points, cell_points_for(k or SHARED_K))
 
 
 def aggregate(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
