@@ -758,7 +758,7 @@ def average_heights(
     # fits are read from nearby rows; each point's result does not depend on the order
     order = search_tree(pts).indices
     placed = pts[order]
-    tree = Grid(placed)
+    tree = Grid(placed, cell_points_for(k))
     table = _fit_table(fits)[order]
     native = _NATIVE is not None and hasattr(_NATIVE, "heights")
 

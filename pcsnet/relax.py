@@ -20,7 +20,7 @@ from functools import partial
 import numpy as np
 
 from pcsnet.native import fits_module
-from pcsnet.neighbours import Grid
+from pcsnet.neighbours import Grid, cell_points_for
 from pcsnet.sampling import as_points, search_tree
 
 # the loop's two steps in C (float32, the same arithmetic as the NumPy steps below), or None
@@ -207,7 +207,8 @@ def _relax(
     def run(fn, items) -> list:
         return [fn(x) for x in items] if lanes == 1 else list(pool.map(fn, items))
 
-    tree = Grid(base)
+    # cells sized for the candidates' search, the largest query made of it
+    tree = Grid(base, cell_points_for(min(m, _CANDIDATES * neighbours + 1)))
     if surfaces is not None:
         centroid, tangents, normal, coef, reach = surfaces
     else:

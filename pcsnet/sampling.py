@@ -160,9 +160,9 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np
     q = as_points(queries, "queries")
     if not 0 < k <= len(pts):
         raise ValueError(f"k must be in [1, {len(pts)}], got {k}")
-    from pcsnet.neighbours import Grid  # it builds on this module
+    from pcsnet.neighbours import Grid, cell_points_for  # it builds on this module
 
-    dist, idx = Grid(pts).query(q, k=k, workers=-1)
+    dist, idx = Grid(pts, cell_points_for(k)).query(q, k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     return dist, idx.astype(np.int64)
