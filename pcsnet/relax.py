@@ -25,6 +25,7 @@ from pcsnet.sampling import as_points, search_tree
 
 # the loop's two steps in C (float32, the same arithmetic as the NumPy steps below), or None
 _NATIVE = fits_module("relax_move")
+_NATIVE_CANDIDATES = 4096  # the most neighbour candidates per point the C re-ranking takes
 
 _CHUNK = 131072
 _REFRESH = 3  # iterations between neighbour searches
@@ -269,7 +270,8 @@ def _relax(
     # per row as one block, bit for bit
     cuts = np.linspace(0, m, max(lanes, -(-m // _BLOCK)) + 1).astype(int)
     blocks = [slice(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
-    if _NATIVE is not None and ftype is np.float32 and cand.dtype == np.int32:
+    native = _NATIVE is not None and ftype is np.float32 and cand.dtype == np.int32
+    if native and cand.shape[1] <= _NATIVE_CANDIDATES:
         surf = (c0, t0, t1, nrm, cf, start, s, free, outward)
         p = _native_loop(iterations, step, neighbours, scale is not None, max_shift, run, blocks)(
             cand, *surf
