@@ -189,3 +189,19 @@ def test_relax_steps_in_c_give_the_numpy_steps_result(monkeypatch, sphere_cloud)
             slow = relax(pts, iterations=12, step=0.45, **kw)
         np.testing.assert_array_equal(fast, slow, err_msg=str(sorted(kw)))
         assert not np.array_equal(fast, pts)  # the points moved
+
+
+@pytest.mark.skipif(relax_module._NATIVE is None, reason="pcsnet._fits not built")
+def test_relax_c_steps_refuse_bad_rows_and_indices():
+    """The C steps check their block and their neighbour indices: a ValueError, never a
+    read outside the arrays."""
+    native = relax_module._NATIVE
+    p = np.zeros((10, 3), dtype=np.float32)
+    rel, mins = np.zeros((2, 1), dtype=np.float32), np.zeros(2, dtype=np.float32)
+    with pytest.raises(ValueError, match="lo <= hi"):
+        native.relax_near(5, 2, 10, 1, p, np.zeros((10, 1), dtype=np.int64), None, rel, mins)
+    with pytest.raises(ValueError, match="outside the points"):
+        native.relax_near(0, 2, 10, 1, p, np.full((10, 1), 99, dtype=np.int64), None, rel, mins)
+    cand, idx = np.full((10, 3), -1, dtype=np.int32), np.zeros((10, 1), dtype=np.int64)
+    with pytest.raises(ValueError, match="outside the points"):
+        native.relax_refresh(0, 2, 10, 3, 1, p, cand, idx, np.zeros(2, dtype=np.int64))

@@ -27,6 +27,22 @@ enum { C0 = 0, T0 = 3, T1 = 6, NRM = 9, COEF = 12, START = 18, SCALE = 21, FREE 
 /* NumPy's maximum: NaN wins */
 static inline float np_max(float a, float b) { return (a >= b || a != a) ? a : b; }
 
+/* 0 when 0 <= lo <= hi <= m and k >= 1, else -1 with a ValueError naming the step */
+static int check_rows(Py_ssize_t lo, Py_ssize_t hi, Py_ssize_t m, Py_ssize_t k,
+                      const char *name) {
+    if (lo >= 0 && hi >= lo && hi <= m && k >= 1) return 0;
+    PyErr_Format(PyExc_ValueError, "%s: need 0 <= lo <= hi <= m and k >= 1", name);
+    return -1;
+}
+
+/* the n views released; NULL with a ValueError naming the step when an index was bad */
+static PyObject *release(Py_buffer *v, int n, int bad, const char *name) {
+    for (int i = 0; i < n; ++i) PyBuffer_Release(&v[i]);
+    if (!bad) return Py_None;
+    PyErr_Format(PyExc_ValueError, "%s: a neighbour index outside the points", name);
+    return NULL;
+}
+
 /* relax_near(lo, hi, m, k, p, idx, s, rel, mins): s may be None */
 PyObject *relax_near(PyObject *self, PyObject *args) {
     (void)self;
@@ -35,10 +51,7 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "nnnnOOOOO", &lo, &hi, &m, &k, &o_p, &o_idx, &o_s, &o_rel,
                           &o_min))
         return NULL;
-    if (lo < 0 || hi < lo || hi > m || k < 1) {
-        PyErr_SetString(PyExc_ValueError, "relax_near: need 0 <= lo <= hi <= m and k >= 1");
-        return NULL;
-    }
+    if (check_rows(lo, hi, m, k, "relax_near") < 0) return NULL;
     Py_ssize_t r = hi - lo;
     int scaled = o_s != Py_None;
     PyObject *objs[5] = {o_p, o_idx, o_rel, o_min, scaled ? o_s : o_min};
@@ -71,12 +84,9 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
         mins[i - lo] = mn;
     }
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 5; ++i) PyBuffer_Release(&v[i]);
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "relax_near: a neighbour index outside the points");
-        return NULL;
-    }
-    Py_RETURN_NONE;
+    PyObject *done = release(v, 5, bad, "relax_near");
+    Py_XINCREF(done);
+    return done;
 }
 
 /* relax_move(lo, hi, m, k, step_h, held, p, idx, w, rec, limit, out): step_h =
@@ -91,10 +101,7 @@ PyObject *relax_move(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "nnnnfpOOOOOO", &lo, &hi, &m, &k, &sh, &held, &o[0], &o[1],
                           &o[2], &o[3], &o[4], &o[5]))
         return NULL;
-    if (lo < 0 || hi < lo || hi > m || k < 1) {
-        PyErr_SetString(PyExc_ValueError, "relax_move: need 0 <= lo <= hi <= m and k >= 1");
-        return NULL;
-    }
+    if (check_rows(lo, hi, m, k, "relax_move") < 0) return NULL;
     Py_ssize_t r = hi - lo;
     const Py_ssize_t want[6] = {3 * m * 4, m * k * 8, r * k * 4, m * REC * 4, m * 4, 3 * m * 4};
     const int writable[6] = {0, 0, 0, 0, 0, 1};
@@ -157,12 +164,9 @@ PyObject *relax_move(PyObject *self, PyObject *args) {
         for (int e = 0; e < 3; ++e) out[3 * i + e] = qv[e];
     }
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 6; ++i) PyBuffer_Release(&v[i]);
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "relax_move: a neighbour index outside the points");
-        return NULL;
-    }
-    Py_RETURN_NONE;
+    PyObject *done = release(v, 6, bad, "relax_move");
+    Py_XINCREF(done);
+    return done;
 }
 
 /* relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: for each row of [lo, hi) the
@@ -177,9 +181,9 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "nnnnnOOOO", &lo, &hi, &m, &c, &k, &o_p, &o_cand, &o_idx,
                           &o_tied))
         return NULL;
-    if (lo < 0 || hi < lo || hi > m || k < 1 || c < k || c > 4096) {
-        PyErr_SetString(PyExc_ValueError,
-                        "relax_refresh: need 0 <= lo <= hi <= m and 1 <= k <= c <= 4096");
+    if (check_rows(lo, hi, m, k, "relax_refresh") < 0) return NULL;
+    if (c < k || c > 4096) {
+        PyErr_SetString(PyExc_ValueError, "relax_refresh: need k <= c <= 4096 candidates");
         return NULL;
     }
     PyObject *objs[4] = {o_p, o_cand, o_idx, o_tied};
@@ -233,10 +237,6 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
             if (gap[j] <= kth) row[found++] = ci[j];
     }
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 4; ++i) PyBuffer_Release(&v[i]);
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "relax_refresh: a candidate outside the points");
-        return NULL;
-    }
+    if (release(v, 4, bad, "relax_refresh") == NULL) return NULL;
     return PyLong_FromSsize_t(ties);
 }
