@@ -35,10 +35,14 @@ static int check_rows(Py_ssize_t lo, Py_ssize_t hi, Py_ssize_t m, Py_ssize_t k,
     return -1;
 }
 
-/* the n views released; NULL with a ValueError naming the step when an index was bad */
+/* the n views released; None (a new reference), or NULL with a ValueError naming the step
+ * when an index was bad */
 static PyObject *release(Py_buffer *v, int n, int bad, const char *name) {
     for (int i = 0; i < n; ++i) PyBuffer_Release(&v[i]);
-    if (!bad) return Py_None;
+    if (!bad) {
+        Py_INCREF(Py_None);
+        return Py_None;
+    }
     PyErr_Format(PyExc_ValueError, "%s: a neighbour index outside the points", name);
     return NULL;
 }
@@ -84,9 +88,7 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
         mins[i - lo] = mn;
     }
     Py_END_ALLOW_THREADS
-    PyObject *done = release(v, 5, bad, "relax_near");
-    Py_XINCREF(done);
-    return done;
+    return release(v, 5, bad, "relax_near");
 }
 
 /* relax_move(lo, hi, m, k, step_h, held, p, idx, w, rec, limit, out): step_h =
@@ -164,9 +166,7 @@ PyObject *relax_move(PyObject *self, PyObject *args) {
         for (int e = 0; e < 3; ++e) out[3 * i + e] = qv[e];
     }
     Py_END_ALLOW_THREADS
-    PyObject *done = release(v, 6, bad, "relax_move");
-    Py_XINCREF(done);
-    return done;
+    return release(v, 6, bad, "relax_move");
 }
 
 /* relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: for each row of [lo, hi) the
@@ -237,6 +237,8 @@ PyObject *relax_refresh(PyObject *self, PyObject *args) {
             if (gap[j] <= kth) row[found++] = ci[j];
     }
     Py_END_ALLOW_THREADS
-    if (release(v, 4, bad, "relax_refresh") == NULL) return NULL;
+    PyObject *none = release(v, 4, bad, "relax_refresh");
+    if (none == NULL) return NULL;
+    Py_DECREF(none);
     return PyLong_FromSsize_t(ties);
 }
