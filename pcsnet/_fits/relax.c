@@ -47,6 +47,17 @@ static PyObject *release(Py_buffer *v, int n, int bad, const char *name) {
     return NULL;
 }
 
+/* the offset of row i (at pi) from its neighbour q and its length; -1 when q is not a row
+ * of the m points */
+static inline int away(const float *p, Py_ssize_t m, const float *pi, int64_t q, float off[3],
+                       float *d) {
+    if (q < 0 || q >= m) return -1;
+    const float *pq = p + 3 * q;
+    off[0] = pi[0] - pq[0], off[1] = pi[1] - pq[1], off[2] = pi[2] - pq[2];
+    *d = sqrtf(off[0] * off[0] + off[1] * off[1] + off[2] * off[2]);
+    return 0;
+}
+
 /* relax_near(lo, hi, m, k, p, idx, s, rel, mins): s may be None */
 PyObject *relax_near(PyObject *self, PyObject *args) {
     (void)self;
@@ -73,14 +84,11 @@ PyObject *relax_near(PyObject *self, PyObject *args) {
         const int64_t *ix = idx + k * i;
         float *ri = rel + k * (i - lo), mn = 0.0f;
         for (Py_ssize_t j = 0; j < k; ++j) {
-            int64_t q = ix[j];
-            if (q < 0 || q >= m) {
+            float off[3], d;
+            if (away(p, m, pi, ix[j], off, &d) < 0) {
                 bad = 1;
                 break;
             }
-            const float *pq = p + 3 * q;
-            float o0 = pi[0] - pq[0], o1 = pi[1] - pq[1], o2 = pi[2] - pq[2];
-            float d = sqrtf(o0 * o0 + o1 * o1 + o2 * o2);
             float e = scaled ? d / s[i] : d;
             ri[j] = e;
             if (j == 0 || (mn == mn && !(e >= mn))) mn = e;
@@ -120,14 +128,11 @@ PyObject *relax_move(PyObject *self, PyObject *args) {
         const int64_t *ix = idx + k * i;
         float wsum = 0.0f, push[3] = {0.0f, 0.0f, 0.0f};
         for (Py_ssize_t j = 0; j < k; ++j) {
-            int64_t q = ix[j];
-            if (q < 0 || q >= m) {
+            float off[3], d;
+            if (away(p, m, pi, ix[j], off, &d) < 0) {
                 bad = 1;
                 break;
             }
-            const float *pq = p + 3 * q;
-            float off[3] = {pi[0] - pq[0], pi[1] - pq[1], pi[2] - pq[2]};
-            float d = sqrtf(off[0] * off[0] + off[1] * off[1] + off[2] * off[2]);
             float wn = wi[j] / np_max(d, 1e-12f);
             wsum = j == 0 ? wi[j] : wsum + wi[j];
             for (int e = 0; e < 3; ++e) push[e] = j == 0 ? wn * off[e] : push[e] + wn * off[e];
