@@ -25,9 +25,11 @@ from scipy.spatial import cKDTree
 from pcsnet.native import fits_module
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
-# points per occupied cell the build aims at: the cells a query visits against the points
-# it measures (150K points, k from 1 to 68: 4 to 12 within the machine's noise of one
-# another; 10M, the projection's queries: 5 no slower than 10 and 16)
+# points per occupied cell the build aims at by default, and at least: the cells a query
+# visits against the points it measures (150K points, k from 1 to 68 in random order: 4 to
+# 12 within the machine's noise of one another; 10M, the projection's queries: 5 no slower
+# than 10 and 16). Queries in spatial order of up to 64 neighbours gain from larger cells:
+# cell_points_for, pcsnet.project.SHARED_K
 CELL_POINTS = 5.0
 # a search built for one k: cells of about k / 2 points (within CELL_POINTS and
 # CELL_POINTS_MOST) visit fewer cells per query (150K points, in spatial order: k = 42

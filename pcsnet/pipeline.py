@@ -464,15 +464,22 @@ def _network(
     # patching runs (the same calls, so the same results); above it, by the merge (the
     # tree would sit beside the patches and the network's buffers: at 10M points it raised
     # the peak by 380 MB)
-    if len(unit) > EARLY_SEARCH_POINTS:
-        prepared = partial(_input_search, unit, params)
-        return _network_stages(unit, m_target, params, report, simplifier, prepared)
     with ThreadPoolExecutor(1, thread_name_prefix="pcsnet-input") as side:
-        prepared = side.submit(_input_search, unit, params).result
+        if len(unit) > EARLY_SEARCH_POINTS:
+            prepared = partial(_input_search, unit, params)
+        else:
+            prepared = side.submit(_input_search, unit, params).result
         return _network_stages(unit, m_target, params, report, simplifier, prepared)
 
 
-def _network_stages(unit, m_target, params, report, simplifier, prepared):
+def _network_stages(
+    unit: np.ndarray,
+    m_target: int,
+    params: SimplifyParams,
+    report: Progress,
+    simplifier: Simplifier,
+    prepared: Callable[[], tuple],
+) -> tuple[np.ndarray, np.ndarray | None, list[StageRecord], dict[str, Any]]:
     """The body of :func:`_network`; ``prepared()`` gives :func:`_input_search`'s result."""
     from pcsnet.runtime import run_lanes
 

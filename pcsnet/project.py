@@ -63,7 +63,7 @@ SUPPORT_MOST = 384  # the largest support support_size gives
 # the queries the input's shared search (surface_tree(points)) answers take 1 (the merge's
 # data filter), 33 (the noise estimate) and 12 to 64 neighbours (the anchor, small and raw
 # fits): cells sized for 32 answer each of them faster than the smallest cells (150K points:
-# 20-45% for k = 1 to 64)
+# 15-45% for k = 1 to 64)
 SHARED_K = 32
 # average_heights: the fits averaged at each point (its own included), the least cosine
 # between a neighbour fit's normal and the point's own for that fit to count (about 26°: a

@@ -272,10 +272,8 @@ def _relax(
     blocks = [slice(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
     native = _NATIVE is not None and ftype is np.float32 and cand.dtype == np.int32
     if native and cand.shape[1] <= _NATIVE_CANDIDATES:
-        surf = (c0, t0, t1, nrm, cf, start, s, free, outward)
-        p = _native_loop(iterations, step, neighbours, scale is not None, max_shift, run, blocks)(
-            cand, *surf
-        )
+        loop = (iterations, step, neighbours, scale is not None, max_shift, run, blocks, cand)
+        p = _native_loop(*loop, c0, t0, t1, nrm, cf, start, s, free, outward)
         return p.astype(np.float64) + origin
     p = start.copy()
     nxt = np.empty_like(p)
@@ -346,65 +344,63 @@ def _relax(
     return p.T.astype(np.float64) + origin
 
 
-def _native_loop(iterations, step, neighbours, scaled, max_shift, run, blocks):
+def _native_loop(
+    iterations, step, neighbours, scaled, max_shift, run, blocks, cand,
+    c0, t0, t1, nrm, cf, start, s, free, outward,
+):  # fmt: skip
     """The loop of :func:`_relax` through the C steps (``pcsnet._fits``): the same
-    arithmetic on the same float32 values, laid out for them one row per point (positions
-    ``(M, 3)``, neighbour table ``(M, k)``, one record of the point's surface, start, spacing
-    and rim hold), so that a step reads a few streams instead of one per coordinate. Returns
-    a function of the candidates and the loop's ``(3, M)`` arrays that gives the final
-    positions ``(M, 3) float32``."""
+    arithmetic on the same float32 values (the loop's ``(3, M)`` arrays), laid out for them
+    one row per point (positions ``(M, 3)``, neighbour table ``(M, k)``, one record of the
+    point's surface, start, spacing and rim hold), so that a step reads a few streams
+    instead of one per coordinate. Returns the final positions ``(M, 3) float32``."""
+    m = len(s)
+    rec = np.zeros((m, 26), dtype=np.float32)  # the layout relax.c reads
+    for col, part in ((0, c0), (3, t0), (6, t1), (9, nrm), (12, cf), (18, start)):
+        rec[:, col : col + len(part)] = part.T
+    rec[:, 21] = s
+    held = outward is not None
+    if held:
+        rec[:, 22] = free
+        rec[:, 23:26] = outward.T
+    p = np.ascontiguousarray(start.T)
+    nxt = np.empty_like(p)
+    idx = np.empty((m, neighbours), dtype=np.int64)
+    limit = np.empty(m, dtype=np.float32)
+    rel: list = [None] * len(blocks)
 
-    def loop(cand, c0, t0, t1, nrm, cf, start, s, free, outward):
-        m = len(s)
-        rec = np.zeros((m, 26), dtype=np.float32)  # the layout relax.c reads
-        for col, part in ((0, c0), (3, t0), (6, t1), (9, nrm), (12, cf), (18, start)):
-            rec[:, col : col + len(part)] = part.T
-        rec[:, 21] = s
-        held = outward is not None
-        if held:
-            rec[:, 22] = free
-            rec[:, 23:26] = outward.T
-        p = np.ascontiguousarray(start.T)
-        nxt = np.empty_like(p)
-        idx = np.empty((m, neighbours), dtype=np.int64)
-        limit = np.empty(m, dtype=np.float32)
-        rel: list = [None] * len(blocks)
+    def near_step(i: int, refresh: bool) -> np.ndarray:
+        r = blocks[i]
+        rows = r.stop - r.start
+        if refresh:
+            # the rows whose k-th nearest candidate ties with another are re-ranked by
+            # NumPy, as the NumPy loop does
+            tied = np.empty(rows, dtype=np.int64)
+            args = (r.start, r.stop, m, cand.shape[1], neighbours, p, cand, idx, tied)
+            ties = tied[: _NATIVE.relax_refresh(*args)]
+            if len(ties):
+                c = cand[ties]
+                gap2 = sum((x[ties, None] - x.take(c)) ** 2 for x in p.T)
+                idx[ties] = _nearest_candidates(c, gap2, neighbours)
+        rel[i] = np.empty((rows, neighbours), dtype=np.float32)
+        mins = np.empty(rows, dtype=np.float32)
+        sc = s if scaled else None
+        _NATIVE.relax_near(r.start, r.stop, m, neighbours, p, idx, sc, rel[i], mins)
+        return mins
 
-        def near_step(i: int, refresh: bool) -> np.ndarray:
-            r = blocks[i]
-            rows = r.stop - r.start
-            if refresh:
-                # the rows whose k-th nearest candidate ties with another are re-ranked by
-                # NumPy, as the NumPy loop does
-                tied = np.empty(rows, dtype=np.int64)
-                args = (r.start, r.stop, m, cand.shape[1], neighbours, p, cand, idx, tied)
-                ties = tied[: _NATIVE.relax_refresh(*args)]
-                if len(ties):
-                    c = cand[ties]
-                    gap2 = sum((x[ties, None] - x.take(c)) ** 2 for x in p.T)
-                    idx[ties] = _nearest_candidates(c, gap2, neighbours)
-            rel[i] = np.empty((rows, neighbours), dtype=np.float32)
-            mins = np.empty(rows, dtype=np.float32)
-            sc = s if scaled else None
-            _NATIVE.relax_near(r.start, r.stop, m, neighbours, p, idx, sc, rel[i], mins)
-            return mins
+    def move_step(i: int, h: float, first: bool) -> None:
+        r = blocks[i]
+        if first:
+            cap = max_shift[r] if np.ndim(max_shift) else max_shift
+            limit[r] = cap * h * s[r]
+        w = np.exp(-((rel[i] / h) ** 2))
+        args = (r.start, r.stop, m, neighbours, np.float32(step * h), int(held), p, idx)
+        _NATIVE.relax_move(*args, w, rec, limit, nxt)
 
-        def move_step(i: int, h: float, first: bool) -> None:
-            r = blocks[i]
-            if first:
-                cap = max_shift[r] if np.ndim(max_shift) else max_shift
-                limit[r] = cap * h * s[r]
-            w = np.exp(-((rel[i] / h) ** 2))
-            args = (r.start, r.stop, m, neighbours, np.float32(step * h), int(held), p, idx)
-            _NATIVE.relax_move(*args, w, rec, limit, nxt)
-
-        for it in range(iterations):
-            mins = run(partial(near_step, refresh=it % _REFRESH == 0), range(len(blocks)))
-            h = float(np.median(np.concatenate(mins)))
-            if h <= 0:
-                break
-            run(partial(move_step, h=h, first=it == 0), range(len(blocks)))
-            p, nxt = nxt, p
-        return p
-
-    return loop
+    for it in range(iterations):
+        mins = run(partial(near_step, refresh=it % _REFRESH == 0), range(len(blocks)))
+        h = float(np.median(np.concatenate(mins)))
+        if h <= 0:
+            break
+        run(partial(move_step, h=h, first=it == 0), range(len(blocks)))
+        p, nxt = nxt, p
+    return p
