@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -42,6 +43,34 @@ _QUERY_MIN = 256  # and at least this many, where there are that many
 
 
 _NATIVE = fits_module("grid_build")
+
+# worker pools of the searches, one per thread count, made on first use and kept: a pool per
+# query started and joined its threads every call (each start waits for the GIL held by the
+# pipeline's other threads: 16 searches per 150K run cost 25 ms of its 0.8 s). Its tasks
+# are C searches of disjoint rows, so callers on several threads may share it
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """The process's pool of ``threads`` search workers."""
+    with _POOLS_LOCK:
+        pool = _POOLS.get(threads)
+        if pool is None:
+            pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="pcsnet-grid")
+            _POOLS[threads] = pool
+        return pool
+
+
+def _after_fork() -> None:
+    """A forked child has none of its parent's worker threads: it makes its own pools."""
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork)
 
 
 def cell_points_for(k: int) -> float:
@@ -118,8 +147,7 @@ class Grid:
 
         starts = range(0, len(q), step)
         if threads > 1 and len(starts) > 1:
-            with ThreadPoolExecutor(max_workers=min(threads, len(starts))) as pool:
-                unresolved = sum(pool.map(run, starts))
+            unresolved = sum(_pool(threads).map(run, starts))
         else:
             unresolved = sum(map(run, starts))
         if unresolved:

@@ -114,6 +114,40 @@ def test_threads_and_the_tree_fallback_give_the_same_answer(monkeypatch):
         assert np.array_equal(a, b) and np.array_equal(a, c)
 
 
+def test_searches_from_several_threads_share_the_pool_and_a_forked_child_makes_its_own():
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    pts = _sphere(30_000, 7, noise=0.01)
+    grids = [Grid(pts), Grid(pts, neighbours.cell_points_for(24))]
+    qs = [_sphere(12_000, 8 + i, noise=0.01) for i in range(4)]
+    alone = [grids[i % 2].query(q, k=12, workers=1) for i, q in enumerate(qs)]
+    with ThreadPoolExecutor(4) as callers:  # four callers at once, each with two workers
+        shared = list(callers.map(lambda i: grids[i % 2].query(qs[i], k=12, workers=2), range(4)))
+    for (d0, i0), (d1, i1) in zip(alone, shared, strict=True):
+        assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
+    assert 2 in neighbours._POOLS  # kept for the next search
+    if not hasattr(os, "fork"):
+        return
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: its searches must not wait on the parent's threads
+        import signal
+
+        signal.alarm(30)  # a child stuck on them dies, and the parent reads no answer
+        ok = 0
+        try:
+            d, i = grids[0].query(qs[0], k=12, workers=2)
+            ok = int(np.array_equal(d, alone[0][0]) and np.array_equal(i, alone[0][1]))
+        finally:
+            os.write(write, bytes([ok]))
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.waitpid(pid, 0)
+    assert answer == b"\x01"
+
+
 def test_the_cell_count_is_capped_over_a_wide_box(monkeypatch):
     monkeypatch.setattr(neighbours, "BOX_CELLS", 4096)
     rng = np.random.default_rng(7)
