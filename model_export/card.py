@@ -227,7 +227,17 @@ def _fine_tune(summary: dict, cfg: dict) -> list[str]:
             "the one above"  # with a uniformity term the loss line states it whole
             if loss.get("gamma")
             else (
-                "L_s (Eq. 13, saliency-weighted L_sp)" if loss.get("saliency_weighted") else "L_sp"
+                (
+                    "L_s (Eq. 13, saliency-weighted L_sp"
+                    + (
+                        f", weights ∝ ŝ^{loss['saliency_power']:g}"
+                        if loss.get("saliency_power", 1.0) != 1.0
+                        else ""
+                    )
+                    + ")"
+                )
+                if loss.get("saliency_weighted")
+                else "L_sp"
             )
             + f", α = {loss.get('alpha')}, β = {loss.get('beta')}"
         )

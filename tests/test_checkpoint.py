@@ -109,6 +109,16 @@ def test_version_2_saliency_heads_get_no_scale_input_and_targets_one_draw():
     assert "head" not in migrate({"format": 2, "model_config": {"n": 64}})
 
 
+def test_version_3_patch_runs_weighted_the_saliency_loss_by_s_itself():
+    loss = {"alpha": 0.01, "saliency_weighted": True}
+    out = migrate({"format": 3, "config": {"loss": dict(loss)}})
+    assert out["config"]["loss"] == {**loss, "saliency_power": 1.0}
+    kept = migrate({"format": 3, "config": {"loss": {**loss, "saliency_power": 2.0}}})
+    assert kept["config"]["loss"]["saliency_power"] == 2.0
+    saliency_run = migrate({"format": 3, "kind": "saliency", "config": {"loss": dict(loss)}})
+    assert saliency_run["config"]["loss"] == loss
+
+
 def test_version_1_loses_the_unused_saliency_head():
     state = {"format": 1, "model_config": {"n": 64, "saliency_head": False}}
     state["config"] = {"model": {"n": 64, "saliency_head": False}}

@@ -533,3 +533,16 @@ def test_follow_refine_step_keeps_the_height_above_a_curved_surface():
         off = (moved.norm(dim=-1) - 1.02).abs()
         off_tangent = (tangent(q, feat, pts).norm(dim=-1) - 1.02).abs()
         assert off.max() < 0.01 and off_tangent.max() > 2 * off.max()
+
+
+def test_the_saliency_loss_weights_average_one_and_sharpen_with_the_power():
+    from training.train import saliency_weights
+
+    sal = np.array([[0.5, 1.0, 2.0, 4.0]], dtype=np.float32)
+    one = saliency_weights(sal)
+    assert one.dtype == np.float32 and one.shape == sal.shape
+    assert np.allclose(one, sal / sal.mean()) and np.isclose(one.mean(), 1.0)
+    two = saliency_weights(sal, 2.0)
+    assert np.isclose(two.mean(), 1.0)
+    assert np.allclose(two, sal**2 / (sal**2).mean())
+    assert two[0, -1] / two[0, 0] == pytest.approx((one[0, -1] / one[0, 0]) ** 2)

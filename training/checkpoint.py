@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-FORMAT = 3
+FORMAT = 4
 
 # What a version-0 checkpoint left out of each config section, and the value it meant
 V0_LEFT_OUT: dict[str, dict] = {
@@ -100,8 +100,17 @@ def _v2_to_v3(state: dict) -> dict:
     return state
 
 
+def _v3_to_v4(state: dict) -> dict:
+    """Write ``saliency_power = 1.0`` into a patch network run's loss section: the weights
+    of L_s were ŝ itself before the power existed."""
+    loss = (state.get("config") or {}).get("loss")
+    if loss is not None and not str(state.get("kind", "")).startswith("saliency"):
+        loss.setdefault("saliency_power", 1.0)
+    return state
+
+
 # MIGRATIONS[v] brings a version-v checkpoint to version v + 1
-MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3]
+MIGRATIONS: list[Callable[[dict], dict]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4]
 assert len(MIGRATIONS) == FORMAT
 
 

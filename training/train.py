@@ -61,6 +61,9 @@ class LossConfig:
     beta: float = 0.0012
     rep_radius: float = 0.2  # patch frame (unit radius); about 1.3x the spacing of m=64 points
     saliency_weighted: bool = False  # adaptive mode: L_sp → L_s (Eq. 13)
+    # L_s's weights ∝ ŝ^p, normalised to mean 1 in the batch (1: Eq. 13); above 1 the most
+    # salient target points count more against the rest
+    saliency_power: float = 1.0
     gamma: float = 0.0  # weight of the uniformity loss (0: the paper's loss alone)
     uni_scale: float = 1.0  # its target spacing, in units of the clean patch's FPS spacing
     uni_two_sided: bool = False  # (h − d)² instead of max(0, h − d)²
@@ -233,6 +236,15 @@ def cosine_lr(rc: RunConfig, step: int) -> float:
     return rc.lr_final + 0.5 * (rc.lr - rc.lr_final) * (1 + math.cos(math.pi * frac))
 
 
+def saliency_weights(saliency: np.ndarray, power: float = 1.0) -> np.ndarray:
+    """L_s's per-target weights of a batch: ``saliency ** power`` (ŝ ≥ 0, any shape) over
+    its mean, so that they average 1 and the loss keeps its scale (Eq. 13 at power 1)."""
+    s = np.maximum(np.asarray(saliency), 0.0)
+    if power != 1.0:
+        s = s**power
+    return s / max(float(s.mean()), 1e-12)
+
+
 def resume_from(ckpt: Path, config: dict, net, opt, rng: np.random.Generator, device: str):
     """Load the run checkpoint ``ckpt`` into ``net``, ``opt``, ``rng`` and torch's RNG;
     returns the checkpoint dict (its step, elapsed seconds, epoch rows and the trainer's own
@@ -352,8 +364,8 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         y = torch.from_numpy(target).to(device)
         w = None
         if cfg.loss.saliency_weighted and train_set.saliency is not None:
-            sal = train_set.saliency[pick]
-            w = torch.from_numpy(sal / max(float(sal.mean()), 1e-12)).to(device)
+            sal = saliency_weights(train_set.saliency[pick], cfg.loss.saliency_power)
+            w = torch.from_numpy(sal).to(device)
         q, _, _ = net(x, t)
         loss, terms = total_loss(
             q,
