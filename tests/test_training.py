@@ -546,3 +546,55 @@ def test_the_saliency_loss_weights_average_one_and_sharpen_with_the_power():
     assert np.isclose(two.mean(), 1.0)
     assert np.allclose(two, sal**2 / (sal**2).mean())
     assert two[0, -1] / two[0, 0] == pytest.approx((one[0, -1] / one[0, 0]) ** 2)
+
+
+def test_scan_like_patches_pair_the_scan_with_clean_samples_where_it_saw_the_surface():
+    pytest.importorskip("open3d")
+    from training.data import DataConfig, augment_pairs, mesh_scan_patches, synthetic_meshes
+
+    cfg = DataConfig(points_per_mesh=6000, patches_per_mesh=24, n=128, scan_noise_max=0.01)
+    _, v, f = synthetic_meshes()[0]  # the unit sphere: every clean sample lies on it
+    noisy, clean, scale = mesh_scan_patches(v, f, cfg, 10, seed=3)
+    assert noisy.shape == clean.shape == (len(scale), 128, 3) and 0 < len(scale) <= 10
+    assert noisy.dtype == clean.dtype == np.float32
+    # both in the noisy patch's frame: its farthest point at 1, the targets about as far
+    assert np.allclose(np.linalg.norm(noisy, axis=2).max(axis=1), 1.0, atol=1e-5)
+    assert np.linalg.norm(clean, axis=2).max() < 1.6
+    # the scan's cells at the i.i.d. patches' scale (24 cells on a sphere of radius 1)
+    assert 0.25 < float(np.median(scale)) < 0.6
+    # the targets lie near the inputs: the same cell, the seen part of the surface
+    near = [
+        np.linalg.norm(c[:, None] - x[None], axis=2).min(axis=1).mean()
+        for x, c in zip(noisy, clean, strict=True)
+    ]
+    assert max(near) < 0.25
+    # augment_pairs turns both sides alike: each pair's distances are kept
+    rng = np.random.default_rng(0)
+    x, t = augment_pairs(noisy, clean, rng, canonical=True)
+    before = np.linalg.norm(noisy[:, :5, None] - clean[:, None, :5], axis=3)
+    after = np.linalg.norm(x[:, :5, None] - t[:, None, :5], axis=3)
+    assert np.allclose(before, after, atol=1e-5)
+
+
+def test_a_smoke_run_with_scan_like_patches_trains_and_caches_them(tmp_path):
+    pytest.importorskip("open3d")
+    from training.train import load_config, train
+
+    cfg = load_config("training/configs/smoke.toml")
+    cfg.run.out_dir = str(tmp_path / "ck")
+    cfg.run.cache_dir = str(tmp_path / "cache")
+    cfg.run.steps = 4
+    cfg.run.steps_per_epoch = 2
+    cfg.data.scan_patches_per_mesh = 6
+    summary = train(cfg, quiet=True)
+    assert summary["steps"] == 4 and np.isfinite(summary["final"]["val_chamfer"])
+    caches = sorted(p.name for p in (tmp_path / "cache").glob("*.npz"))
+    assert len(caches) == 2 and caches[0].startswith("scan-train-")
+    # the i.i.d. patches keep the key they have without scan-like patches
+    from training.data import DataConfig, cache_key
+
+    plain = DataConfig(**{**cfg.data.__dict__, "scan_patches_per_mesh": 0})
+    assert cache_key(plain, "train", "synthetic") == cache_key(cfg.data, "train", "synthetic")
+    assert cache_key(cfg.data, "train", "synthetic", scan=True) != cache_key(
+        cfg.data, "train", "synthetic"
+    )

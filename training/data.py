@@ -4,6 +4,9 @@ paper section 3.4) → n random points per cell, stored clean in each patch fram
 as npz.
 
 Noise and rotation are added on the fly (``augment``), so the cache holds clean targets only.
+Scan-like patches (``scan_patches_per_mesh``) are the exception: cut from a virtual range scan
+of the mesh (:mod:`pcsnet.scanner`), they are stored as (noisy input, clean target) pairs
+(:func:`build_scan_patches`) and only rotated on the fly (:func:`augment_pairs`).
 """
 
 from __future__ import annotations
@@ -15,9 +18,17 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pcsnet.adaptive import RADIUS_LAW, adaptive_cells, adaptive_seeds
-from pcsnet.patches import canonical_rotations, extract_patches, fps_seeds, voronoi_assign
+from pcsnet.patches import (
+    canonical_rotations,
+    cells,
+    extract_patches,
+    fps_seeds,
+    pick_fixed,
+    voronoi_assign,
+)
 from pcsnet.saliency import coarse_saliency, saliency
 from pcsnet.sampling import sample_surface, unit_sphere_frame
 
@@ -50,6 +61,11 @@ class DataConfig:
     # with saliency_points: the mean ŝ over this many independent subsamples
     # (pcsnet.saliency.coarse_saliency's draws)
     saliency_draws: int = 1
+    # train split only: this many more patches per mesh cut from a scan-like cloud of it
+    # (pcsnet.scanner: six views, occlusion, density and ray noise growing with range, a
+    # rigid offset per view), ray noise σ ~ U[0.1, 1] · scan_noise_max per mesh
+    scan_patches_per_mesh: int = 0
+    scan_noise_max: float = 0.015
 
     def __post_init__(self) -> None:
         if self.patching not in PATCHINGS:
@@ -59,7 +75,16 @@ class DataConfig:
 PATCHINGS = ("fps", "adaptive")
 # fields added after the first caches were cut: they enter the cache key only when they
 # differ from these values, so that the caches cut before them keep their keys
-_KEYED_WHEN_SET = {"patching": "fps", "saliency_points": 0, "saliency_draws": 1}
+_KEYED_WHEN_SET = {
+    "patching": "fps",
+    "saliency_points": 0,
+    "saliency_draws": 1,
+    "scan_patches_per_mesh": 0,
+    "scan_noise_max": 0.015,
+}
+# a clean sample counts as seen by the scan within this many times the larger of the scan's
+# median spacing and its ray noise σ from a scan point: the targets stay where the input is
+SEEN_REACH = 3.0
 
 
 @dataclass
@@ -157,10 +182,14 @@ def mesh_patches(
     return batch[keep], scale, center, s
 
 
-def cache_key(cfg: DataConfig, split: str, files_hash: str) -> str:
-    """Hash of the data and of every field that changes the patches."""
+def cache_key(cfg: DataConfig, split: str, files_hash: str, scan: bool = False) -> str:
+    """Hash of the data and of every field that changes the patches (``scan``: the
+    scan-like patches'; the i.i.d. patches' key leaves their fields out)."""
     fields = {
-        k: v for k, v in asdict(cfg).items() if k not in _KEYED_WHEN_SET or _KEYED_WHEN_SET[k] != v
+        k: v
+        for k, v in asdict(cfg).items()
+        if (k not in _KEYED_WHEN_SET or _KEYED_WHEN_SET[k] != v)
+        and (scan or not k.startswith("scan_"))
     }
     entry = {"cfg": fields, "split": split, "data": files_hash, "v": CACHE_VERSION}
     if cfg.patching == "adaptive":
@@ -215,6 +244,86 @@ def build_patches(cfg: DataConfig, split: str, cache_dir: Path, progress=None) -
     return ps
 
 
+@dataclass
+class ScanPatchSet:
+    """Scan-like patches as stored pairs, both in the noisy patch's frame."""
+
+    noisy: np.ndarray  # (P, n, 3) float32: the scan's points of the cell
+    clean: np.ndarray  # (P, n, 3) float32: the mesh's clean samples of the cell it saw
+    scale: np.ndarray  # (P,) float32: patch radius in the mesh's unit-sphere frame
+    mesh_id: np.ndarray  # (P,) int32
+
+
+def mesh_scan_patches(
+    vertices: np.ndarray, faces: np.ndarray, cfg: DataConfig, n_patches: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan-like (noisy, clean) patch pairs of one mesh: ``(K, n, 3)`` each and scales
+    ``(K,)``, K ≤ ``n_patches``. The mesh in its unit sphere is scanned
+    (:func:`pcsnet.scanner.scan`, ray noise drawn per mesh) to ``cfg.points_per_mesh``
+    points; ``cfg.patches_per_mesh`` FPS seeds and Voronoi cells of the scan give the inputs
+    (as at inference), ``n_patches`` of them drawn at random; the
+    targets are clean surface samples in the same cells, only those within
+    :data:`SEEN_REACH` of the scan (a cell at an occlusion edge does not ask for the part no
+    view saw). A cell without such samples gives no patch."""
+    from pcsnet.scanner import ScanParams, scan
+
+    frame = unit_sphere_frame(vertices)
+    v = frame.forward(vertices)
+    rng = np.random.default_rng(seed)
+    sigma = float(rng.uniform(0.1, 1.0)) * cfg.scan_noise_max
+    cloud = scan(v, faces, cfg.points_per_mesh, ScanParams(noise=sigma), seed=seed)[0]
+    clean, _ = sample_surface(v, faces, cfg.points_per_mesh, seed)
+    # cells at the i.i.d. patches' scale (cfg.patches_per_mesh seeds), n_patches of them kept
+    seeds = fps_seeds(cloud, cfg.patches_per_mesh, seed)
+    labels = voronoi_assign(cloud, cloud[seeds])
+    noisy, frames, _ = extract_patches(cloud, cloud[seeds], labels, cfg.n, seed)
+    chosen = np.sort(rng.permutation(len(seeds))[:n_patches])
+    tree = cKDTree(cloud)
+    spacing = float(np.median(tree.query(cloud, k=2)[0][:, 1]))
+    seen = clean[tree.query(clean, k=1)[0] <= SEEN_REACH * max(spacing, sigma)]
+    groups = cells(voronoi_assign(seen, cloud[seeds]).astype(np.int64), len(seeds))
+    keep, targets = [], []
+    for j in chosen:
+        fr = frames[j]
+        if len(groups[j]) == 0:
+            continue
+        pts = seen[pick_fixed(groups[j], cfg.n, rng)]
+        targets.append(((pts - fr.center) / fr.scale).astype(np.float32))
+        keep.append(j)
+    scale = np.array([frames[j].scale for j in keep], dtype=np.float32)
+    return noisy[keep], np.stack(targets), scale
+
+
+def build_scan_patches(cfg: DataConfig, cache_dir: Path, progress=None) -> ScanPatchSet | None:
+    """The train split's scan-like patches (``cfg.scan_patches_per_mesh`` a mesh), read from
+    the npz cache when its key matches; None when the config asks for none."""
+    if cfg.scan_patches_per_mesh <= 0:
+        return None
+    files_hash = "synthetic" if cfg.synthetic else split_hash(split_files(cfg.data_dir, "train"))
+    path = Path(cache_dir) / f"scan-train-{cache_key(cfg, 'train', files_hash, scan=True)}.npz"
+    if path.is_file():
+        z = np.load(path, allow_pickle=False)
+        return ScanPatchSet(z["noisy"], z["clean"], z["scale"], z["mesh_id"])
+    parts = []
+    meshes = load_meshes(cfg, "train")
+    for i, (name, v, f) in enumerate(meshes):
+        seed = cfg.seed + 7 + 1000 * i
+        parts.append(mesh_scan_patches(v, f, cfg, cfg.scan_patches_per_mesh, seed))
+        if progress:
+            progress(i + 1, len(meshes), f"{name} (scan)")
+    ps = ScanPatchSet(
+        noisy=np.concatenate([p[0] for p in parts]),
+        clean=np.concatenate([p[1] for p in parts]),
+        scale=np.concatenate([p[2] for p in parts]),
+        mesh_id=np.concatenate([np.full(len(p[0]), i, np.int32) for i, p in enumerate(parts)]),
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, noisy=ps.noisy, clean=ps.clean, scale=ps.scale, mesh_id=ps.mesh_id)
+    tmp.replace(path)
+    return ps
+
+
 def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
     """``(count, 3, 3)`` uniformly random rotation matrices (QR of Gaussian matrices)."""
     q, r = np.linalg.qr(rng.normal(size=(count, 3, 3)))
@@ -246,15 +355,37 @@ def augment(
     sigma = rng.uniform(0.0, noise_max, size=b) / np.maximum(scale, 1e-9)
     noisy = target + rng.normal(size=target.shape) * sigma[:, None, None]
     if canonical:
-        frame = canonical_rotations(noisy).astype(np.float64)
-        angle = rng.uniform(0.0, 2 * np.pi, size=b)
-        c, s_ = np.cos(angle), np.sin(angle)
-        turn = np.zeros((b, 3, 3))
-        turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, -s_, s_, c
-        turn[:, 2, 2] = 1.0
-        flip = rng.random(b) < 0.5  # half-turn about x: y → −y, z → −z
-        turn[flip, :, 1:] *= -1
-        frame = frame @ turn
-        noisy = np.einsum("bni,bij->bnj", noisy, frame)
-        target = np.einsum("bni,bij->bnj", target, frame)
+        noisy, target = _canonical(noisy, target, rng)
     return noisy.astype(np.float32), target.astype(np.float32)
+
+
+def augment_pairs(
+    noisy: np.ndarray, clean: np.ndarray, rng: np.random.Generator, canonical: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`augment` for stored (noisy, clean) pairs ``(B, n, 3)`` each (scan-like
+    patches): one random rotation of both, no noise added, then the same canonical frame
+    of the noisy side. Returns ``(noisy, target)`` float32."""
+    rot = random_rotations(len(noisy), rng)
+    x = np.einsum("bij,bnj->bni", rot, noisy)
+    target = np.einsum("bij,bnj->bni", rot, clean)
+    if canonical:
+        x, target = _canonical(x, target, rng)
+    return x.astype(np.float32), target.astype(np.float32)
+
+
+def _canonical(noisy: np.ndarray, target: np.ndarray, rng: np.random.Generator):
+    """Both sides turned into the principal frame of ``noisy`` (what inference sees), then a
+    random turn about its normal and a random half-turn that flips the normal."""
+    b = len(noisy)
+    frame = canonical_rotations(noisy).astype(np.float64)
+    angle = rng.uniform(0.0, 2 * np.pi, size=b)
+    c, s_ = np.cos(angle), np.sin(angle)
+    turn = np.zeros((b, 3, 3))
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, -s_, s_, c
+    turn[:, 2, 2] = 1.0
+    flip = rng.random(b) < 0.5  # half-turn about x: y → −y, z → −z
+    turn[flip, :, 1:] *= -1
+    frame = frame @ turn
+    noisy = np.einsum("bni,bij->bnj", noisy, frame)
+    target = np.einsum("bni,bij->bnj", target, frame)
+    return noisy, target

@@ -25,7 +25,15 @@ from tqdm import tqdm
 from pcsnet.patches import canonical_rotations, from_canonical, to_canonical
 from pcsnet.sampling import farthest_point_sampling
 from training.checkpoint import read_checkpoint, run_identity, save_checkpoint
-from training.data import DataConfig, PatchSet, augment, build_patches, load_meshes
+from training.data import (
+    DataConfig,
+    PatchSet,
+    augment,
+    augment_pairs,
+    build_patches,
+    build_scan_patches,
+    load_meshes,
+)
 from training.losses import total_loss
 from training.model import ModelConfig, PCSNet, temperature
 
@@ -303,6 +311,9 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             bar.update(1)
 
     train_set = build_patches(cfg.data, "train", cache, prog)
+    scan_set = build_scan_patches(cfg.data, cache, prog)
+    if scan_set is not None and cfg.loss.saliency_weighted:
+        raise ValueError("data.scan_patches_per_mesh needs loss.saliency_weighted = false")
     val_split = "train" if cfg.data.synthetic else "val"
     val_set = build_patches(cfg.data, val_split, cache, prog)
     if bar is not None:
@@ -352,14 +363,23 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         lr = cosine_lr(rc, step)
         for g in opt.param_groups:
             g["lr"] = lr
-        pick = rng.integers(0, len(train_set.clean), rc.batch_size)
+        n_iid = len(train_set.clean)
+        n_all = n_iid + (0 if scan_set is None else len(scan_set.noisy))
+        pick = rng.integers(0, n_all, rc.batch_size)
+        iid = pick[pick < n_iid] if scan_set is not None else pick
         noisy, target = augment(
-            train_set.clean[pick],
-            train_set.scale[pick],
+            train_set.clean[iid],
+            train_set.scale[iid],
             cfg.data.noise_max,
             rng,
             canonical=cfg.model.canonical,
         )
+        if scan_set is not None and len(iid) < len(pick):
+            rows = pick[pick >= n_iid] - n_iid
+            pair = augment_pairs(
+                scan_set.noisy[rows], scan_set.clean[rows], rng, canonical=cfg.model.canonical
+            )
+            noisy, target = np.concatenate([noisy, pair[0]]), np.concatenate([target, pair[1]])
         x = torch.from_numpy(noisy).to(device)
         y = torch.from_numpy(target).to(device)
         w = None
