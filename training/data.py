@@ -34,6 +34,7 @@ from pcsnet.sampling import sample_surface, unit_sphere_frame
 
 DATA_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 CACHE_VERSION = 2
+SCAN_CACHE_VERSION = 2  # the scan-like patches' own: 2 drops the cells of a few stray points
 
 
 @dataclass
@@ -192,6 +193,8 @@ def cache_key(cfg: DataConfig, split: str, files_hash: str, scan: bool = False) 
         and (scan or not k.startswith("scan_"))
     }
     entry = {"cfg": fields, "split": split, "data": files_hash, "v": CACHE_VERSION}
+    if scan:
+        entry["scan_v"] = SCAN_CACHE_VERSION
     if cfg.patching == "adaptive":
         entry["radius_law"] = RADIUS_LAW
     blob = json.dumps(entry, sort_keys=True)
@@ -264,7 +267,8 @@ def mesh_scan_patches(
     (as at inference), ``n_patches`` of them drawn at random; the
     targets are clean surface samples in the same cells, only those within
     :data:`SEEN_REACH` of the scan (a cell at an occlusion edge does not ask for the part no
-    view saw). A cell without such samples gives no patch."""
+    view saw). A cell without such samples, or with fewer than n / 8 scan points, gives no
+    patch."""
     from pcsnet.scanner import ScanParams, scan
 
     frame = unit_sphere_frame(vertices)
@@ -282,10 +286,13 @@ def mesh_scan_patches(
     spacing = float(np.median(tree.query(cloud, k=2)[0][:, 1]))
     seen = clean[tree.query(clean, k=1)[0] <= SEEN_REACH * max(spacing, sigma)]
     groups = cells(voronoi_assign(seen, cloud[seeds]).astype(np.int64), len(seeds))
+    # a cell of a few stray points (a seed on an outlier of the scan) has no surface to learn
+    counts = np.bincount(labels, minlength=len(seeds))
+    least = max(1, cfg.n // 8)
     keep, targets = [], []
     for j in chosen:
         fr = frames[j]
-        if len(groups[j]) == 0:
+        if len(groups[j]) == 0 or counts[j] < least:
             continue
         pts = seen[pick_fixed(groups[j], cfg.n, rng)]
         targets.append(((pts - fr.center) / fr.scale).astype(np.float32))
