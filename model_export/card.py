@@ -79,6 +79,17 @@ def write_card(card: Path, run_dir: Path, meta: dict, title: str) -> str:
             if cfg["model"].get("canonical")
             else ""
         ),
+        *(
+            [
+                f"- also {cfg['data']['scan_patches_per_mesh']} scan-like patches per train mesh "
+                "(`pcsnet.scanner`, ray noise σ ~ U[0.1, 1] × "
+                f"{cfg['data'].get('scan_noise_max', 0.015):g} per mesh; cells of the scan at "
+                "the same scale; targets the mesh's clean samples of the cell where the scan saw "
+                "it), drawn into the batches with the others"
+            ]
+            if cfg["data"].get("scan_patches_per_mesh")
+            else []
+        ),
         *_loss_line(cfg),
         *_fine_tune(summary, cfg),
         "",

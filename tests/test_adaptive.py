@@ -231,6 +231,7 @@ def test_uniform_config_cache_key_is_unchanged():
 
     cfg = load_config(ROOT / "training/configs/uniform.toml")
     added = ("patching", "saliency_points", "saliency_draws")
+    added += ("scan_patches_per_mesh", "scan_noise_max")
     legacy = {k: v for k, v in asdict(cfg.data).items() if k not in added}
     blob = json.dumps(
         {"cfg": legacy, "split": "train", "data": "h", "v": CACHE_VERSION}, sort_keys=True

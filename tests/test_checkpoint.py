@@ -109,7 +109,7 @@ def test_version_2_saliency_heads_get_no_scale_input_and_targets_one_draw():
     assert "head" not in migrate({"format": 2, "model_config": {"n": 64}})
 
 
-def test_version_3_patch_runs_weighted_the_saliency_loss_by_s_itself():
+def test_version_3_patch_runs_get_the_saliency_power_of_eq_13_and_no_scan_patches():
     loss = {"alpha": 0.01, "saliency_weighted": True}
     out = migrate({"format": 3, "config": {"loss": dict(loss)}})
     assert out["config"]["loss"] == {**loss, "saliency_power": 1.0}
@@ -117,6 +117,8 @@ def test_version_3_patch_runs_weighted_the_saliency_loss_by_s_itself():
     assert kept["config"]["loss"]["saliency_power"] == 2.0
     saliency_run = migrate({"format": 3, "kind": "saliency", "config": {"loss": dict(loss)}})
     assert saliency_run["config"]["loss"] == loss
+    data = migrate({"format": 3, "config": {"data": {"n": 512}}})["config"]["data"]
+    assert data == {"n": 512, "scan_patches_per_mesh": 0, "scan_noise_max": 0.015}
 
 
 def test_version_1_loses_the_unused_saliency_head():

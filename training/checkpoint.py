@@ -101,11 +101,18 @@ def _v2_to_v3(state: dict) -> dict:
 
 
 def _v3_to_v4(state: dict) -> dict:
-    """Write ``saliency_power = 1.0`` into a patch network run's loss section: the weights
-    of L_s were ŝ itself before the power existed."""
-    loss = (state.get("config") or {}).get("loss")
-    if loss is not None and not str(state.get("kind", "")).startswith("saliency"):
-        loss.setdefault("saliency_power", 1.0)
+    """Write into a patch network run's config what it meant before these fields existed:
+    ``saliency_power = 1.0`` in the loss section (the weights of L_s were ŝ itself) and no
+    scan-like patches in the data section (``scan_patches_per_mesh = 0``, the default
+    ``scan_noise_max``)."""
+    config = state.get("config") or {}
+    if str(state.get("kind", "")).startswith("saliency"):
+        return state
+    if config.get("loss") is not None:
+        config["loss"].setdefault("saliency_power", 1.0)
+    if config.get("data") is not None:
+        config["data"].setdefault("scan_patches_per_mesh", 0)
+        config["data"].setdefault("scan_noise_max", 0.015)
     return state
 
 
