@@ -283,6 +283,56 @@ def exact_count(points: np.ndarray, candidates: np.ndarray, m: int, seed: int) -
     return np.concatenate([cand, pool[greedy_fill(cand, pool, need)]], axis=0)
 
 
+def eliminate_pairs(
+    c: int, m: int, a: np.ndarray, b: np.ndarray, wv: np.ndarray, ident: np.ndarray
+) -> np.ndarray:
+    """The rounds of :func:`eliminate` over a pair list: ``c`` points, pairs ``(a[i], b[i])``
+    (int arrays of point slots, each pair once) adding ``wv[i]`` to both weights, ties
+    broken by ``ident : (c,)`` (the higher goes first). Every point whose weight (then
+    ident) is above all its living neighbours' and among the ``left − m`` heaviest goes in
+    the same round, until ``m`` are left. Returns the living mask ``(c,) bool``."""
+    a_later = ident[a] > ident[b]
+    w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    alive = np.ones(c, dtype=bool)
+    left = c
+    native = _NATIVE
+    while left > m:
+        # a point is a local maximum when no living neighbour outranks it (weight, then index)
+        top = alive.copy()
+        if native is not None:  # the same marks and sums in C, one pass over the pairs
+            native.elim_losers(len(a), c, a, b, w, a_later, top)
+        else:
+            wa, wb = w[a], w[b]
+            a_wins = (wa > wb) | ((wa == wb) & a_later)
+            top[np.where(a_wins, b, a)] = False
+        # ... and among the `surplus` heaviest (weight, then index): the one-at-a-time
+        # greedy would take them before any lighter point (a lighter local maximum may still
+        # drop out of the top once its crowded neighbours have gone); the surplus-th heaviest
+        # living point is found by a partition, not a sort
+        surplus = left - m
+        heavy = alive
+        if surplus < left:
+            wl = w[alive]
+            thr = np.partition(wl, left - surplus)[left - surplus]
+            tied = np.sort(ident[alive & (w == thr)])
+            thr_id = tied[len(tied) - (surplus - int((wl > thr).sum()))]
+            heavy = (w > thr) | ((w == thr) & (ident >= thr_id))
+        gone = np.flatnonzero(top & heavy)
+        alive[gone] = False
+        left -= len(gone)
+        # only the pairs of two living points stay; the weights are summed afresh over them:
+        # subtracting the removed points' shares leaves rounding residues that break exact
+        # ties (an isolated pair, a point left without neighbours), which go by index
+        if native is not None:
+            kept = native.elim_compact(len(a), c, a, b, wv, a_later, alive, w)
+            a, b, wv, a_later = a[:kept], b[:kept], wv[:kept], a_later[:kept]
+            continue
+        keep = alive[a] & alive[b]
+        a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
+        w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    return alive
+
+
 def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=None) -> np.ndarray:
     """Sorted indices ``(m,) int64`` of the ``candidates : (C, 3)`` kept by weighted sample
     elimination (Yuksel 2015): every point carries the weight Σ_j (1 − d_ij / 2r)^alpha over
@@ -328,45 +378,7 @@ def eliminate(candidates: np.ndarray, m: int, alpha: float = 8.0, pair_weights=N
     del gap2
     if pair_weights is not None:
         wv *= pair_weights(ident[a], ident[b])
-    a_later = ident[a] > ident[b]
-    w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
-    alive = np.ones(c, dtype=bool)
-    left = c
-    native = _NATIVE
-    while left > m:
-        # a point is a local maximum when no living neighbour outranks it (weight, then index)
-        top = alive.copy()
-        if native is not None:  # the same marks and sums in C, one pass over the pairs
-            native.elim_losers(len(a), c, a, b, w, a_later, top)
-        else:
-            wa, wb = w[a], w[b]
-            a_wins = (wa > wb) | ((wa == wb) & a_later)
-            top[np.where(a_wins, b, a)] = False
-        # ... and among the `surplus` heaviest (weight, then index): the one-at-a-time
-        # greedy would take them before any lighter point (a lighter local maximum may still
-        # drop out of the top once its crowded neighbours have gone); the surplus-th heaviest
-        # living point is found by a partition, not a sort
-        surplus = left - m
-        heavy = alive
-        if surplus < left:
-            wl = w[alive]
-            thr = np.partition(wl, left - surplus)[left - surplus]
-            tied = np.sort(ident[alive & (w == thr)])
-            thr_id = tied[len(tied) - (surplus - int((wl > thr).sum()))]
-            heavy = (w > thr) | ((w == thr) & (ident >= thr_id))
-        gone = np.flatnonzero(top & heavy)
-        alive[gone] = False
-        left -= len(gone)
-        # only the pairs of two living points stay; the weights are summed afresh over them:
-        # subtracting the removed points' shares leaves rounding residues that break exact
-        # ties (an isolated pair, a point left without neighbours), which go by index
-        if native is not None:
-            kept = native.elim_compact(len(a), c, a, b, wv, a_later, alive, w)
-            a, b, wv, a_later = a[:kept], b[:kept], wv[:kept], a_later[:kept]
-            continue
-        keep = alive[a] & alive[b]
-        a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
-        w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    alive = eliminate_pairs(c, m, a, b, wv, ident)
     return np.sort(ident[alive])
 
 

@@ -39,7 +39,7 @@ from pcsnet.pipeline import SALIENCY_DRAWS, SALIENCY_POINTS  # noqa: E402
 from pcsnet.project import project_auto  # noqa: E402
 from pcsnet.relax import EDGE, relax, step_for_noise  # noqa: E402
 from pcsnet.saliency import coarse_saliency  # noqa: E402
-from pcsnet.sampling import unit_sphere_frame  # noqa: E402
+from pcsnet.sampling import eliminate_pairs, unit_sphere_frame  # noqa: E402
 
 KEYS = ["p2f", "chamfer", "hausdorff", "G", "theta_avg", "pct_under_30", "components", "holes"]
 FEATURE_KEYS = [
@@ -56,7 +56,7 @@ def adaptive_eliminate(cand: np.ndarray, m: int, s: np.ndarray, alpha: float = 8
     """Indices of the ``m`` of ``cand : (C, 3)`` kept by weighted sample elimination with a
     wanted spacing r·s_i per candidate (``s : (C,)`` > 0, relative): pair (a, b) at distance
     d adds (1 − d / (2 r s_ab))^alpha to both weights where d < 2 r s_ab, s_ab the mean of
-    the two; the heaviest local maxima go in rounds (as ``pcsnet.sampling.eliminate``)."""
+    the two; the heaviest local maxima go in rounds (``pcsnet.sampling.eliminate_pairs``)."""
     c = len(cand)
     tree = cKDTree(cand)
     spacing = float(np.median(tree.query(cand, k=2)[0][:, 1]))
@@ -67,30 +67,7 @@ def adaptive_eliminate(cand: np.ndarray, m: int, s: np.ndarray, alpha: float = 8
     reach = 2 * r * 0.5 * (s[a] + s[b])
     near = d < reach
     a, b, wv = a[near], b[near], (1.0 - d[near] / reach[near]) ** alpha
-    a_later = a > b
-    w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
-    alive = np.ones(c, dtype=bool)
-    left = c
-    ident = np.arange(c)
-    while left > m:
-        top = alive.copy()
-        wa, wb = w[a], w[b]
-        a_wins = (wa > wb) | ((wa == wb) & a_later)
-        top[np.where(a_wins, b, a)] = False
-        surplus = left - m
-        heavy = alive
-        if surplus < left:
-            wl = w[alive]
-            thr = np.partition(wl, left - surplus)[left - surplus]
-            tied = np.sort(ident[alive & (w == thr)])
-            thr_id = tied[len(tied) - (surplus - int((wl > thr).sum()))]
-            heavy = (w > thr) | ((w == thr) & (ident >= thr_id))
-        gone = np.flatnonzero(top & heavy)
-        alive[gone] = False
-        left -= len(gone)
-        keep = alive[a] & alive[b]
-        a, b, wv, a_later = a[keep], b[keep], wv[keep], a_later[keep]
-        w = np.bincount(a, wv, c) + np.bincount(b, wv, c)
+    alive = eliminate_pairs(c, m, a, b, wv, np.arange(c))
     return np.flatnonzero(alive)
 
 
