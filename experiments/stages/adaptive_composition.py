@@ -22,12 +22,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pcsnet.bench import _method_params, manifest_meshes, sample_surface, simplify  # noqa: E402
+from variants import input_clouds  # noqa: E402
+
+from pcsnet.bench import _method_params, simplify  # noqa: E402
 from pcsnet.feature_metrics import detail_region  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import point_to_surface_distances  # noqa: E402
-from pcsnet.sampling import unit_sphere_frame  # noqa: E402
 
 MODES = {"uniform": "pcsnet", "adaptive": "pcsnet,mode=adaptive"}
 
@@ -36,21 +37,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--split", default="val")
     ap.add_argument("--noise", type=float, default=0.01)
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[3] / "shared/data"))
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     m = 15_000
     rows = []
-    for fi, f in enumerate(manifest_meshes(Path(args.data), args.split)):
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, fc, 150_000, seed=fi)
-        rng = np.random.default_rng(1000 + fi)
-        noise = args.noise
-        cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+    for _, _, name, v, fc, cloud, noise in input_clouds([args.noise], split=args.split):
         dense, in_detail = detail_region(v, fc, m)
         tree = cKDTree(dense)
-        row: dict = {"mesh": f.stem, "noise": noise}
+        row: dict = {"mesh": name, "noise": noise}
         for mode, method in MODES.items():
             pts = simplify(cloud, _method_params(method, m, 0, False, 1)).points
             d = point_to_surface_distances(pts, v, fc)
@@ -66,7 +60,7 @@ def main() -> None:
         row["composition_only"] = share * u["detail"] + (1 - share) * u["rest"]
         rows.append(row)
         print(
-            f"{f.stem}: uniform {u['p2f'] * 1e4:.2f}, adaptive {a['p2f'] * 1e4:.2f}, "
+            f"{name}: uniform {u['p2f'] * 1e4:.2f}, adaptive {a['p2f'] * 1e4:.2f}, "
             f"composition only {row['composition_only'] * 1e4:.2f} (1e-4); points in H "
             f"{u['detail_points'] / m:.3f} -> {share:.3f}",
             flush=True,

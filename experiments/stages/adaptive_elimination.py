@@ -28,11 +28,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from variants import input_clouds  # noqa: E402
 
 from pcsnet.adaptive import radius_factor  # noqa: E402
-from pcsnet.bench import _method_params, manifest_meshes, sample_surface, simplify  # noqa: E402
+from pcsnet.bench import _method_params, simplify  # noqa: E402
 from pcsnet.feature_metrics import feature_measures  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.mesh import reconstruct  # noqa: E402
 from pcsnet.metrics import evaluate  # noqa: E402
 from pcsnet.pipeline import SALIENCY_DRAWS, SALIENCY_POINTS  # noqa: E402
@@ -147,20 +149,11 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["subset", "relax", "reproject"])
     ap.add_argument("--meshes", nargs="*")
     ap.add_argument("--baselines", nargs="*", default=["pcsnet", "pcsnet,mode=adaptive"])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[3] / "shared/data"))
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     rows = []
-    files = manifest_meshes(Path(args.data), args.split)
-    for fi, f in enumerate(files):
-        if args.meshes and not any(x in f.stem for x in args.meshes):
-            continue
-        v, fc = read_mesh(f)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, fc, 150_000, seed=fi)
-        rng = np.random.default_rng(1000 + fi)
-        noise = args.noise
-        cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+    clouds = input_clouds([args.noise], meshes=args.meshes or (), split=args.split)
+    for _, _, mesh_name, v, fc, cloud, noise in clouds:
         m = 15_000
         runs = [(b, None, None) for b in args.baselines] + [
             (f"{var}-{x:g}", x, var) for x in args.factor for var in args.variants
@@ -178,10 +171,10 @@ def main() -> None:
             row = {k: ev[k] for k in KEYS}
             fm = feature_measures(pts, mv, mf, v, fc, cloud)
             row.update({k: fm[k] for k in FEATURE_KEYS})
-            row.update(mesh=f.stem, noise=noise, method=name, seconds=sec)
+            row.update(mesh=mesh_name, noise=noise, method=name, seconds=sec)
             rows.append(row)
             print(
-                f"{f.stem[-16:]} {name:>22}: p2f {row['p2f'] * 1e4:.2f} "
+                f"{mesh_name[-16:]} {name:>22}: p2f {row['p2f'] * 1e4:.2f} "
                 f"detail p2f {row['detail_p2f'] * 1e4:.2f} "
                 f"detail Dh {row['detail_hausdorff_mesh'] * 1e2:.3f} "
                 f"edge {row['edge_normal_deg']:.2f} G {row['G']:.3f} "
