@@ -45,9 +45,10 @@ _QUERY_MIN = 256  # and at least this many, where there are that many
 _NATIVE = fits_module("grid_build")
 
 # worker pools of the searches, one per thread count, made on first use and kept: a pool per
-# query started and joined its threads every call (each start waits for the GIL held by the
-# pipeline's other threads: 16 searches per 150K run cost 25 ms of its 0.8 s). Its tasks
-# are C searches of disjoint rows, so callers on several threads may share it
+# query would start and join its threads on every call, and each start waits for the GIL
+# held by the pipeline's other threads (a 150K run makes 16 such searches; its thread starts
+# took 34 ms with a pool per query, 15 ms with these). Its tasks are C searches of disjoint
+# rows, so callers on several threads may share it
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 

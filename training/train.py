@@ -366,7 +366,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
         n_iid = len(train_set.clean)
         n_all = n_iid + (0 if scan_set is None else len(scan_set.noisy))
         pick = rng.integers(0, n_all, rc.batch_size)
-        iid = pick[pick < n_iid] if scan_set is not None else pick
+        iid = pick[pick < n_iid]
         noisy, target = augment(
             train_set.clean[iid],
             train_set.scale[iid],
@@ -374,7 +374,7 @@ def train(cfg: Config, resume: bool = False, device: str = "cpu", quiet: bool = 
             rng,
             canonical=cfg.model.canonical,
         )
-        if scan_set is not None and len(iid) < len(pick):
+        if len(iid) < len(pick):  # rows past the i.i.d. patches are scan-like pairs
             rows = pick[pick >= n_iid] - n_iid
             pair = augment_pairs(
                 scan_set.noisy[rows], scan_set.clean[rows], rng, canonical=cfg.model.canonical
