@@ -474,6 +474,7 @@ def cmd_batch(args) -> int:
         fit_average=args.fit_average,
         data_filter=args.data_filter,
         wedge=args.wedge,
+        rim_pull=args.rim_pull,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

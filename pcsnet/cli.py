@@ -227,6 +227,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         fit_average=args.fit_average,
         data_filter=args.data_filter,
         wedge=args.wedge,
+        rim_pull=args.rim_pull,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

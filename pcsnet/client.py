@@ -4,7 +4,7 @@
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
                   [--fit-average auto|on|off] [--data-filter auto|on|off]
-                  [--wedge on|off] [--concurrency C] [--force]
+                  [--wedge on|off] [--rim-pull on|off] [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
 submitted as a job (POST /v1/jobs), polled and downloaded. Outputs are named
@@ -90,6 +90,7 @@ class Options:
     fit_average: str = "auto"
     data_filter: str = "auto"
     wedge: str = "off"
+    rim_pull: str = "off"
 
     @property
     def format(self) -> str:
@@ -125,6 +126,8 @@ class Options:
             data["data_filter"] = self.data_filter
         if self.wedge != "off":
             data["wedge"] = self.wedge
+        if self.rim_pull != "off":
+            data["rim_pull"] = self.rim_pull
         return data
 
     def key(self) -> dict[str, Any]:
@@ -542,6 +545,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         fit_average=options.fit_average,
         data_filter=options.data_filter,
         wedge=options.wedge,
+        rim_pull=options.rim_pull,
     )
     try:
         cloud = read_points(task.source)
@@ -706,6 +710,7 @@ def main(argv: list[str] | None = None) -> int:
         fit_average=args.fit_average,
         data_filter=args.data_filter,
         wedge=args.wedge,
+        rim_pull=args.rim_pull,
     )
     files, problems = expand_inputs(args.inputs)
     try:

@@ -26,6 +26,8 @@ FIT_AVERAGE = ("auto", "on", "off")
 DATA_FILTER = ("auto", "on", "off")
 # the wedge stage at sharp edges (pcsnet.wedge): off (the default), on
 WEDGE = ("off", "on")
+# the rim pull before the relaxation (pcsnet.rim): off (the default), on
+RIM_PULL = ("off", "on")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -38,7 +40,8 @@ OUTPUT_FORMATS = tuple(dict.fromkeys(POINT_FORMATS + MESH_FORMATS))
 # in percent (shares as measured on a 60K-point torus simplified to 6K and meshed). "read" is
 # the caller's parse, "write" the caller's encoding; the pipeline reports the rest through
 # its ``progress(stage, fraction)`` callback and "done" when its part is over (= the start of
-# "write"). A stage that does not run (no mesh, no relaxation, no wedge) is skipped over.
+# "write"). A stage that does not run (no mesh, no relaxation, no rim pull, no wedge) is
+# skipped over.
 STAGES: dict[str, tuple[tuple[str, int], ...]] = {
     "uniform": (
         ("read", 5),
@@ -46,7 +49,8 @@ STAGES: dict[str, tuple[tuple[str, int], ...]] = {
         ("infer", 40),
         ("merge", 3),
         ("project", 10),
-        ("relax", 15),
+        ("rim_pull", 1),
+        ("relax", 14),
         ("wedge", 3),
         ("mesh", 7),
         ("write", 5),
@@ -58,7 +62,8 @@ STAGES: dict[str, tuple[tuple[str, int], ...]] = {
         ("infer", 40),
         ("merge", 5),
         ("project", 3),
-        ("relax", 5),
+        ("rim_pull", 1),
+        ("relax", 4),
         ("wedge", 3),
         ("mesh", 4),
         ("write", 5),
@@ -107,8 +112,8 @@ def add_saliency_argument(parser) -> None:
 
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
-    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``
-    and, with ``project``, ``--project``; the defaults are the pipeline's
+    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``,
+    ``--rim-pull`` and, with ``project``, ``--project``; the defaults are the pipeline's
     (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 
@@ -153,6 +158,13 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         help="after the relaxation, points near a sharp edge moved onto the plane of their "
         "side of a two-plane fit of the input: closer to the faces, at a cost in triangle "
         "quality there (default: off)",
+    )
+    parser.add_argument(
+        "--rim-pull",
+        choices=RIM_PULL,
+        default="off",
+        help="before the relaxation, on noisy input, points past the edge of an open surface "
+        "(where the input's noise spreads beyond it) moved back onto the edge (default: off)",
     )
     if project:
         parser.add_argument(

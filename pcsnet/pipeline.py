@@ -32,6 +32,7 @@ from pcsnet.options import (
     MODES,
     PROJECT,
     REFINE,
+    RIM_PULL,
     SALIENCY_SOURCES,
     TRIMS,
     WEDGE,
@@ -157,6 +158,11 @@ class SimplifyParams:
     # "off" (the default: on the val meshes at 1% p2f -4%, but 2.2% of the triangles under
     # 30° against 0.37%; experiments/results-history.md)
     wedge: str = "off"
+    # on the network's path, before the relaxation, the points past the edge of an open
+    # surface (where the noisy input spreads beyond it) moved back onto the edge the input's
+    # density gives (pcsnet.rim), on noisy input only: "on", or "off" (the default; figures
+    # in docs/results.md)
+    rim_pull: str = "off"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -211,6 +217,8 @@ class SimplifyParams:
             )
         if self.wedge not in WEDGE:
             raise ParameterError(f"wedge must be {choices(WEDGE)}, got {self.wedge!r}")
+        if self.rim_pull not in RIM_PULL:
+            raise ParameterError(f"rim_pull must be {choices(RIM_PULL)}, got {self.rim_pull!r}")
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -533,6 +541,10 @@ def _network_stages(
         noise = stage.meta["project"]
     del trees  # the input's search tree, where no projection freed it, before the relaxation
     step = relax_step(params, noise)
+    if fits is not None and params.rim_pull == "on":
+        report("rim_pull", 0.0)
+        merged, stage = _rim_pull(merged, unit, fits, noise)
+        stages.append(stage)
     if params.relax:
         report("relax", 0.0)
         merged, stage = _relax(merged, unit[seeds], radii, fits, params, step)
@@ -565,6 +577,23 @@ def _network_stages(
         moved, plane_normals = wedged
         normals[moved] = plane_normals[moved]
     return merged, normals, stages, run_meta
+
+
+def _rim_pull(
+    merged: np.ndarray, unit: np.ndarray, fits: Fits, noise: dict
+) -> tuple[np.ndarray, StageRecord]:
+    """The rim pull (pcsnet.rim) on the projected points, ``noise`` the projection's record;
+    on noisy input only (its record: the points moved under ``meta["rim_pull"]``)."""
+    from pcsnet.project import NoiseEstimate, noisy
+    from pcsnet.rim import rim_pull
+
+    t = time.perf_counter()
+    estimate = NoiseEstimate.from_record(noise)
+    moved = 0
+    if noisy(estimate):
+        merged, moved = rim_pull(merged, fits, unit, estimate.calibrated_sigma())
+    info = {"moved": int(moved), "noisy": bool(noisy(estimate))}
+    return merged, StageRecord("rim_pull", time.perf_counter() - t, {"rim_pull": info})
 
 
 def _wedge(

@@ -32,6 +32,7 @@ from pcsnet.options import (
     OUTPUTS,
     POINT_FORMATS,
     PROJECT,
+    RIM_PULL,
     SALIENCY_SOURCES,
     WEDGE,
     choices,
@@ -71,6 +72,7 @@ class SimplifyRequest:
     fit_average: str = "auto"
     data_filter: str = "auto"
     wedge: str = "off"
+    rim_pull: str = "off"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -115,6 +117,7 @@ class SimplifyRequest:
             fit_average=self.fit_average,
             data_filter=self.data_filter,
             wedge=self.wedge,
+            rim_pull=self.rim_pull,
         )
 
 
@@ -179,6 +182,13 @@ def simplify_form(
             "of their side of a two-plane fit of the input: off (the default), on"
         ),
     ] = "off",
+    rim_pull: Annotated[
+        Literal[RIM_PULL],
+        Form(
+            description="before the relaxation, on noisy input, points past the edge of an "
+            "open surface moved back onto it: off (the default), on"
+        ),
+    ] = "off",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -207,6 +217,7 @@ def simplify_form(
         fit_average=fit_average,
         data_filter=data_filter,
         wedge=wedge,
+        rim_pull=rim_pull,
     )
 
 

@@ -303,3 +303,26 @@ def test_cli_wedge_reaches_the_pipeline(tmp_path):
     assert not np.array_equal(outs["off"], outs["on"])
     want = simplify(cloud, SimplifyParams(points=800, wedge="on"))
     np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+
+
+def test_cli_rim_pull_reaches_the_pipeline(tmp_path):
+    """``--rim-pull on`` on a noisy open sheet moves its outer row: other points than the
+    default, and the library call's with that setting."""
+    from pcsnet.cli import main
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    rng = np.random.default_rng(0)
+    cloud = np.c_[rng.uniform(-1, 1, (8000, 2)), np.zeros(8000)]
+    cloud += rng.normal(0.0, 0.02, cloud.shape)
+    src = tmp_path / "sheet.ply"
+    pcsnet.write(src, cloud)
+    cloud = pcsnet.read(src).points
+    outs = {}
+    for setting in ("off", "on"):
+        out = tmp_path / f"{setting}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet"]
+        assert main([*argv, "--rim-pull", setting]) == 0
+        outs[setting] = pcsnet.read(out).points
+    assert not np.array_equal(outs["off"], outs["on"])
+    want = simplify(cloud, SimplifyParams(points=800, rim_pull="on"))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)

@@ -395,6 +395,15 @@ def test_auto_on_off_stage_is_sent_only_when_not_the_default(field):
         pc._parser().parse_args([*base, flag, "always"])
 
 
+def test_rim_pull_is_sent_only_when_on():
+    assert "rim_pull" not in pc.Options(points=3).form()
+    assert pc.Options(points=3, rim_pull="on").form()["rim_pull"] == "on"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    assert pc._parser().parse_args([*base, "--rim-pull", "on"]).rim_pull == "on"
+    with pytest.raises(SystemExit):
+        pc._parser().parse_args([*base, "--rim-pull", "auto"])
+
+
 def test_wedge_is_sent_only_when_on():
     assert "wedge" not in pc.Options(points=3).form()
     assert pc.Options(points=3, wedge="on").form()["wedge"] == "on"

@@ -202,6 +202,27 @@ def test_wedge_is_switchable_over_http(client, service_model):
     np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
 
 
+def test_rim_pull_is_switchable_over_http(client, service_model):
+    """``rim_pull=on`` reaches the pipeline: on a noisy open sheet it moves the outer row
+    (other points than the default) and gives the library call's points."""
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    rng = np.random.default_rng(0)
+    sheet = np.c_[rng.uniform(-1, 1, (8000, 2)), np.zeros(8000)]
+    sheet += rng.normal(0.0, 0.02, sheet.shape)
+    body = points_to_bytes(sheet, "ply")
+    outs = {}
+    for setting in ("off", "on"):
+        data = {"points": "800", "rim_pull": setting}
+        r = client.post("/v1/simplify", files={"file": ("sheet.ply", body)}, data=data)
+        assert r.status_code == 200, r.text
+        outs[setting] = read_points_bytes(r.content, "out.ply").points
+    assert not np.array_equal(outs["off"], outs["on"])
+    cloud = read_points_bytes(body, "sheet.ply").points
+    want = simplify(cloud, SimplifyParams(points=800, model=service_model, rim_pull="on"))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+
+
 @pytest.mark.parametrize("fmt", ["ply", "obj"])
 def test_simplify_mesh(client, cloud, fmt):
     r = client.post(
@@ -274,6 +295,7 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "fit_average": "always"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "data_filter": "always"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "wedge": "auto"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "rim_pull": "auto"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
