@@ -279,50 +279,42 @@ def test_cli_auto_on_switches_reach_the_pipeline(tmp_path, torus, flag):
         np.testing.assert_allclose(points, want.points, atol=1e-9)
 
 
-def test_cli_wedge_reaches_the_pipeline(tmp_path):
-    """``--wedge on`` on a noisy cube moves points near its edges: other points than the
-    default, and the library call's with that setting."""
-    import trimesh
-
+def _cli_switch_reaches_the_pipeline(tmp_path, cloud: np.ndarray, flag: str) -> None:
+    """``pcsnet simplify`` with ``--FLAG off`` and ``on`` on ``cloud``: the two outputs
+    differ, and ``on`` gives the library call's points with that setting."""
     from pcsnet.cli import main
     from pcsnet.pipeline import SimplifyParams, simplify
+
+    src = tmp_path / "cloud.ply"
+    pcsnet.write(src, cloud)
+    cloud = pcsnet.read(src).points
+    outs = {}
+    for setting in ("off", "on"):
+        out = tmp_path / f"{setting}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet"]
+        assert main([*argv, f"--{flag}", setting]) == 0
+        outs[setting] = pcsnet.read(out).points
+    assert not np.array_equal(outs["off"], outs["on"])
+    field = flag.replace("-", "_")
+    want = simplify(cloud, SimplifyParams(points=800, **{field: "on"}))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+
+
+def test_cli_wedge_reaches_the_pipeline(tmp_path):
+    """``--wedge on`` on a noisy cube moves points near its edges."""
+    import trimesh
+
     from pcsnet.sampling import sample_surface
 
     box = trimesh.creation.box()
     cloud, _ = sample_surface(box.vertices, box.faces, 8000, seed=0)
     cloud += np.random.default_rng(0).normal(0.0, 0.01, cloud.shape)
-    src = tmp_path / "cube.ply"
-    pcsnet.write(src, cloud)
-    cloud = pcsnet.read(src).points
-    outs = {}
-    for setting in ("off", "on"):
-        out = tmp_path / f"{setting}.ply"
-        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet"]
-        assert main([*argv, "--wedge", setting]) == 0
-        outs[setting] = pcsnet.read(out).points
-    assert not np.array_equal(outs["off"], outs["on"])
-    want = simplify(cloud, SimplifyParams(points=800, wedge="on"))
-    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+    _cli_switch_reaches_the_pipeline(tmp_path, cloud, "wedge")
 
 
 def test_cli_rim_pull_reaches_the_pipeline(tmp_path):
-    """``--rim-pull on`` on a noisy open sheet moves its outer row: other points than the
-    default, and the library call's with that setting."""
-    from pcsnet.cli import main
-    from pcsnet.pipeline import SimplifyParams, simplify
-
+    """``--rim-pull on`` on a noisy open sheet moves its outer row."""
     rng = np.random.default_rng(0)
     cloud = np.c_[rng.uniform(-1, 1, (8000, 2)), np.zeros(8000)]
     cloud += rng.normal(0.0, 0.02, cloud.shape)
-    src = tmp_path / "sheet.ply"
-    pcsnet.write(src, cloud)
-    cloud = pcsnet.read(src).points
-    outs = {}
-    for setting in ("off", "on"):
-        out = tmp_path / f"{setting}.ply"
-        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet"]
-        assert main([*argv, "--rim-pull", setting]) == 0
-        outs[setting] = pcsnet.read(out).points
-    assert not np.array_equal(outs["off"], outs["on"])
-    want = simplify(cloud, SimplifyParams(points=800, rim_pull="on"))
-    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+    _cli_switch_reaches_the_pipeline(tmp_path, cloud, "rim-pull")

@@ -178,49 +178,42 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
         np.testing.assert_allclose(outs[name], want.points, atol=1e-9)
 
 
+def _switch_reaches_the_pipeline(client, service_model, pts: np.ndarray, field: str) -> None:
+    """POST /v1/simplify with ``FIELD=off`` and ``on`` on ``pts``: the two outputs differ,
+    and ``on`` gives the library call's points with that setting."""
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    body = points_to_bytes(pts, "ply")
+    outs = {}
+    for setting in ("off", "on"):
+        data = {"points": "800", field: setting}
+        r = client.post("/v1/simplify", files={"file": ("cloud.ply", body)}, data=data)
+        assert r.status_code == 200, r.text
+        outs[setting] = read_points_bytes(r.content, "out.ply").points
+    assert not np.array_equal(outs["off"], outs["on"])
+    cloud = read_points_bytes(body, "cloud.ply").points
+    want = simplify(cloud, SimplifyParams(points=800, model=service_model, **{field: "on"}))
+    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+
+
 def test_wedge_is_switchable_over_http(client, service_model):
-    """``wedge=on`` reaches the pipeline: on a noisy cube it moves points near the edges
-    (other points than the default) and gives the library call's points."""
+    """``wedge=on`` reaches the pipeline: on a noisy cube it moves points near the edges."""
     import trimesh
 
-    from pcsnet.pipeline import SimplifyParams, simplify
     from pcsnet.sampling import sample_surface
 
     box = trimesh.creation.box()
     pts, _ = sample_surface(box.vertices, box.faces, 8000, seed=0)
     pts += np.random.default_rng(0).normal(0.0, 0.01, pts.shape)
-    body = points_to_bytes(pts, "ply")
-    outs = {}
-    for setting in ("off", "on"):
-        data = {"points": "800", "wedge": setting}
-        r = client.post("/v1/simplify", files={"file": ("cube.ply", body)}, data=data)
-        assert r.status_code == 200, r.text
-        outs[setting] = read_points_bytes(r.content, "out.ply").points
-    assert not np.array_equal(outs["off"], outs["on"])
-    cube = read_points_bytes(body, "cube.ply").points
-    want = simplify(cube, SimplifyParams(points=800, model=service_model, wedge="on"))
-    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+    _switch_reaches_the_pipeline(client, service_model, pts, "wedge")
 
 
 def test_rim_pull_is_switchable_over_http(client, service_model):
-    """``rim_pull=on`` reaches the pipeline: on a noisy open sheet it moves the outer row
-    (other points than the default) and gives the library call's points."""
-    from pcsnet.pipeline import SimplifyParams, simplify
-
+    """``rim_pull=on`` reaches the pipeline: on a noisy open sheet it moves the outer row."""
     rng = np.random.default_rng(0)
     sheet = np.c_[rng.uniform(-1, 1, (8000, 2)), np.zeros(8000)]
     sheet += rng.normal(0.0, 0.02, sheet.shape)
-    body = points_to_bytes(sheet, "ply")
-    outs = {}
-    for setting in ("off", "on"):
-        data = {"points": "800", "rim_pull": setting}
-        r = client.post("/v1/simplify", files={"file": ("sheet.ply", body)}, data=data)
-        assert r.status_code == 200, r.text
-        outs[setting] = read_points_bytes(r.content, "out.ply").points
-    assert not np.array_equal(outs["off"], outs["on"])
-    cloud = read_points_bytes(body, "sheet.ply").points
-    want = simplify(cloud, SimplifyParams(points=800, model=service_model, rim_pull="on"))
-    np.testing.assert_allclose(outs["on"], want.points, atol=1e-9)
+    _switch_reaches_the_pipeline(client, service_model, sheet, "rim_pull")
 
 
 @pytest.mark.parametrize("fmt", ["ply", "obj"])
