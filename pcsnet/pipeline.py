@@ -589,10 +589,11 @@ def _rim_pull(
 
     t = time.perf_counter()
     estimate = NoiseEstimate.from_record(noise)
+    on_noise = noisy(estimate)
     moved = 0
-    if noisy(estimate):
+    if on_noise:
         merged, moved = rim_pull(merged, fits, unit, estimate.calibrated_sigma())
-    info = {"moved": int(moved), "noisy": bool(noisy(estimate))}
+    info = {"moved": int(moved), "noisy": bool(on_noise)}
     return merged, StageRecord("rim_pull", time.perf_counter() - t, {"rim_pull": info})
 
 

@@ -41,6 +41,19 @@ NOISY_STEP = 0.5
 NOISY_RATIO = (0.05, 0.2)  # σ / r of the input's noise estimate over which the step ramps
 
 
+def rim_measure(
+    points: np.ndarray, centroid: np.ndarray, normal: np.ndarray, reach: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's offset from its surface's centroid in the tangent plane ``(M, 3)``, that
+    offset's length ``(M,)`` and the rim measure ``(M,)``: the length over the support's
+    radius ``reach`` (small inside a surface, about 0.3 where every neighbour lies on one
+    side: an open boundary, a scan's edge, the end of a thin part)."""
+    rel = points - centroid
+    rel -= (rel * normal).sum(axis=1, keepdims=True) * normal
+    dist = np.sqrt((rel * rel).sum(axis=1))
+    return rel, dist, dist / np.maximum(reach, 1e-300)
+
+
 def _local_surfaces(surface: np.ndarray, tree: Grid, at: np.ndarray, k: int, workers: int):
     """Quadratic height fields of the k surface points nearest each row of ``at : (M, 3)``:
     the frame (centroid ``(M, 3)``, tangents ``(M, 2, 3)``, normal ``(M, 3)``, from PCA) and
@@ -229,10 +242,7 @@ def _relax(
     # share of the shift limit a point may spend along it
     outward = free = None
     if edge is not None and surfaces is not None:
-        rel = base - centroid
-        rel -= (rel * normal).sum(axis=1, keepdims=True) * normal
-        dist = np.sqrt((rel * rel).sum(axis=1))
-        rim = dist / np.maximum(reach, 1e-300)
+        rel, dist, rim = rim_measure(base, centroid, normal, reach)
         lo, hi = edge
         free = np.clip((hi - rim) / max(hi - lo, 1e-12), 0.0, 1.0)
         held = free < 1.0

@@ -3,22 +3,22 @@
 Where a noisy input ends (an open boundary: a sheet's rim, a terrain tile's edge, a scan's
 last row) its noise spreads it by about σ beyond the surface's edge, and the output's outer
 row follows the spread. Before the relaxation, each point at the rim of its fit's support
-(the relaxation's rim measure: tangential distance from the fit's centroid over the
-support's radius, above ``RIM``; outward direction o from the centroid, in the tangent
-plane) gets the surface's edge along o from the input points in a strip about it (half-width
-``STRIP`` σ across o, within ``BAND`` σ of its fit's plane). A Gaussian blur keeps the mass:
-with t the input's coordinate along o from the point, t_a = −``INNER`` σ well inside the
-edge and ρ₀ the strip's count per unit t over the ``LENGTH`` σ inside t_a, the edge lies at
-t_a + N(t > t_a) / ρ₀. A point beyond that edge moves onto it along o, then onto its fit; the
-relaxation's rim hold keeps it from going out again. Only on noisy clouds (a clean input
-has no blur to undo). Off by default (``--rim-pull on``); figures in
-``docs/results.md``.
+(:func:`pcsnet.relax.rim_measure` above ``RIM``; outward direction o from the centroid, in
+the tangent plane) gets the surface's edge along o from the input points in a strip about
+it (half-width ``STRIP`` σ across o, within ``BAND`` σ of its fit's plane). A Gaussian
+blur keeps the mass: with t the input's coordinate along o from the point, t_a =
+−``INNER`` σ well inside the edge and ρ₀ the strip's count per unit t over the ``LENGTH`` σ
+inside t_a, the edge lies at t_a + N(t > t_a) / ρ₀. A point beyond that edge moves onto it
+along o, then onto its fit; the relaxation's rim hold keeps it from going out again. Only
+on noisy clouds (a clean input has no blur to undo). Off by default (``--rim-pull on``);
+figures in ``docs/results.md``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from pcsnet.relax import rim_measure
 from pcsnet.sampling import search_tree
 
 RIM = 0.2  # the rim measure above which a point is at the rim of its support
@@ -38,10 +38,8 @@ def rim_pull(points: np.ndarray, fits, surface: np.ndarray, sigma: float) -> tup
     pts = np.array(points, dtype=np.float64)
     if not sigma > 0 or len(pts) == 0 or len(surface) == 0:
         return pts, 0
-    rel = pts - fits.centroid
-    rel -= (rel * fits.normal).sum(axis=1, keepdims=True) * fits.normal
-    dist = np.sqrt((rel * rel).sum(axis=1))
-    rim = np.flatnonzero((dist / np.maximum(fits.reach, 1e-300) > RIM) & (dist > 0))
+    rel, dist, measure = rim_measure(pts, fits.centroid, fits.normal, fits.reach)
+    rim = np.flatnonzero((measure > RIM) & (dist > 0))
     if not len(rim):
         return pts, 0
     surf = np.asarray(surface, dtype=np.float64)

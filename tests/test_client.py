@@ -395,22 +395,15 @@ def test_auto_on_off_stage_is_sent_only_when_not_the_default(field):
         pc._parser().parse_args([*base, flag, "always"])
 
 
-def test_rim_pull_is_sent_only_when_on():
-    assert "rim_pull" not in pc.Options(points=3).form()
-    assert pc.Options(points=3, rim_pull="on").form()["rim_pull"] == "on"
+@pytest.mark.parametrize("field", ["wedge", "rim_pull"])
+def test_an_off_by_default_stage_is_sent_only_when_on(field):
+    assert field not in pc.Options(points=3).form()
+    assert pc.Options(points=3, **{field: "on"}).form()[field] == "on"
     base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
-    assert pc._parser().parse_args([*base, "--rim-pull", "on"]).rim_pull == "on"
+    flag = "--" + field.replace("_", "-")
+    assert getattr(pc._parser().parse_args([*base, flag, "on"]), field) == "on"
     with pytest.raises(SystemExit):
-        pc._parser().parse_args([*base, "--rim-pull", "auto"])
-
-
-def test_wedge_is_sent_only_when_on():
-    assert "wedge" not in pc.Options(points=3).form()
-    assert pc.Options(points=3, wedge="on").form()["wedge"] == "on"
-    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
-    assert pc._parser().parse_args([*base, "--wedge", "on"]).wedge == "on"
-    with pytest.raises(SystemExit):
-        pc._parser().parse_args([*base, "--wedge", "auto"])
+        pc._parser().parse_args([*base, flag, "auto"])
 
 
 def test_saliency_source_is_sent_only_when_asked():
