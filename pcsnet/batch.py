@@ -475,6 +475,7 @@ def cmd_batch(args) -> int:
         data_filter=args.data_filter,
         wedge=args.wedge,
         rim_pull=args.rim_pull,
+        manifold=args.manifold,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

@@ -228,6 +228,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         data_filter=args.data_filter,
         wedge=args.wedge,
         rim_pull=args.rim_pull,
+        manifold=args.manifold,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

@@ -4,7 +4,8 @@
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
                   [--fit-average auto|on|off] [--data-filter auto|on|off]
-                  [--wedge on|off] [--rim-pull on|off] [--concurrency C] [--force]
+                  [--wedge on|off] [--rim-pull on|off] [--manifold on|off]
+                  [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
 submitted as a job (POST /v1/jobs), polled and downloaded. Outputs are named
@@ -91,6 +92,7 @@ class Options:
     data_filter: str = "auto"
     wedge: str = "off"
     rim_pull: str = "off"
+    manifold: str = "on"
 
     @property
     def format(self) -> str:
@@ -128,6 +130,8 @@ class Options:
             data["wedge"] = self.wedge
         if self.rim_pull != "off":
             data["rim_pull"] = self.rim_pull
+        if self.manifold != "on":
+            data["manifold"] = self.manifold
         return data
 
     def key(self) -> dict[str, Any]:
@@ -546,6 +550,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         data_filter=options.data_filter,
         wedge=options.wedge,
         rim_pull=options.rim_pull,
+        manifold=options.manifold,
     )
     try:
         cloud = read_points(task.source)
@@ -711,6 +716,7 @@ def main(argv: list[str] | None = None) -> int:
         data_filter=args.data_filter,
         wedge=args.wedge,
         rim_pull=args.rim_pull,
+        manifold=args.manifold,
     )
     files, problems = expand_inputs(args.inputs)
     try:

@@ -143,6 +143,7 @@ def reconstruct(
     repair: bool = True,
     poisson_depth: int = 8,
     density_quantile: float = 0.0,
+    manifold: bool = True,
 ) -> MeshResult:
     """Triangulate ``points : (N, 3)`` float (N >= 4, finite).
 
@@ -157,6 +158,10 @@ def reconstruct(
         drops tiny components).
     poisson_depth, density_quantile : poisson only: octree depth, and the share of
         lowest-density vertices removed (0 keeps the closed surface Poisson makes).
+    manifold : co3ne and bpa: the manifold repair (:func:`pcsnet.manifold.make_manifold`: no
+        edge with more than two faces, the vertices where two sheets cross copied after the
+        points, the small holes closed); its counts are ``params["manifold"]`` (False when
+        off).
     """
     pts = as_points(points)
     if method not in METHODS:
@@ -196,6 +201,12 @@ def reconstruct(
         vertices, faces = _run_poisson(
             pts, spacing, nb_neighbors, poisson_depth, density_quantile, params
         )
+    if used in ("co3ne", "bpa"):
+        params["manifold"] = False
+        if manifold:
+            from pcsnet.manifold import make_manifold
+
+            vertices, faces, params["manifold"] = make_manifold(vertices, faces)
     seconds = time.perf_counter() - start
     params["seconds"] = seconds
     return MeshResult(vertices=vertices, faces=faces, method=used, params=params, seconds=seconds)

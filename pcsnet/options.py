@@ -28,6 +28,8 @@ DATA_FILTER = ("auto", "on", "off")
 WEDGE = ("off", "on")
 # the rim pull before the relaxation (pcsnet.rim): off (the default), on
 RIM_PULL = ("off", "on")
+# the mesh's manifold repair (pcsnet.manifold): on (the default), off
+MANIFOLD = ("on", "off")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -113,8 +115,8 @@ def add_saliency_argument(parser) -> None:
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
     ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``,
-    ``--rim-pull`` and, with ``project``, ``--project``; the defaults are the pipeline's
-    (pcsnet.pipeline.SimplifyParams)."""
+    ``--rim-pull``, ``--manifold`` and, with ``project``, ``--project``; the defaults are the
+    pipeline's (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 
     parser.add_argument(
@@ -165,6 +167,13 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         default="off",
         help="before the relaxation, on noisy input, points past the edge of an open surface "
         "(where the input's noise spreads beyond it) moved back onto the edge (default: off)",
+    )
+    parser.add_argument(
+        "--manifold",
+        choices=MANIFOLD,
+        default="on",
+        help="the mesh's manifold repair: no edge with more than two faces (the extra faces "
+        "at an edge dropped), the small holes that leaves closed (default: on)",
     )
     if project:
         parser.add_argument(

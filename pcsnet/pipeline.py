@@ -27,6 +27,7 @@ from pcsnet.neighbours import Grid
 from pcsnet.options import (
     DATA_FILTER,
     FIT_AVERAGE,
+    MANIFOLD,
     MESHERS,
     METHODS,
     MODES,
@@ -163,6 +164,10 @@ class SimplifyParams:
     # density gives (pcsnet.rim), on noisy input only: "on", or "off" (the default; figures
     # in docs/results.md)
     rim_pull: str = "off"
+    # the mesh's manifold repair (pcsnet.manifold): "on" (the default: every edge of the mesh
+    # has at most two faces, the small holes that leaves closed), or "off" (the mesher's
+    # faces as they are)
+    manifold: str = "on"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -219,6 +224,8 @@ class SimplifyParams:
             raise ParameterError(f"wedge must be {choices(WEDGE)}, got {self.wedge!r}")
         if self.rim_pull not in RIM_PULL:
             raise ParameterError(f"rim_pull must be {choices(RIM_PULL)}, got {self.rim_pull!r}")
+        if self.manifold not in MANIFOLD:
+            raise ParameterError(f"manifold must be {choices(MANIFOLD)}, got {self.manifold!r}")
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -399,7 +406,10 @@ def _mesh(
     extent = float(np.percentile(np.linalg.norm(out - centre, axis=1), 95))
     if not extent > 0:
         extent = 1.0
-    mesh = reconstruct((out - centre) / extent, method=params.mesher, seed=params.seed)
+    manifold = params.manifold == "on"  # the manifold repair (pcsnet.manifold)
+    mesh = reconstruct(
+        (out - centre) / extent, method=params.mesher, seed=params.seed, manifold=manifold
+    )
     vertices = mesh.vertices * extent + centre
     if mesh.method in ("co3ne", "bpa"):  # their first M vertices are the points, exactly
         vertices[: len(out)] = out

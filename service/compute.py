@@ -25,6 +25,7 @@ from pcsnet.options import (
     ATTRIBUTES,
     DATA_FILTER,
     FIT_AVERAGE,
+    MANIFOLD,
     MESH_FORMATS,
     METHODS,
     MODES,
@@ -73,6 +74,7 @@ class SimplifyRequest:
     data_filter: str = "auto"
     wedge: str = "off"
     rim_pull: str = "off"
+    manifold: str = "on"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -118,6 +120,7 @@ class SimplifyRequest:
             data_filter=self.data_filter,
             wedge=self.wedge,
             rim_pull=self.rim_pull,
+            manifold=self.manifold,
         )
 
 
@@ -189,6 +192,13 @@ def simplify_form(
             "open surface moved back onto it: off (the default), on"
         ),
     ] = "off",
+    manifold: Annotated[
+        Literal[MANIFOLD],
+        Form(
+            description="output=mesh: the manifold repair, no edge with more than two faces "
+            "and the small holes that leaves closed: on (the default), off"
+        ),
+    ] = "on",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -218,6 +228,7 @@ def simplify_form(
         data_filter=data_filter,
         wedge=wedge,
         rim_pull=rim_pull,
+        manifold=manifold,
     )
 
 

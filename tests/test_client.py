@@ -395,6 +395,15 @@ def test_auto_on_off_stage_is_sent_only_when_not_the_default(field):
         pc._parser().parse_args([*base, flag, "always"])
 
 
+def test_the_manifold_repair_is_sent_only_when_off():
+    assert "manifold" not in pc.Options(points=3).form()
+    assert pc.Options(points=3, manifold="off").form()["manifold"] == "off"
+    base = ["simplify", "a.ply", "-o", "out", "--points", "9"]
+    assert pc._parser().parse_args([*base, "--manifold", "off"]).manifold == "off"
+    with pytest.raises(SystemExit):
+        pc._parser().parse_args([*base, "--manifold", "auto"])
+
+
 @pytest.mark.parametrize("field", ["wedge", "rim_pull"])
 def test_an_off_by_default_stage_is_sent_only_when_on(field):
     assert field not in pc.Options(points=3).form()

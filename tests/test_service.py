@@ -216,6 +216,33 @@ def test_rim_pull_is_switchable_over_http(client, service_model):
     _switch_reaches_the_pipeline(client, service_model, sheet, "rim_pull")
 
 
+def test_manifold_repair_is_switchable_over_http(client):
+    """``manifold=off`` gives the mesher's faces as they are (edges with three faces on a
+    thin plate), the default the library's repaired mesh."""
+    import trimesh
+
+    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.sampling import sample_surface
+
+    box = trimesh.creation.box(extents=[2.0, 2.0, 0.02])
+    pts = sample_surface(box.vertices, box.faces, 20_000, seed=1)[0]
+    body = points_to_bytes(pts, "ply")
+    cloud = read_points_bytes(body, "cloud.ply").points
+    crowded = {}
+    for setting in ("off", "on"):
+        data = {"points": "800", "method": "random", "output": "mesh", "manifold": setting}
+        r = client.post("/v1/simplify", files={"file": ("plate.ply", body)}, data=data)
+        assert r.status_code == 200, r.text
+        _, faces = read_mesh_bytes(r.content, "mesh.ply")
+        want = simplify(
+            cloud, SimplifyParams(points=800, method="random", mesh=True, manifold=setting)
+        )
+        np.testing.assert_array_equal(faces, want.faces)
+        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+        crowded[setting] = int((np.unique(e, axis=0, return_counts=True)[1] > 2).sum())
+    assert crowded["off"] > 0 and crowded["on"] == 0
+
+
 @pytest.mark.parametrize("fmt", ["ply", "obj"])
 def test_simplify_mesh(client, cloud, fmt):
     r = client.post(
@@ -289,6 +316,7 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "data_filter": "always"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "wedge": "auto"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "rim_pull": "auto"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "manifold": "auto"}, 422, "bad_parameter"),
     ],
 )
 @pytest.mark.parametrize("route", ["/v1/simplify", "/v1/jobs"])
