@@ -63,7 +63,10 @@ def split_fans(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     crowded = uniq[counts > 2]
     if not len(crowded):
         return v, f, 0
-    flat = f.ravel()
+    # fans are read from the faces as they came (a copy made for one vertex must not change
+    # the edges another vertex's fans are found from); the copies are written into ``f``
+    f0 = f.copy()
+    flat = f0.ravel()
     by_vertex = np.argsort(flat, kind="stable")
     ranked = flat[by_vertex]
     copies: list[int] = []
@@ -74,7 +77,7 @@ def split_fans(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
         parent = {fi: fi for fi in around}
         across: dict[int, list[int]] = {}
         for fi in around:
-            for y in f[fi].tolist():
+            for y in f0[fi].tolist():
                 if y != x:
                     across.setdefault(min(x, y) * n + max(x, y), []).append(fi)
         keys = np.fromiter(across, dtype=np.int64, count=len(across))
@@ -90,7 +93,7 @@ def split_fans(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
             copy = n + len(copies)
             copies.append(x)
             rows = f[fan]
-            rows[rows == x] = copy
+            rows[f0[fan] == x] = copy
             f[fan] = rows
     if copies:
         v = np.vstack([v, v[np.asarray(copies)]])

@@ -29,22 +29,26 @@ def thin_plate(n: int = 20_000, thickness: float = 0.02) -> np.ndarray:
     return sample_surface(box.vertices, box.faces, n, seed=1)[0]
 
 
-def test_two_closed_sheets_crossing_at_an_edge_are_parted_without_a_boundary():
-    # two tetrahedra sharing the edge 0-1 and nothing else: four faces on that edge
-    v = np.array(
-        [[0, 0, 0], [1, 0, 0], [0.5, 1, 0.2], [0.5, 0.3, 1], [0.5, -1, 0.2], [0.5, -0.3, -1]],
-        dtype=float,
-    )
-    first = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]], process=False)
-    second = trimesh.Trimesh(v, [[0, 1, 4], [0, 4, 5], [0, 5, 1], [1, 5, 4]], process=False)
+@pytest.mark.parametrize("shared", [(0, 1), (4, 5)])
+def test_two_closed_sheets_crossing_at_an_edge_are_parted_without_a_boundary(shared):
+    # two tetrahedra sharing one edge and nothing else: four faces on that edge (the shared
+    # edge's ends first or last in the vertex order: the second end's fans are found from
+    # the faces as they came, whatever copies the first end got)
+    corners = [[0, 0, 0], [1, 0, 0], [0.5, 1, 0.2], [0.5, 0.3, 1], [0.5, -1, 0.2], [0.5, -0.3, -1]]
+    order = list(shared) + [i for i in range(6) if i not in shared]
+    v = np.empty((6, 3))
+    v[order] = np.asarray(corners, dtype=float)
+    a, b, c, d, e, g = order
+    first = trimesh.Trimesh(v, [[a, b, c], [a, c, d], [a, d, b], [b, d, c]], process=False)
+    second = trimesh.Trimesh(v, [[a, b, e], [a, e, g], [a, g, b], [b, g, e]], process=False)
     first.fix_normals()
     second.fix_normals()
     faces = np.concatenate([first.faces, second.faces])
     assert edge_counts(faces).max() == 4
     out_v, out_f, copies = split_fans(v, faces)
-    assert copies == 2  # vertices 0 and 1, once each
+    assert copies == 2  # the shared edge's ends, once each
     np.testing.assert_array_equal(out_v[:6], v)
-    np.testing.assert_array_equal(out_v[6:], v[[0, 1]])
+    np.testing.assert_array_equal(out_v[6:], v[sorted(shared)])
     assert edge_counts(out_f).max() == 2 and edge_counts(out_f).min() == 2
     mesh = trimesh.Trimesh(out_v, out_f, process=False)
     assert mesh.is_watertight and mesh.is_winding_consistent
