@@ -34,6 +34,14 @@ def _keys(edges: np.ndarray, n: int) -> np.ndarray:
     return lo * n + hi
 
 
+def _counted(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct values of ``key`` ascending and how often each occurs (a sort, not
+    NumPy's hashing ``unique``, which is several times slower on edge keys)."""
+    ranked = np.sort(key)
+    starts = np.flatnonzero(np.r_[True, ranked[1:] != ranked[:-1]])
+    return ranked[starts], np.diff(np.r_[starts, len(ranked)])
+
+
 def _unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = vertices[faces]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -58,8 +66,7 @@ def split_fans(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     n = len(v)
     if not len(f):
         return v, f, 0
-    key = np.sort(_keys(_directed_edges(f)[0], n))
-    uniq, counts = np.unique(key, return_counts=True)
+    uniq, counts = _counted(_keys(_directed_edges(f)[0], n))
     crowded = uniq[counts > 2]
     if not len(crowded):
         return v, f, 0
@@ -111,6 +118,8 @@ def drop_fins(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]
         return f, 0
     edges, owner = _directed_edges(f)
     key = _keys(edges, len(vertices))
+    if _counted(key)[1].max() <= 2:
+        return f, 0
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
@@ -147,8 +156,8 @@ def boundary_loops(faces: np.ndarray) -> list[list[int]]:
         return []
     edges, _ = _directed_edges(f)
     key = _keys(edges, int(f.max()) + 1)
-    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    boundary = edges[counts[inverse] == 1]
+    uniq, counts = _counted(key)
+    boundary = edges[counts[np.searchsorted(uniq, key)] == 1]
     following: dict[int, list[int]] = {}
     for a, b in boundary.tolist():
         following.setdefault(b, []).append(a)
@@ -177,15 +186,16 @@ def boundary_loops(faces: np.ndarray) -> list[list[int]]:
     return [loop for loop in loops if len(loop) >= 3]
 
 
-def _min_angle(p: np.ndarray) -> float:
-    """The smallest angle (radians) of the triangle ``p : (3, 3)``."""
-    worst = np.pi
+def _min_angles(p: np.ndarray) -> np.ndarray:
+    """The smallest angle (radians) of each triangle ``p : (T, 3, 3)``; 0 for a degenerate
+    one."""
+    worst = np.full(len(p), np.pi)
     for i in range(3):
-        u, w = p[(i + 1) % 3] - p[i], p[(i + 2) % 3] - p[i]
-        den = np.linalg.norm(u) * np.linalg.norm(w)
-        if den <= 0:
-            return 0.0
-        worst = min(worst, float(np.arccos(np.clip(u @ w / den, -1.0, 1.0))))
+        u, w = p[:, (i + 1) % 3] - p[:, i], p[:, (i + 2) % 3] - p[:, i]
+        den = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
+        cos = np.einsum("ij,ij->i", u, w) / np.where(den > 0, den, 1.0)
+        angle = np.where(den > 0, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+        worst = np.minimum(worst, angle)
     return worst
 
 
@@ -202,31 +212,31 @@ def close_holes(
         return f, 0
     n = len(vertices)
     edges, _ = _directed_edges(f)
-    existing = set(np.unique(_keys(edges, n)).tolist())
+    existing = _counted(_keys(edges, n))[0]
     new: list[tuple[int, int, int]] = []
     closed = 0
     for loop in loops:
         ring, ears, added = list(loop), [], set()
         while len(ring) > 3:
-            best = None
-            for i in range(len(ring)):
-                a, b, c = ring[i - 1], ring[i], ring[(i + 1) % len(ring)]
-                diagonal = min(a, c) * n + max(a, c)
-                if a == c or diagonal in existing or diagonal in added:
-                    continue
-                score = _min_angle(vertices[[a, b, c]])
-                if best is None or score > best[0]:
-                    best = (score, i, diagonal)
-            if best is None:
+            r = np.asarray(ring)
+            prev, nxt = np.roll(r, 1), np.roll(r, -1)
+            diagonals = np.minimum(prev, nxt) * n + np.maximum(prev, nxt)
+            at = np.minimum(np.searchsorted(existing, diagonals), len(existing) - 1)
+            free = (prev != nxt) & (existing[at] != diagonals)
+            free &= np.array([d not in added for d in diagonals.tolist()])
+            if not free.any():
                 break
-            _, i, diagonal = best
+            score = np.where(free, _min_angles(vertices[np.stack([prev, r, nxt], axis=1)]), -1.0)
+            i = int(np.argmax(score))
+            diagonal = int(diagonals[i])
             ears.append((ring[i - 1], ring[i], ring[(i + 1) % len(ring)]))
             added.add(diagonal)
             ring.pop(i)
         if len(ring) > 3:
             continue
         new += ears + [(ring[0], ring[1], ring[2])]
-        existing |= added
+        if added:
+            existing = np.union1d(existing, np.fromiter(added, dtype=np.int64))
         closed += 1
     if new:
         f = np.vstack([f, np.asarray(new, dtype=np.int64)])
