@@ -213,6 +213,7 @@ def close_holes(
     n = len(vertices)
     edges, _ = _directed_edges(f)
     existing = _counted(_keys(edges, n))[0]
+    made: set[int] = set()  # the diagonals of the loops closed so far
     new: list[tuple[int, int, int]] = []
     closed = 0
     for loop in loops:
@@ -223,7 +224,7 @@ def close_holes(
             diagonals = np.minimum(prev, nxt) * n + np.maximum(prev, nxt)
             at = np.minimum(np.searchsorted(existing, diagonals), len(existing) - 1)
             free = (prev != nxt) & (existing[at] != diagonals)
-            free &= np.array([d not in added for d in diagonals.tolist()])
+            free &= np.array([d not in added and d not in made for d in diagonals.tolist()])
             if not free.any():
                 break
             score = np.where(free, _min_angles(vertices[np.stack([prev, r, nxt], axis=1)]), -1.0)
@@ -235,8 +236,7 @@ def close_holes(
         if len(ring) > 3:
             continue
         new += ears + [(ring[0], ring[1], ring[2])]
-        if added:
-            existing = np.union1d(existing, np.fromiter(added, dtype=np.int64))
+        made |= added
         closed += 1
     if new:
         f = np.vstack([f, np.asarray(new, dtype=np.int64)])
