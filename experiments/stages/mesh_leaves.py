@@ -20,11 +20,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_clouds  # noqa: E402
 
 from pcsnet import bench  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import surface_distances  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
+from pcsnet.sampling import sample_surface  # noqa: E402
 
 SURFACE_SAMPLES = 400_000
 
@@ -80,14 +82,10 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     rows = []
-    for fi, path in enumerate(bench.manifest_meshes(bench.DEFAULT_DATA, args.split)):
-        v, f = read_mesh(path)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, f, 150_000, seed=fi)
+    for fi, path, v, f, clean in bench_clouds.meshes(args.split):
         dist = gt_distance(v, f)
         for noise in args.noise:
-            rng = np.random.default_rng(1000 + fi)
-            cloud = clean + rng.normal(0.0, noise, clean.shape) if noise > 0 else clean
+            cloud = bench_clouds.noisy(clean, fi, noise)
             for method in args.methods:
                 pts, mv, mf, _ = bench.run_method(method, cloud, 15_000, 0)
                 row = {"mesh": path.stem, "noise": noise, "method": method}

@@ -19,6 +19,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_clouds  # noqa: E402
 
 from pcsnet import bench  # noqa: E402
 from pcsnet.feature_metrics import (  # noqa: E402
@@ -28,9 +31,7 @@ from pcsnet.feature_metrics import (  # noqa: E402
     sharp_edges,
     thin_region,
 )
-from pcsnet.io import read_mesh  # noqa: E402
 from pcsnet.metrics import point_to_surface_distances  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
 
 
 def places(points, v, f, m):
@@ -52,12 +53,8 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     rows = []
-    for fi, path in enumerate(bench.manifest_meshes(bench.DEFAULT_DATA, args.split)):
-        v, f = read_mesh(path)
-        v = unit_sphere_frame(v).forward(v)
-        clean, _ = sample_surface(v, f, 150_000, seed=fi)
-        rng = np.random.default_rng(1000 + fi)
-        cloud = clean + rng.normal(0.0, args.noise, clean.shape) if args.noise > 0 else clean
+    for fi, path, v, f, clean in bench_clouds.meshes(args.split):
+        cloud = bench_clouds.noisy(clean, fi, args.noise)
         for method in args.methods:
             pts = bench.run_method(method, cloud, 15_000, 0, mesh=False, threads=1)[0]
             d2 = point_to_surface_distances(pts, v, f) ** 2
