@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 # boundary loops of at most this many edges are closed (Co3Ne's own repair closes the holes
-# under 500 edges that it can; these are the ones at the edges the repair dropped faces at)
+# under 500 edges that it can; the small ones it leaves lie beside the crowded edges)
 HOLE_EDGES = 24
 
 
