@@ -172,8 +172,9 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         "--manifold",
         choices=MANIFOLD,
         default="on",
-        help="the mesh's manifold repair: no edge with more than two faces (the extra faces "
-        "at an edge dropped), the small holes that leaves closed (default: on)",
+        help="the mesh's manifold repair: no edge with more than two faces (where two sheets "
+        "cross, each gets its own copy of the shared vertices), small holes closed; the "
+        "points do not move (default: on)",
     )
     if project:
         parser.add_argument(

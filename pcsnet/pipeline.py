@@ -164,9 +164,9 @@ class SimplifyParams:
     # density gives (pcsnet.rim), on noisy input only: "on", or "off" (the default; figures
     # in docs/results.md)
     rim_pull: str = "off"
-    # the mesh's manifold repair (pcsnet.manifold): "on" (the default: every edge of the mesh
-    # has at most two faces, the small holes that leaves closed), or "off" (the mesher's
-    # faces as they are)
+    # the mesh's manifold repair (pcsnet.manifold): "on" (the default: no edge of the mesh
+    # with more than two faces, the vertices where two sheets cross copied after the points,
+    # small holes closed), or "off" (the mesher's faces as they are)
     manifold: str = "on"
 
     def oversampling(self) -> float:

@@ -196,7 +196,8 @@ def simplify_form(
         Literal[MANIFOLD],
         Form(
             description="output=mesh: the manifold repair, no edge with more than two faces "
-            "and the small holes that leaves closed: on (the default), off"
+            "(the vertices where two sheets cross copied) and small holes closed: on (the "
+            "default), off"
         ),
     ] = "on",
 ) -> SimplifyRequest:
