@@ -152,10 +152,16 @@ def boundary_loops(faces: np.ndarray) -> list[list[int]]:
     runs (against the direction of the faces along it); a loop through a vertex twice is
     split there into simple loops."""
     f = np.asarray(faces, dtype=np.int64)
+    return _loops_and_edges(f, int(f.max()) + 1 if len(f) else 1)[0]
+
+
+def _loops_and_edges(f: np.ndarray, n: int) -> tuple[list[list[int]], np.ndarray]:
+    """:func:`boundary_loops` of ``f`` and its edges' keys ascending (vertex ids below
+    ``n``), which :func:`close_holes` checks its diagonals against."""
     if not len(f):
-        return []
+        return [], np.zeros(0, dtype=np.int64)
     edges, _ = _directed_edges(f)
-    key = _keys(edges, int(f.max()) + 1)
+    key = _keys(edges, n)
     uniq, counts = _counted(key)
     boundary = edges[counts[np.searchsorted(uniq, key)] == 1]
     following: dict[int, list[int]] = {}
@@ -183,7 +189,7 @@ def boundary_loops(faces: np.ndarray) -> list[list[int]]:
                     at[y] = len(stack)
                     stack.append(y)
             loops.append(stack)
-    return [loop for loop in loops if len(loop) >= 3]
+    return [loop for loop in loops if len(loop) >= 3], uniq
 
 
 def _min_angles(p: np.ndarray) -> np.ndarray:
@@ -207,12 +213,11 @@ def close_holes(
     the loop; a loop whose every ear would add an edge the mesh already has stays open.
     Returns the faces (the new ones after the old) and how many loops were closed."""
     f = np.asarray(faces, dtype=np.int64)
-    loops = [loop for loop in boundary_loops(f) if len(loop) <= hole_edges]
+    n = len(vertices)
+    loops, existing = _loops_and_edges(f, n)
+    loops = [loop for loop in loops if len(loop) <= hole_edges]
     if not loops:
         return f, 0
-    n = len(vertices)
-    edges, _ = _directed_edges(f)
-    existing = _counted(_keys(edges, n))[0]
     made: set[int] = set()  # the diagonals of the loops closed so far
     new: list[tuple[int, int, int]] = []
     closed = 0

@@ -427,10 +427,11 @@ def fit_at(
     return _join(parts)
 
 
-def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
-    """One block of :func:`fit_at`: the fits' arrays, reaches and spreads at ``at``. A
-    neighbour that is a centroid of ``weights`` points carries 1 / weights of the noise
-    variance."""
+def fit_weights(dist, idx, weights, extra) -> tuple:
+    """:func:`fit_at`'s neighbour weights ``(B, k)`` for the neighbourhoods ``dist, idx``:
+    exp(−d²/h²) with h the k-th distance, times ``weights[idx]`` (cell counts) and ``extra``
+    when given; and each neighbour's noise variance per unit σ² (1 / its count; None without
+    counts)."""
     h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
     w = np.exp(-(dist**2) / h2)
     noise = None
@@ -439,6 +440,14 @@ def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
         noise = 1.0 / weights[idx]
     if extra is not None:
         w = w * extra
+    return w, noise
+
+
+def _fit_rows(nb, dist, idx, weights, extra, at) -> tuple:
+    """One block of :func:`fit_at`: the fits' arrays, reaches and spreads at ``at``. A
+    neighbour that is a centroid of ``weights`` points carries 1 / weights of the noise
+    variance."""
+    w, noise = fit_weights(dist, idx, weights, extra)
     centroid, tangents, normal, coef, _, spread = _fit(nb, w, False, at, noise)
     return centroid, tangents, normal, coef, dist[:, -1], spread
 

@@ -39,13 +39,7 @@ def _robust_fit_near(surf, idx, dist, k, counts, anchor=None, band=0.0, at=None)
         return out
     idx, dist = idx[:, :k], dist[:, :k]
     nb = surf[idx]
-    h2 = np.maximum(dist[:, -1:] ** 2, 1e-24)
-    w0 = np.exp(-(dist**2) / h2)
-    noise = None
-    if counts is not None:
-        w0 = w0 * counts[idx]
-        noise = 1.0 / counts[idx]
-    w0 = w0 * pj._band_weights(nb, anchor, slice(None), band)
+    w0, noise = pj.fit_weights(dist, idx, counts, pj._band_weights(nb, anchor, slice(None), band))
     centroid, tangents, normal, coef = out[0], out[1], out[2], out[3]
     cut = STATE["c"] * sigma
     for _ in range(STATE["iterations"]):
