@@ -476,6 +476,7 @@ def cmd_batch(args) -> int:
         wedge=args.wedge,
         rim_pull=args.rim_pull,
         manifold=args.manifold,
+        smooth_input=args.smooth_input,
         seed=args.seed,
         threads=1,  # one core per task: Ray runs one task per core
     )

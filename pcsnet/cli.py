@@ -229,6 +229,7 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         wedge=args.wedge,
         rim_pull=args.rim_pull,
         manifold=args.manifold,
+        smooth_input=args.smooth_input,
         project=args.project,
         mesh=mesh_out is not None,
         mesher=args.mesher,

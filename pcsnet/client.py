@@ -5,6 +5,7 @@
                   [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
                   [--fit-average auto|on|off] [--data-filter auto|on|off]
                   [--wedge on|off] [--rim-pull on|off] [--manifold on|off]
+                  [--smooth-input on|off]
                   [--concurrency C] [--force]
 
 INPUT may be files, directories (their point-cloud files) and glob patterns. Each file is
@@ -93,6 +94,7 @@ class Options:
     wedge: str = "off"
     rim_pull: str = "off"
     manifold: str = "on"
+    smooth_input: str = "off"
 
     @property
     def format(self) -> str:
@@ -132,6 +134,8 @@ class Options:
             data["rim_pull"] = self.rim_pull
         if self.manifold != "on":
             data["manifold"] = self.manifold
+        if self.smooth_input != "off":
+            data["smooth_input"] = self.smooth_input
         return data
 
     def key(self) -> dict[str, Any]:
@@ -551,6 +555,7 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         wedge=options.wedge,
         rim_pull=options.rim_pull,
         manifold=options.manifold,
+        smooth_input=options.smooth_input,
     )
     try:
         cloud = read_points(task.source)
@@ -717,6 +722,7 @@ def main(argv: list[str] | None = None) -> int:
         wedge=args.wedge,
         rim_pull=args.rim_pull,
         manifold=args.manifold,
+        smooth_input=args.smooth_input,
     )
     files, problems = expand_inputs(args.inputs)
     try:

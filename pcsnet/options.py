@@ -30,6 +30,9 @@ WEDGE = ("off", "on")
 RIM_PULL = ("off", "on")
 # the mesh's manifold repair (pcsnet.manifold): on (the default), off
 MANIFOLD = ("on", "off")
+# the projection's fits made to the input after jet smoothing (pcsnet.project.smooth_points),
+# on noisy input: off (the default), on
+SMOOTH_INPUT = ("off", "on")
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -115,8 +118,8 @@ def add_saliency_argument(parser) -> None:
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
     ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``,
-    ``--rim-pull``, ``--manifold`` and, with ``project``, ``--project``; the defaults are the
-    pipeline's (pcsnet.pipeline.SimplifyParams)."""
+    ``--rim-pull``, ``--manifold``, ``--smooth-input`` and, with ``project``, ``--project``;
+    the defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
     import argparse
 
     parser.add_argument(
@@ -175,6 +178,15 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         help="the mesh's manifold repair: no edge with more than two faces (where two sheets "
         "cross, each gets its own copy of the shared vertices), small holes closed; the "
         "points do not move (default: on)",
+    )
+    parser.add_argument(
+        "--smooth-input",
+        choices=SMOOTH_INPUT,
+        default="off",
+        help="on noisy input, the projection fits the input after jet smoothing (every "
+        "input point moved onto a quadratic fit of its 48 nearest): nearer the surface, "
+        "most on thin walls and at high noise, for about twice the run time "
+        "(default: off)",
     )
     if project:
         parser.add_argument(

@@ -35,6 +35,7 @@ from pcsnet.options import (
     REFINE,
     RIM_PULL,
     SALIENCY_SOURCES,
+    SMOOTH_INPUT,
     TRIMS,
     WEDGE,
     choices,
@@ -168,6 +169,11 @@ class SimplifyParams:
     # with more than two faces, the vertices where two sheets cross copied after the points,
     # small holes closed), or "off" (the mesher's faces as they are)
     manifold: str = "on"
+    # on noisy input (pcsnet.project.noisy), the projection's fits made to the input after jet
+    # smoothing (pcsnet.project.smooth_points), with the support the raw input's noise asks
+    # for: "on", or "off" (the default: on the val meshes p2f -4% to -7% at 0.5-2% and D_c
+    # -7% at 2%, but D_h +2-5% and about twice the run time; experiments/results-history.md)
+    smooth_input: str = "off"
 
     def oversampling(self) -> float:
         """The oversampling factor in effect: ``oversample``, or the mode's default."""
@@ -226,6 +232,10 @@ class SimplifyParams:
             raise ParameterError(f"rim_pull must be {choices(RIM_PULL)}, got {self.rim_pull!r}")
         if self.manifold not in MANIFOLD:
             raise ParameterError(f"manifold must be {choices(MANIFOLD)}, got {self.manifold!r}")
+        if self.smooth_input not in SMOOTH_INPUT:
+            raise ParameterError(
+                f"smooth_input must be {choices(SMOOTH_INPUT)}, got {self.smooth_input!r}"
+            )
         if self.refine not in REFINE:
             raise ParameterError(f"refine must be {choices(REFINE)}, got {self.refine!r}")
         if self.trim not in TRIMS:
@@ -378,14 +388,36 @@ def _project(
     points, the :class:`pcsnet.project.Fits` they landed on (None when none) and the
     stage's record (its parameters under ``meta["project"]``). The fit averaging
     (``params.fit_average``) is part of this stage; its record is ``info["fit_average"]``:
-    the neighbours averaged and the median shift, or None when it did not run. ``noise``
-    and ``trees``: the input's noise estimate and search tree when the merge made them."""
-    from pcsnet.project import fit_average, project_auto
+    the neighbours averaged and the median shift, or None when it did not run. With
+    ``params.smooth_input`` "on" and noisy input the fits are made to the jet-smoothed input
+    (:func:`pcsnet.project.smooth_points`) with the support the raw input's noise gives;
+    ``info["smooth_input"]``: its neighbours, or None when it did not run. ``noise`` and
+    ``trees``: the input's noise estimate and search tree when the merge made them."""
+    from pcsnet.project import (
+        SMOOTH_K,
+        estimate_noise,
+        fit_average,
+        noisy,
+        project_auto,
+        smooth_points,
+        surface_tree,
+    )
 
     t = time.perf_counter()
+    surface, smoothed = unit, None
+    if params.smooth_input == "on" and len(unit):
+        trees = trees or [surface_tree(unit)]
+        if noise is None:
+            noise = estimate_noise(unit, seed=params.seed, tree=trees[0])
+        if noisy(noise):
+            # the raw input's tree serves the smoothing and is then freed; the projection
+            # builds one of the smoothed points
+            surface = smooth_points(unit, tree=trees.pop())
+            smoothed = {"k": SMOOTH_K}
     out, info, fits = project_auto(
-        out, unit, seed=params.seed, with_fits=True, noise=noise, trees=trees or None
+        out, surface, seed=params.seed, with_fits=True, noise=noise, trees=trees or None
     )
+    info["smooth_input"] = smoothed
     out, info["fit_average"] = fit_average(out, fits, info, params.fit_average)
     return out, fits, StageRecord("project", time.perf_counter() - t, {"project": info})
 

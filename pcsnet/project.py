@@ -72,6 +72,10 @@ AVERAGE_K = 12
 AVERAGE_COS = 0.9
 AVERAGE_GATE = 3.0  # a neighbour's fit farther than this many predicted deviations does not count
 _CHUNK = 4096  # points per neighbour search
+# the input smoothing (smooth_points): neighbours per fit, as CGAL's jet_smooth_point_set
+# takes by default, and input points per block of fits (their arrays stay near 40 MB)
+SMOOTH_K = 48
+_SMOOTH_BLOCK = 1 << 18
 _BLOCK = 256  # neighbourhoods per fit: a (block, 6, k) array stays in cache
 
 
@@ -495,6 +499,32 @@ def _band_weights(nb: np.ndarray, anchor: Fits, rows: slice, band: float) -> np.
     along2 = np.maximum((rel * rel).sum(axis=2) - off * off, 0.0)
     b = band + 0.5 * kappa[:, None] * along2
     return np.exp(-((off / np.maximum(b, 1e-12)) ** 2))
+
+
+def smooth_points(
+    points: np.ndarray, k: int = SMOOTH_K, workers: int = -1, tree: Grid | None = None
+) -> np.ndarray:
+    """Copy ``(N, 3) float64`` of ``points : (N, 3)`` with each point moved onto the
+    quadratic fit of its ``k`` nearest points (itself included; :func:`fit_at`, Gaussian
+    weights), as jet smoothing moves it; every fit is made to the unmoved points. The fits
+    are made ``_SMOOTH_BLOCK`` points at a time so that their arrays stay small. ``tree``: a
+    search of ``points`` (:func:`surface_tree`) when one is at hand.
+
+    Why (the pipeline's ``smooth_input``): on noisy input the projection's fits to the
+    smoothed points, with the support the raw input's noise asks for, lie nearer the surface
+    than its fits to the raw points, most on thin walls, where each input point's own fit
+    leans towards its own face while a fit centred between the faces does not."""
+    pts = as_points(points).astype(np.float64)
+    k = min(int(k), len(pts))
+    if k < 6:  # a quadratic needs six points
+        return pts.copy()
+    tree = surface_tree(pts, k) if tree is None else tree
+    out = np.empty_like(pts)
+    for lo in range(0, len(pts), _SMOOTH_BLOCK):
+        block = pts[lo : lo + _SMOOTH_BLOCK]
+        fits = fit_at(block, pts, k, workers, tree=tree, spread=False)
+        out[lo : lo + len(block)] = fits.apply(block)
+    return out
 
 
 def project(

@@ -35,6 +35,7 @@ from pcsnet.options import (
     PROJECT,
     RIM_PULL,
     SALIENCY_SOURCES,
+    SMOOTH_INPUT,
     WEDGE,
     choices,
 )
@@ -75,6 +76,7 @@ class SimplifyRequest:
     wedge: str = "off"
     rim_pull: str = "off"
     manifold: str = "on"
+    smooth_input: str = "off"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -121,6 +123,7 @@ class SimplifyRequest:
             wedge=self.wedge,
             rim_pull=self.rim_pull,
             manifold=self.manifold,
+            smooth_input=self.smooth_input,
         )
 
 
@@ -200,6 +203,15 @@ def simplify_form(
             "default), off"
         ),
     ] = "on",
+    smooth_input: Annotated[
+        Literal[SMOOTH_INPUT],
+        Form(
+            description="on noisy input, the projection fits the input after jet smoothing "
+            "(every input point moved onto a quadratic fit of its 48 nearest): nearer the "
+            "surface at high noise and on thin walls, about twice the run time: off (the "
+            "default), on"
+        ),
+    ] = "off",
 ) -> SimplifyRequest:
     """Form fields of POST /v1/simplify and /v1/jobs, checked together (422 otherwise)."""
     if (points is None) == (ratio is None):
@@ -230,6 +242,7 @@ def simplify_form(
         wedge=wedge,
         rim_pull=rim_pull,
         manifold=manifold,
+        smooth_input=smooth_input,
     )
 
 

@@ -318,3 +318,12 @@ def test_cli_rim_pull_reaches_the_pipeline(tmp_path):
     cloud = np.c_[rng.uniform(-1, 1, (8000, 2)), np.zeros(8000)]
     cloud += rng.normal(0.0, 0.02, cloud.shape)
     _cli_switch_reaches_the_pipeline(tmp_path, cloud, "rim-pull")
+
+
+def test_cli_smooth_input_reaches_the_pipeline(tmp_path):
+    """``--smooth-input on`` on a noisy sphere moves the projection's points."""
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(8000, 3))
+    cloud /= np.linalg.norm(cloud, axis=1, keepdims=True)
+    cloud += rng.normal(0.0, 0.02, cloud.shape)
+    _cli_switch_reaches_the_pipeline(tmp_path, cloud, "smooth-input")

@@ -404,7 +404,7 @@ def test_the_manifold_repair_is_sent_only_when_off():
         pc._parser().parse_args([*base, "--manifold", "auto"])
 
 
-@pytest.mark.parametrize("field", ["wedge", "rim_pull"])
+@pytest.mark.parametrize("field", ["wedge", "rim_pull", "smooth_input"])
 def test_an_off_by_default_stage_is_sent_only_when_on(field):
     assert field not in pc.Options(points=3).form()
     assert pc.Options(points=3, **{field: "on"}).form()[field] == "on"

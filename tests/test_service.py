@@ -216,6 +216,15 @@ def test_rim_pull_is_switchable_over_http(client, service_model):
     _switch_reaches_the_pipeline(client, service_model, sheet, "rim_pull")
 
 
+def test_smooth_input_is_switchable_over_http(client, service_model):
+    """``smooth_input=on`` reaches the pipeline: on a noisy sphere the points move."""
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(8000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    sphere += rng.normal(0.0, 0.02, sphere.shape)
+    _switch_reaches_the_pipeline(client, service_model, sphere, "smooth_input")
+
+
 def test_manifold_repair_is_switchable_over_http(client):
     """``manifold=off`` gives the mesher's faces as they are (edges with three faces on a
     thin plate), the default the library's repaired mesh."""
@@ -316,6 +325,7 @@ TRUNCATED_PLY = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n" +
         ("t.ply", None, {"points": "300", "data_filter": "always"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "wedge": "auto"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "rim_pull": "auto"}, 422, "bad_parameter"),
+        ("t.ply", None, {"points": "300", "smooth_input": "auto"}, 422, "bad_parameter"),
         ("t.ply", None, {"points": "300", "manifold": "auto"}, 422, "bad_parameter"),
     ],
 )
