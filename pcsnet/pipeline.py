@@ -171,7 +171,7 @@ class SimplifyParams:
     manifold: str = "on"
     # on noisy input (pcsnet.project.noisy), the projection's fits made to the input after jet
     # smoothing (pcsnet.project.smooth_points), with the support the raw input's noise asks
-    # for: "on", or "off" (the default: on the val meshes p2f -4% to -7% at 0.5-2% and D_c
+    # for: "on", or "off" (the default: on the val meshes p2f -3% to -8% at 0.5-2% and D_c
     # -7% at 2%, but D_h +2-5% and about twice the run time; experiments/results-history.md)
     smooth_input: str = "off"
 
