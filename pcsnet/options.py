@@ -184,8 +184,8 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         choices=SMOOTH_INPUT,
         default="off",
         help="on noisy input, the projection fits the input after jet smoothing (every "
-        "input point moved onto a quadratic fit of its 48 nearest): nearer the surface, "
-        "most on thin walls and at high noise, for about twice the run time "
+        "input point moved onto a quadratic fit of 48 nearest input points): nearer the "
+        "surface, most on thin walls and at high noise, for about a third more run time "
         "(default: off)",
     )
     if project:

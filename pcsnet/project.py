@@ -73,8 +73,10 @@ AVERAGE_COS = 0.9
 AVERAGE_GATE = 3.0  # a neighbour's fit farther than this many predicted deviations does not count
 _CHUNK = 4096  # points per neighbour search
 # the input smoothing (smooth_points): neighbours per fit, as CGAL's jet_smooth_point_set
-# takes by default, and input points per block of fits (their arrays stay near 40 MB)
+# takes by default; a fit made at every SMOOTH_EVERY-th input point; fits per block (their
+# arrays stay near 40 MB)
 SMOOTH_K = 48
+SMOOTH_EVERY = 4
 _SMOOTH_BLOCK = 1 << 18
 _BLOCK = 256  # neighbourhoods per fit: a (block, 6, k) array stays in cache
 
@@ -502,28 +504,45 @@ def _band_weights(nb: np.ndarray, anchor: Fits, rows: slice, band: float) -> np.
 
 
 def smooth_points(
-    points: np.ndarray, k: int = SMOOTH_K, workers: int = -1, tree: Grid | None = None
+    points: np.ndarray,
+    k: int = SMOOTH_K,
+    workers: int = -1,
+    tree: Grid | None = None,
+    every: int = SMOOTH_EVERY,
 ) -> np.ndarray:
-    """Copy ``(N, 3) float64`` of ``points : (N, 3)`` with each point moved onto the
-    quadratic fit of its ``k`` nearest points (itself included; :func:`fit_at`, Gaussian
-    weights), as jet smoothing moves it; every fit is made to the unmoved points. The fits
-    are made ``_SMOOTH_BLOCK`` points at a time so that their arrays stay small. ``tree``: a
-    search of ``points`` (:func:`surface_tree`) when one is at hand.
+    """Copy ``(N, 3) float64`` of ``points : (N, 3)`` moved onto local quadratic fits, as
+    jet smoothing moves them: fits of the ``k`` nearest points (:func:`fit_at`, Gaussian
+    weights) are made at every ``every``-th point, and each point moves onto the fit made at
+    the fitted point nearest it (its own when it is one; ``every = 1``: every point onto its
+    own). The fits are made to the unmoved points, ``_SMOOTH_BLOCK`` of them at a time so
+    that their arrays stay small. ``tree``: a search of ``points`` (:func:`surface_tree`)
+    when one is at hand.
 
     Why (the pipeline's ``smooth_input``): on noisy input the projection's fits to the
     smoothed points, with the support the raw input's noise asks for, lie nearer the surface
-    than its fits to the raw points, most on thin walls, where each input point's own fit
-    leans towards its own face while a fit centred between the faces does not."""
+    than its fits to the raw points, most on thin walls, where each input point's fit leans
+    towards its own face while a fit centred between the faces does not. Neighbouring fits
+    differ little, so a fit per ``every`` points (4: a quarter of the cost) does about as
+    well as one per point (val meshes: experiments/results-history.md)."""
     pts = as_points(points).astype(np.float64)
     k = min(int(k), len(pts))
     if k < 6:  # a quadratic needs six points
         return pts.copy()
     tree = surface_tree(pts, k) if tree is None else tree
+    at = np.arange(0, len(pts), max(1, int(every)))
+    if len(at) == len(pts):
+        near = np.arange(len(pts))
+    else:
+        near = Grid(pts[at]).query(pts, k=1, workers=workers)[1].astype(np.int64, copy=False)
+    # the points grouped by the block of fits they take theirs from
+    order = np.argsort(near, kind="stable")
+    starts = np.arange(0, len(at), _SMOOTH_BLOCK)
+    bounds = np.searchsorted(near[order], np.r_[starts, len(at)])
     out = np.empty_like(pts)
-    for lo in range(0, len(pts), _SMOOTH_BLOCK):
-        block = pts[lo : lo + _SMOOTH_BLOCK]
-        fits = fit_at(block, pts, k, workers, tree=tree, spread=False)
-        out[lo : lo + len(block)] = fits.apply(block)
+    for i, lo in enumerate(starts):
+        fits = fit_at(pts[at[lo : lo + _SMOOTH_BLOCK]], pts, k, workers, tree=tree, spread=False)
+        who = order[bounds[i] : bounds[i + 1]]
+        out[who] = fits.rows(near[who] - lo).apply(pts[who])
     return out
 
 

@@ -207,9 +207,9 @@ def simplify_form(
         Literal[SMOOTH_INPUT],
         Form(
             description="on noisy input, the projection fits the input after jet smoothing "
-            "(every input point moved onto a quadratic fit of its 48 nearest): nearer the "
-            "surface at high noise and on thin walls, about twice the run time: off (the "
-            "default), on"
+            "(every input point moved onto a quadratic fit of 48 nearest input points): nearer "
+            "the surface at high noise and on thin walls, about a third more run time: off "
+            "(the default), on"
         ),
     ] = "off",
 ) -> SimplifyRequest:

@@ -33,8 +33,20 @@ def test_smoothing_brings_noisy_points_nearer_the_surface():
 def test_smoothing_in_blocks_gives_the_same_points(monkeypatch):
     pts = noisy_sphere(3_000, 0.02, seed=1)
     whole = project.smooth_points(pts, k=24)
-    monkeypatch.setattr(project, "_SMOOTH_BLOCK", 700)
+    monkeypatch.setattr(project, "_SMOOTH_BLOCK", 200)  # 750 fits: four blocks
     np.testing.assert_array_equal(project.smooth_points(pts, k=24), whole)
+
+
+def test_each_point_takes_the_fit_of_its_nearest_fitted_point():
+    pts = noisy_sphere(3_000, 0.02, seed=2)
+    own = project.fit_at(pts, pts, 24, spread=False).apply(pts)
+    np.testing.assert_allclose(project.smooth_points(pts, k=24, every=1), own, atol=1e-12)
+    fitted = np.arange(0, len(pts), 4)
+    out = project.smooth_points(pts, k=24, every=4)
+    # a fitted point moves onto its own fit
+    np.testing.assert_allclose(out[fitted], own[fitted], atol=1e-12)
+    # the others onto a neighbour's: as near the surface, within a small share of the noise
+    assert abs(off_sphere(out).mean() - off_sphere(own).mean()) < 0.1 * 0.02
 
 
 def test_too_few_points_are_left_where_they_are():
