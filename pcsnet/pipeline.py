@@ -171,9 +171,9 @@ class SimplifyParams:
     manifold: str = "on"
     # on noisy input (pcsnet.project.noisy), the projection's fits made to the input after jet
     # smoothing (pcsnet.project.smooth_points), with the support the raw input's noise asks
-    # for: "on", or "off" (the default until adaptive mode, the tiled path and the 10M run
-    # are measured with it; on the val meshes p2f -4% to -5% at 0.5-2%, D_c -6% at 2% but
-    # +2% at 0.5%, for about a third more run time; experiments/results-history.md)
+    # for: "on", or "off" (the default: on the val meshes p2f -4% to -5% at 0.5-2%, D_c -6%
+    # at 2% but +2% at 0.5%, for a third more time at 150K and half as much again at 10M,
+    # past the 10M target; docs/results.md, experiments/results-history.md)
     smooth_input: str = "off"
 
     def oversampling(self) -> float:
