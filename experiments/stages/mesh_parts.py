@@ -60,9 +60,8 @@ def variant_mesh(pts: np.ndarray, variant: str) -> tuple[np.ndarray, np.ndarray]
         r = mesher.reconstruct(pts)
         return r.vertices, r.faces
     if variant.startswith("nb="):
-        v, f = raw_co3ne(pts, int(variant[3:]), 500)
-        v, f, _ = make_manifold(v, f)
-        return v, f
+        r = mesher.reconstruct(pts, nb_neighbors=int(variant[3:]))
+        return r.vertices, r.faces
     if variant == "ear500":
         v, f = raw_co3ne(pts, mesher.CO3NE_NB_NEIGHBORS, 0)
         v, f, _ = make_manifold(v, f, hole_edges=500)
