@@ -74,6 +74,46 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork)
 
 
+def _spread_bits(c: np.ndarray) -> np.ndarray:
+    """The low 21 bits of each of ``c : (N,) int64`` spread to every third bit (a Morton
+    code's share of one axis)."""
+    x = c.astype(np.uint64) & np.uint64(0x1FFFFF)
+    for shift, mask in (
+        (32, 0x1F00000000FFFF),
+        (16, 0x1F0000FF0000FF),
+        (8, 0x100F00F00F00F00F),
+        (4, 0x10C30C30C30C30C3),
+        (2, 0x1249249249249249),
+    ):
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def spatial_order(points: np.ndarray, cell: float = 0.0) -> np.ndarray:
+    """A permutation ``(N,) int64`` of ``points : (N, 3)`` along a Z-order (Morton) curve
+    over cells of edge ``cell`` (0: about :data:`CELL_POINTS` points per cell of a surface
+    in the points' box), ties in row order. Queries made in this order visit the same cells
+    one after another: a search of random-order points answers them 1.5 to 2 times as fast
+    (150K and 1M points, k = 1 and 48)."""
+    pts = as_points(points)
+    if len(pts) < 2:
+        return np.arange(len(pts), dtype=np.int64)
+    lo, hi = column_min(pts), column_max(pts)
+    with np.errstate(over="ignore", invalid="ignore"):
+        diag = float(np.linalg.norm(hi - lo))
+    if not (diag > 0 and math.isfinite(diag)):  # one place, or coordinates past float range
+        return np.arange(len(pts), dtype=np.int64)
+    if not cell > 0:
+        cell = diag * math.sqrt(CELL_POINTS / len(pts))
+    # 21 bits per axis: coarser cells where the box spans more than 2^21 of them
+    cell = max(float(cell), float(np.max(hi - lo)) / float((1 << 21) - 1))
+    code = np.zeros(len(pts), dtype=np.uint64)
+    for axis in range(3):
+        c = np.floor((pts[:, axis] - lo[axis]) / cell).astype(np.int64)
+        code |= _spread_bits(c) << np.uint64(axis)
+    return np.argsort(code, kind="stable").astype(np.int64, copy=False)
+
+
 def cell_points_for(k: int) -> float:
     """Points per cell for a :class:`Grid` queried with ``k`` neighbours (0: not known, the
     default :data:`CELL_POINTS`)."""

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcsnet.native import fits_module
-from pcsnet.neighbours import Grid, cell_points_for
+from pcsnet.neighbours import Grid, cell_points_for, spatial_order
 from pcsnet.sampling import as_points, column_max, column_min, search_tree
 
 GUARD_K = 24  # least support of the small fit the large one is blended with (project_auto)
@@ -528,21 +528,27 @@ def smooth_points(
     k = min(int(k), len(pts))
     if k < 6:  # a quadratic needs six points
         return pts.copy()
-    tree = surface_tree(pts, k) if tree is None else tree
+    # the points in Z order, and everything below on them in that order: the fitted ones
+    # are every ``every``-th along the curve (spread evenly over the surface), and the
+    # searches and fits, made in that order, read one cell after another (150K points in
+    # input order: 0.52 s with the search at hand, 0.27 s sorted, its own search included)
+    order = spatial_order(pts)
+    pts = pts[order]
+    tree = surface_tree(pts, k)
     at = np.arange(0, len(pts), max(1, int(every)))
     if len(at) == len(pts):
         near = np.arange(len(pts))
     else:
         near = Grid(pts[at]).query(pts, k=1, workers=workers)[1].astype(np.int64, copy=False)
     # the points grouped by the block of fits they take theirs from
-    order = np.argsort(near, kind="stable")
+    group = np.argsort(near, kind="stable")
     starts = np.arange(0, len(at), _SMOOTH_BLOCK)
-    bounds = np.searchsorted(near[order], np.r_[starts, len(at)])
+    bounds = np.searchsorted(near[group], np.r_[starts, len(at)])
     out = np.empty_like(pts)
     for i, lo in enumerate(starts):
         fits = fit_at(pts[at[lo : lo + _SMOOTH_BLOCK]], pts, k, workers, tree=tree, spread=False)
-        who = order[bounds[i] : bounds[i + 1]]
-        out[who] = fits.rows(near[who] - lo).apply(pts[who])
+        who = group[bounds[i] : bounds[i + 1]]
+        out[order[who]] = fits.rows(near[who] - lo).apply(pts[who])
     return out
 
 

@@ -178,3 +178,26 @@ def test_coincident_or_unbounded_points_fall_back_to_the_tree():
         d0, i0 = cKDTree(pts).query(q, k=2)
         d1, i1 = grid.query(q, k=2)
         assert np.array_equal(d1, d0) and np.array_equal(i1, i0)
+
+
+def test_the_spatial_order_is_a_permutation_that_keeps_neighbours_together():
+    pts = _sphere(20_000, seed=5, noise=0.01)
+    order = neighbours.spatial_order(pts)
+    assert order.dtype == np.int64
+    assert np.array_equal(np.sort(order), np.arange(len(pts)))
+    # consecutive points along the curve lie a few spacings apart (about 2 and 3 here:
+    # median and mean), those of the random input about a sphere's width (80)
+    step = np.linalg.norm(np.diff(pts[order], axis=0), axis=1)
+    spacing = cKDTree(pts).query(pts, k=2)[0][:, 1].mean()
+    assert np.median(step) < 3.0 * spacing
+    assert step.mean() < 5.0 * spacing
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).mean() > 40.0 * spacing
+    # the same points give the same order; a coarser cell gives another
+    assert np.array_equal(neighbours.spatial_order(pts.copy()), order)
+    assert not np.array_equal(neighbours.spatial_order(pts, cell=0.5), order)
+
+
+def test_the_spatial_order_of_degenerate_points_is_the_row_order():
+    wide = np.array([[0.0, 0.0, 0.0], [1e308, 0.0, 0.0], [-1e308, 0.0, 0.0]])
+    for pts in (np.zeros((0, 3)), np.ones((1, 3)), np.ones((7, 3)), wide):
+        assert np.array_equal(neighbours.spatial_order(pts), np.arange(len(pts)))

@@ -6,6 +6,7 @@ import pytest
 
 import pcsnet.project as project
 from pcsnet.errors import ParameterError
+from pcsnet.neighbours import spatial_order
 from pcsnet.pipeline import SimplifyParams, simplify
 
 
@@ -41,7 +42,8 @@ def test_each_point_takes_the_fit_of_its_nearest_fitted_point():
     pts = noisy_sphere(3_000, 0.02, seed=2)
     own = project.fit_at(pts, pts, 24, spread=False).apply(pts)
     np.testing.assert_allclose(project.smooth_points(pts, k=24, every=1), own, atol=1e-12)
-    fitted = np.arange(0, len(pts), 4)
+    # the fitted points: every fourth along the Z-order curve
+    fitted = spatial_order(pts)[::4]
     out = project.smooth_points(pts, k=24, every=4)
     # a fitted point moves onto its own fit
     np.testing.assert_allclose(out[fitted], own[fitted], atol=1e-12)
