@@ -8,7 +8,9 @@ frame of those points: a jet of degree 2, as in CGAL's ``jet_smooth_point_set``)
 the point onto the fit along the fit's normal, keeping its tangential place, so the spacing
 the simplifier made stays. The support grows with the input's noise: with ``k`` chosen by
 :func:`support_size` from :func:`estimate_noise`, a clean input is fitted over few points
-(no smoothing of detail), a noisy one over many (the noise averages out). Where the large
+(no smoothing of detail), a noisy one over many (the noise averages out); a cloud denser
+than the ones the law was fitted on is measured on a subsample of their size and its
+support grows with its density (:func:`support_at_density`). Where the large
 support is biased (tight curvature, thin parts, creases), :func:`project_auto` blends
 towards a fit over a quarter of it, by how far the two disagree beyond what their
 predicted noise explains. Where that support has reached its cap before the noise averaged
@@ -60,6 +62,20 @@ _RATIO = (0.10, 0.20, 0.25, 0.30, 0.34, 0.36, 0.38, 0.40, 0.41)
 _TRUE_OVER_ESTIMATE = (0.93, 1.0, 1.12, 1.25, 1.5, 1.75, 2.15, 2.8, 3.5)
 SUPPORT_LEAST = 12  # the support support_size gives a clean surface sampled finely
 SUPPORT_MOST = 384  # the largest support support_size gives
+# the cloud size the support law, its cap and the noise calibration were fitted at (the
+# bench's clouds: 150K points on each val mesh in its unit sphere). The noise of a larger
+# cloud is measured on a random subsample of this many points, where the calibration holds
+# (at 1M points and σ = 2% the 32-point fits' radius is about half σ, and σ comes out up to
+# 20% low on the val meshes), and its support (support_at_density) grows with the density
+# over the subsample's
+REFERENCE_POINTS = 150_000
+# the support over the law's, against the density over the reference: d ** DENSITY_POWER
+# (val meshes at 1M points: 0.5 lowers p2f at 1% and 2%, 0.75 gains more at 2% but loses at
+# 1%); and at least the points within SUPPORT_SIGMAS calibrated σ, so that the fits' plane is
+# set by the surface rather than by the noise (at 150K points it stays below the cap up to
+# σ = 2%)
+DENSITY_POWER = 0.5
+SUPPORT_SIGMAS = 3.0
 # the queries the input's shared search (surface_tree(points)) answers take 1 (the merge's
 # data filter), 33 (the noise estimate) and 12 to 64 neighbours (the anchor, small and raw
 # fits): cells sized for 32 answer each of them faster than the smallest cells (150K points:
@@ -90,6 +106,9 @@ class NoiseEstimate:
     radius: float  # median distance to the farthest of the fit's neighbours
     fit_points: int  # neighbours per fit
     samples: int  # fits measured
+    # the cloud's points over those of the subsample measured (1: the cloud itself); spacing
+    # and radius are the subsample's
+    density: float = 1.0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -98,7 +117,12 @@ class NoiseEstimate:
     def from_record(cls, record: dict) -> NoiseEstimate:
         """The estimate held in a record that carries :meth:`as_dict`'s keys (the
         projection's, :func:`project_auto`)."""
-        return cls(**{f.name: record[f.name] for f in fields(cls)})
+        return cls(**{f.name: record[f.name] for f in fields(cls) if f.name in record})
+
+    def cloud_radius(self) -> float:
+        """The radius of a ``fit_points``-point fit in the cloud itself: ``radius`` over
+        √density (on a surface the points within a radius grow as its square)."""
+        return self.radius / math.sqrt(self.density) if self.density > 1 else self.radius
 
     def calibrated_sigma(self) -> float:
         """σ of the Gaussian noise this estimate comes from: ``sigma`` corrected by the
@@ -208,6 +232,7 @@ def estimate_noise(
     samples: int = 2000,
     seed: int = 0,
     tree: Grid | cKDTree | None = None,
+    reference: int | None = None,
 ) -> NoiseEstimate:
     """Noise level of ``points : (N, 3)``: the robust spread (1.4826 × median absolute
     value) of the residuals of unweighted quadratic fits to the ``k`` nearest neighbours of
@@ -217,13 +242,21 @@ def estimate_noise(
     is well below the fits' radius, and falls short of it as σ nears that radius (the fit
     absorbs part of the noise): :meth:`NoiseEstimate.calibrated_sigma` corrects for that. In
     the points' units. ``tree``: a search of ``points`` (:func:`surface_tree`) when one is at
-    hand."""
+    hand. A cloud of more than ``reference`` points (None: :data:`REFERENCE_POINTS`; 0: no
+    limit) is measured on a random subsample of that many (:attr:`NoiseEstimate.density`:
+    how much denser the cloud is)."""
     pts = as_points(points)
     n = len(pts)
     k = min(k, n - 1)
     if k < 8:
         return NoiseEstimate(sigma=0.0, spacing=0.0, radius=0.0, fit_points=k, samples=0)
     rng = np.random.default_rng(seed)
+    density = 1.0
+    reference = REFERENCE_POINTS if reference is None else int(reference)
+    if reference and n > reference:
+        # a denser cloud is measured on a random subsample of the reference's size
+        pts = pts[np.sort(rng.choice(n, size=reference, replace=False))]
+        density, n, tree = len(points) / reference, reference, None
     at = pts[rng.choice(n, size=min(samples, n), replace=False)]
     tree = surface_tree(pts) if tree is None else tree
     dist, idx = tree.query(at, k=k + 1, workers=-1)
@@ -234,7 +267,7 @@ def estimate_noise(
     # the median absolute residual, not the rms: the fits that straddle a crease or a thin
     # part have residuals far above the noise, and a few of them would set an rms
     sigma = float(1.4826 * np.median(np.abs(residual)) * math.sqrt(k / (k - 6)))
-    return NoiseEstimate(sigma=sigma, spacing=spacing, radius=radius, fit_points=k, samples=len(at))
+    return NoiseEstimate(sigma, spacing, radius, fit_points=k, samples=len(at), density=density)
 
 
 def surface_tree(points: np.ndarray, k: int = 0) -> Grid:
@@ -600,6 +633,29 @@ def support_size(noise: NoiseEstimate, least: int = SUPPORT_LEAST, most: int = S
     return int(min(most, max(least, round(least + 1500.0 * max(0.0, ratio - 0.05)))))
 
 
+def support_at_density(noise: NoiseEstimate) -> int:
+    """Input points per fit for the cloud ``noise`` describes: :func:`support_size` at the
+    density measured; on a cloud denser than that (``noise.density`` d > 1) that is noisy,
+    the law's excess over :data:`SUPPORT_LEAST` times d ** :data:`DENSITY_POWER`, and at
+    least the cloud's points within :data:`SUPPORT_SIGMAS` calibrated σ of a point.
+
+    Why: the law and its cap were fitted on clouds of :data:`REFERENCE_POINTS` points. On a
+    denser cloud the same count covers a smaller part of the surface: at 1M points and σ =
+    2% the 384 points of the cap lie within about 2σ, where the noise, not the surface, sets
+    a fit's plane (val meshes, 1M → 100K: p2f 7.1e-3 with the cap, 3.2e-3 with this). The
+    law's support grows linearly in σ / r, that is as the square root of the density, so
+    the excess times √d carries it on to the cloud's own density, with its cap √d times as
+    large (experiments/results-history.md)."""
+    k = support_size(noise)
+    if noise.density <= 1 or k <= SUPPORT_LEAST or noise.radius <= 0:
+        return k
+    grown = SUPPORT_LEAST + (k - SUPPORT_LEAST) * noise.density**DENSITY_POWER
+    # points within a radius ρ: fit_points · (ρ / r)² in the subsample, d times as many here
+    reach = SUPPORT_SIGMAS * noise.calibrated_sigma() / noise.radius
+    within = noise.fit_points * noise.density * reach**2
+    return int(round(max(grown, within)))
+
+
 def fit_support(
     points: np.ndarray,
     surface: np.ndarray,
@@ -693,9 +749,10 @@ def project_auto(
         trees = [surface_tree(surf)] if len(surf) else []
     if noise is None:
         noise = estimate_noise(surf, seed=seed, tree=trees[0] if trees else None)
-    k = support_size(noise)
+    k = support_at_density(noise)
     guard_k = max(GUARD_K, k // GUARD_DIVISOR)
-    meta = {**noise.as_dict(), "k": k, "guard_k": guard_k, "blend": 0.0, "blend_scale": 1.0}
+    meta = {**noise.as_dict(), "k": k, "k_law": support_size(noise), "guard_k": guard_k}
+    meta.update(blend=0.0, blend_scale=1.0)
     meta.update(passes=1, median_shift=0.0)
     if min(k, len(surf)) < 6 or len(pts) == 0:  # a quadratic needs six points: nothing moves
         return (pts, meta, None) if with_fits else (pts, meta)
@@ -734,28 +791,29 @@ def _project_once(pts, surf, noise, k, guard_k, workers, blend, second=False, tr
     emptied here so that the tree is freed."""
     tree = trees.pop() if trees else surface_tree(surf)
     anchor = small = None
-    raw_small = not _on_centroids(guard_k, noise.radius)
+    radius = noise.cloud_radius()  # the cells of fits to centroids are sized from it
+    raw_small = not _on_centroids(guard_k, radius)
     if k > guard_k and ANCHOR_K < guard_k <= len(surf) and raw_small:
         # both small fits are to raw points: one search serves them
         small, anchor = fit_at(pts, surf, guard_k, workers, tree=tree, inner=ANCHOR_K)
     elif k > ANCHOR_K:
         anchor = fit_at(pts, surf, min(ANCHOR_K, len(surf)), workers, tree=tree, spread=False)
     sigma = noise.calibrated_sigma()
-    aggregated = _on_centroids(k, noise.radius)
+    aggregated = _on_centroids(k, radius)
     if not aggregated:
-        fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma, tree)
+        fits = fit_support(pts, surf, k, radius, workers, anchor, BAND * sigma, tree)
     needs_small = blend and k > guard_k and len(pts) > 1
     if needs_small and small is None and raw_small:
-        small = fit_support(pts, surf, guard_k, noise.radius, workers, tree=tree)
+        small = fit_support(pts, surf, guard_k, radius, workers, tree=tree)
     del tree
     if aggregated:
-        fits = fit_support(pts, surf, k, noise.radius, workers, anchor, BAND * sigma)
+        fits = fit_support(pts, surf, k, radius, workers, anchor, BAND * sigma)
     del anchor
     out = fits.apply(pts)
     if not needs_small:
         return out, fits, 0.0, 1.0, 1.0
     if small is None:
-        small = fit_support(pts, surf, guard_k, noise.radius, workers)
+        small = fit_support(pts, surf, guard_k, radius, workers)
     gap = ((small.apply(pts) - out) * fits.normal).sum(axis=1)
     added = np.maximum(small.spread**2 - fits.spread**2, 1e-30) * sigma**2
     asked = max(1.0, float(np.median(gap**2 / added)) / BLEND_RATIO)

@@ -78,6 +78,61 @@ def test_noise_estimate_tracks_sigma():
     assert est0.spacing > 0 and est0.radius > est0.spacing
 
 
+def test_a_dense_cloud_s_noise_is_measured_on_a_subsample(monkeypatch):
+    # 120K points, measured on a 15K subsample: σ as on the cloud itself, a fit's radius
+    # about √8 times as large, and the estimate says how much denser the cloud is
+    rng = np.random.default_rng(21)
+    cloud = _sphere(120_000, 20) + rng.normal(0, 0.02, (120_000, 3))
+    whole = pj.estimate_noise(cloud, seed=0, reference=0)
+    sub = pj.estimate_noise(cloud, seed=0, reference=15_000)
+    assert whole.density == 1.0 and sub.density == 8.0
+    assert 0.9 * 0.02 < sub.calibrated_sigma() < 1.1 * 0.02
+    assert 2.4 < sub.radius / whole.radius < 3.2
+    assert sub.cloud_radius() == pytest.approx(sub.radius / np.sqrt(8.0))
+    assert whole.cloud_radius() == whole.radius
+    # the default reference is REFERENCE_POINTS, read when called; clouds up to it are
+    # measured whole, as before
+    monkeypatch.setattr(pj, "REFERENCE_POINTS", 15_000)
+    assert pj.estimate_noise(cloud, seed=0) == sub
+    assert pj.estimate_noise(cloud[:15_000], seed=0).density == 1.0
+    # an old record without the density reads as the cloud itself
+    record = {k: v for k, v in sub.as_dict().items() if k != "density"}
+    assert pj.NoiseEstimate.from_record(record).density == 1.0
+
+
+def test_the_support_grows_with_the_density_over_the_reference():
+    def estimate(sigma, radius, density):
+        return pj.NoiseEstimate(sigma, 0.0, radius, fit_points=32, samples=2000, density=density)
+
+    clean, noisy = estimate(0.0001, 0.01, 8.0), estimate(0.003, 0.01, 1.0)
+    assert pj.support_at_density(clean) == pj.SUPPORT_LEAST  # clean input: the least
+    assert pj.support_at_density(noisy) == pj.support_size(noisy)  # at the reference: the law
+    law = pj.support_size(estimate(0.003, 0.01, 4.0))
+    grown = pj.SUPPORT_LEAST + (law - pj.SUPPORT_LEAST) * 4.0**pj.DENSITY_POWER
+    assert pj.support_at_density(estimate(0.003, 0.01, 4.0)) == round(grown)
+    # high noise: at least the points within SUPPORT_SIGMAS σ, above the grown law
+    high = estimate(0.0041, 0.01, 8.0)
+    sigma = high.calibrated_sigma()
+    within = 32 * 8.0 * (pj.SUPPORT_SIGMAS * sigma / 0.01) ** 2
+    assert pj.support_size(high) == pj.SUPPORT_MOST
+    assert pj.support_at_density(high) == round(within) > pj.SUPPORT_MOST * 8.0**pj.DENSITY_POWER
+
+
+def test_a_dense_noisy_cloud_is_projected_with_the_support_its_density_asks(monkeypatch):
+    # a cloud eight times as dense as the reference's: its support grows past the cap and
+    # its points land nearer the surface than with the cap's 384 (0.0030 against 0.0037)
+    rng = np.random.default_rng(23)
+    cloud = _sphere(120_000, 22) + rng.normal(0, 0.04, (120_000, 3))
+    q = cloud[:2000]
+    capped, meta0 = pj.project_auto(q, cloud, noise=pj.estimate_noise(cloud, reference=0))
+    monkeypatch.setattr(pj, "REFERENCE_POINTS", 15_000)
+    dense, meta1 = pj.project_auto(q, cloud)
+    assert meta0["k"] == pj.SUPPORT_MOST and meta0["density"] == 1.0
+    assert meta1["density"] == 8.0 and meta1["k"] > 2 * pj.SUPPORT_MOST
+    assert meta1["k_law"] == pj.support_size(pj.NoiseEstimate.from_record(meta1))
+    assert _radial(dense).mean() < 0.9 * _radial(capped).mean()
+
+
 def test_aggregate_keeps_the_sum():
     pts = _sphere(5000, 7)
     centres, counts = pj.aggregate(pts, 0.1)
