@@ -109,6 +109,9 @@ class NoiseEstimate:
     # the cloud's points over those of the subsample measured (1: the cloud itself); spacing
     # and radius are the subsample's
     density: float = 1.0
+    # with a subsample: support_size and the radius of the same estimate on the whole cloud
+    cloud_support: int = 0
+    whole_radius: float = 0.0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -120,8 +123,11 @@ class NoiseEstimate:
         return cls(**{f.name: record[f.name] for f in fields(cls) if f.name in record})
 
     def cloud_radius(self) -> float:
-        """The radius of a ``fit_points``-point fit in the cloud itself: ``radius`` over
-        √density (on a surface the points within a radius grow as its square)."""
+        """The radius of a ``fit_points``-point fit in the cloud itself: ``whole_radius``
+        where measured, else ``radius`` over √density (on a surface the points within a
+        radius grow as its square)."""
+        if self.whole_radius > 0:
+            return self.whole_radius
         return self.radius / math.sqrt(self.density) if self.density > 1 else self.radius
 
     def calibrated_sigma(self) -> float:
@@ -253,8 +259,12 @@ def estimate_noise(
     rng = np.random.default_rng(seed)
     density = 1.0
     reference = REFERENCE_POINTS if reference is None else int(reference)
+    cloud_support, whole_radius = 0, 0.0
     if reference and n > reference:
-        # a denser cloud is measured on a random subsample of the reference's size
+        # a denser cloud is measured on a random subsample of the reference's size, and on
+        # itself for the support the law gives at its own density and its fits' radius
+        whole = estimate_noise(pts, k, samples, seed, tree, reference=0)
+        cloud_support, whole_radius = support_size(whole), whole.radius
         pts = pts[np.sort(rng.choice(n, size=reference, replace=False))]
         density, n, tree = len(points) / reference, reference, None
     at = pts[rng.choice(n, size=min(samples, n), replace=False)]
@@ -267,7 +277,7 @@ def estimate_noise(
     # the median absolute residual, not the rms: the fits that straddle a crease or a thin
     # part have residuals far above the noise, and a few of them would set an rms
     sigma = float(1.4826 * np.median(np.abs(residual)) * math.sqrt(k / (k - 6)))
-    return NoiseEstimate(sigma, spacing, radius, fit_points=k, samples=len(at), density=density)
+    return NoiseEstimate(sigma, spacing, radius, k, len(at), density, cloud_support, whole_radius)
 
 
 def surface_tree(points: np.ndarray, k: int = 0) -> Grid:
@@ -617,9 +627,9 @@ def project(
 
 
 def noisy(noise: NoiseEstimate) -> bool:
-    """Whether a cloud of this noise is noisy: its support (:func:`support_size`) is above
-    the least, which a clean surface sampled finely gets."""
-    return support_size(noise) > SUPPORT_LEAST
+    """Whether a cloud of this noise is noisy: its support (:func:`support_at_density`) is
+    above the least, which a clean surface sampled finely gets."""
+    return support_at_density(noise) > SUPPORT_LEAST
 
 
 def support_size(noise: NoiseEstimate, least: int = SUPPORT_LEAST, most: int = SUPPORT_MOST) -> int:
@@ -636,8 +646,9 @@ def support_size(noise: NoiseEstimate, least: int = SUPPORT_LEAST, most: int = S
 def support_at_density(noise: NoiseEstimate) -> int:
     """Input points per fit for the cloud ``noise`` describes: :func:`support_size` at the
     density measured; on a cloud denser than that (``noise.density`` d > 1) that is noisy,
-    the law's excess over :data:`SUPPORT_LEAST` times d ** :data:`DENSITY_POWER`, and at
-    least the cloud's points within :data:`SUPPORT_SIGMAS` calibrated σ of a point.
+    the law's excess over :data:`SUPPORT_LEAST` times d ** :data:`DENSITY_POWER`, at least
+    the cloud's points within :data:`SUPPORT_SIGMAS` calibrated σ of a point, and at least
+    the support the law gives on the whole cloud (``noise.cloud_support``).
 
     Why: the law and its cap were fitted on clouds of :data:`REFERENCE_POINTS` points. On a
     denser cloud the same count covers a smaller part of the surface: at 1M points and σ =
@@ -645,15 +656,18 @@ def support_at_density(noise: NoiseEstimate) -> int:
     a fit's plane (val meshes, 1M → 100K: p2f 7.1e-3 with the cap, 3.2e-3 with this). The
     law's support grows linearly in σ / r, that is as the square root of the density, so
     the excess times √d carries it on to the cloud's own density, with its cap √d times as
-    large (experiments/results-history.md)."""
+    large. Where the law's offset makes that fall short of the law on the whole cloud (low
+    noise at many times the density: a 10M-point torus at σ = 0.15%, 192 points against
+    384, its points' mean distance to the torus 2.4e-4 against 1.6e-4), the whole cloud's
+    support holds (experiments/results-history.md)."""
     k = support_size(noise)
     if noise.density <= 1 or k <= SUPPORT_LEAST or noise.radius <= 0:
-        return k
+        return max(k, noise.cloud_support)
     grown = SUPPORT_LEAST + (k - SUPPORT_LEAST) * noise.density**DENSITY_POWER
     # points within a radius ρ: fit_points · (ρ / r)² in the subsample, d times as many here
     reach = SUPPORT_SIGMAS * noise.calibrated_sigma() / noise.radius
     within = noise.fit_points * noise.density * reach**2
-    return int(round(max(grown, within)))
+    return int(round(max(grown, within, noise.cloud_support)))
 
 
 def fit_support(

@@ -88,8 +88,13 @@ def test_a_dense_cloud_s_noise_is_measured_on_a_subsample(monkeypatch):
     assert whole.density == 1.0 and sub.density == 8.0
     assert 0.9 * 0.02 < sub.calibrated_sigma() < 1.1 * 0.02
     assert 2.4 < sub.radius / whole.radius < 3.2
-    assert sub.cloud_radius() == pytest.approx(sub.radius / np.sqrt(8.0))
     assert whole.cloud_radius() == whole.radius
+    # the law and the fits' radius on the whole cloud ride along; without the latter the
+    # cloud's radius is the subsample's over √density
+    assert sub.cloud_support == pj.support_size(whole) and whole.cloud_support == 0
+    assert sub.cloud_radius() == sub.whole_radius == whole.radius
+    bare = pj.NoiseEstimate(sub.sigma, sub.spacing, sub.radius, 32, 2000, density=8.0)
+    assert bare.cloud_radius() == pytest.approx(sub.radius / np.sqrt(8.0))
     # the default reference is REFERENCE_POINTS, read when called; clouds up to it are
     # measured whole, as before
     monkeypatch.setattr(pj, "REFERENCE_POINTS", 15_000)
@@ -116,6 +121,10 @@ def test_the_support_grows_with_the_density_over_the_reference():
     within = 32 * 8.0 * (pj.SUPPORT_SIGMAS * sigma / 0.01) ** 2
     assert pj.support_size(high) == pj.SUPPORT_MOST
     assert pj.support_at_density(high) == round(within) > pj.SUPPORT_MOST * 8.0**pj.DENSITY_POWER
+    # never below the law on the whole cloud (low noise at many times the density)
+    low = pj.NoiseEstimate(0.0006, 0.0, 0.01, 32, 2000, density=64.0, cloud_support=384)
+    assert pj.support_at_density(low) == 384 > pj.support_at_density(estimate(0.0006, 0.01, 64.0))
+    assert pj.noisy(pj.NoiseEstimate(0.0001, 0.0, 0.01, 32, 2000, density=8.0, cloud_support=40))
 
 
 def test_a_dense_noisy_cloud_is_projected_with_the_support_its_density_asks(monkeypatch):
