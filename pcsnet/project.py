@@ -558,8 +558,8 @@ def smooth_points(
     weights) are made at every ``every``-th point, and each point moves onto the fit made at
     the fitted point nearest it (its own when it is one; ``every = 1``: every point onto its
     own). The fits are made to the unmoved points, ``_SMOOTH_BLOCK`` of them at a time so
-    that their arrays stay small. ``tree``: a search of ``points`` (:func:`surface_tree`)
-    when one is at hand.
+    that their arrays stay small. ``tree``: a caller's search of ``points``, not used (the
+    smoothing searches the points in its own order); the caller may free it after the call.
 
     Why (the pipeline's ``smooth_input``): on noisy input the projection's fits to the
     smoothed points, with the support the raw input's noise asks for, lie nearer the surface
@@ -574,7 +574,8 @@ def smooth_points(
     # the points in Z order, and everything below on them in that order: the fitted ones
     # are every ``every``-th along the curve (spread evenly over the surface), and the
     # searches and fits, made in that order, read one cell after another (150K points in
-    # input order: 0.52 s with the search at hand, 0.27 s sorted, its own search included)
+    # input order: 0.52 s with the search at hand; sorted, its own search included, 0.30 to
+    # 0.37 s)
     order = spatial_order(pts)
     pts = pts[order]
     tree = surface_tree(pts, k)
