@@ -411,9 +411,10 @@ def _project(
         if noise is None:
             noise = estimate_noise(unit, seed=params.seed, tree=trees[0])
         if noisy(noise):
-            # the raw input's tree serves the smoothing and is then freed; the projection
-            # builds one of the smoothed points
-            surface = smooth_points(unit, tree=trees.pop())
+            # the raw input's tree is freed: the smoothing searches the points in its own
+            # order, the projection builds a search of the smoothed points
+            trees.pop()
+            surface = smooth_points(unit)
             smoothed = {"k": SMOOTH_K}
     out, info, fits = project_auto(
         out, surface, seed=params.seed, with_fits=True, noise=noise, trees=trees or None

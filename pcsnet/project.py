@@ -550,7 +550,6 @@ def smooth_points(
     points: np.ndarray,
     k: int = SMOOTH_K,
     workers: int = -1,
-    tree: Grid | None = None,
     every: int = SMOOTH_EVERY,
 ) -> np.ndarray:
     """Copy ``(N, 3) float64`` of ``points : (N, 3)`` moved onto local quadratic fits, as
@@ -558,8 +557,8 @@ def smooth_points(
     weights) are made at every ``every``-th point, and each point moves onto the fit made at
     the fitted point nearest it (its own when it is one; ``every = 1``: every point onto its
     own). The fits are made to the unmoved points, ``_SMOOTH_BLOCK`` of them at a time so
-    that their arrays stay small. ``tree``: a caller's search of ``points``, not used (the
-    smoothing searches the points in its own order); the caller may free it after the call.
+    that their arrays stay small; the points are searched in Z order, in a search of their
+    own.
 
     Why (the pipeline's ``smooth_input``): on noisy input the projection's fits to the
     smoothed points, with the support the raw input's noise asks for, lie nearer the surface

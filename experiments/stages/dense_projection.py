@@ -25,12 +25,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from bench_clouds import dense_clouds, p2f_row  # noqa: E402
+
 import pcsnet.project as pj  # noqa: E402
-from pcsnet import bench  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
-from pcsnet.metrics import point_to_surface_distances  # noqa: E402
 from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
 
 _shipped_project_auto = pj.project_auto
 STATE = {"reference": 0, "ratio": 0.3, "floor": 100_000, "used": None, "gamma": None, "k": None}
@@ -112,38 +110,22 @@ def main() -> None:
     else:  # the lab's subsampling never runs: the product as it is
         method = "pcsnet[whole-cloud noise]" if args.whole else "pcsnet"
     rows = []
-    for fi, path in enumerate(bench.manifest_meshes(bench.DEFAULT_DATA, args.split)):
-        if args.meshes and not any(m in str(path) for m in args.meshes):
-            continue
-        v, f = read_mesh(path)
-        v = unit_sphere_frame(v).forward(v)
-        clean = sample_surface(v, f, args.n, seed=fi)[0]
-        for sigma in args.noise:
-            cloud = clean + np.random.default_rng(1000 + fi).normal(0.0, sigma, clean.shape)
-            params = SimplifyParams(points=args.n // 10, threads=args.threads, seed=0)
-            t = time.perf_counter()
-            STATE["k"] = None
-            res = simplify(cloud, params)
-            seconds = time.perf_counter() - t
-            d = point_to_surface_distances(res.points, v, f)
-            row = {
-                "mesh": str(path),
-                "n": args.n,
-                "noise": sigma,
-                "method": method,
-                "projected_on": STATE["used"],
-                "k": STATE["k"] or res.meta["project"]["k"],
-                "p2f": float(d.mean()),
-                "p2f_sq": float((d**2).mean()),
-                "seconds": seconds,
-            }
-            rows.append(row)
-            print(
-                f"{path.stem} σ={sigma}: p2f {row['p2f']:.3e} on {STATE['used']} k {row['k']} "
-                f"{seconds:.1f}s",
-                flush=True,
-            )
-            Path(args.out).write_text(json.dumps(rows, indent=1))
+    for path, v, f, sigma, cloud in dense_clouds(args.split, args.n, args.noise, args.meshes):
+        params = SimplifyParams(points=args.n // 10, threads=args.threads, seed=0)
+        STATE["k"] = None
+        t = time.perf_counter()
+        res = simplify(cloud, params)
+        row = p2f_row(path, v, f, args.n, sigma, res.points, time.perf_counter() - t)
+        row["method"] = method
+        row["projected_on"] = STATE["used"]
+        row["k"] = STATE["k"] or res.meta["project"]["k"]
+        rows.append(row)
+        print(
+            f"{path.stem} σ={sigma}: p2f {row['p2f']:.3e} on {STATE['used']} k {row['k']} "
+            f"{row['seconds']:.1f}s",
+            flush=True,
+        )
+        Path(args.out).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

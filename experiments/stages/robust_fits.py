@@ -15,7 +15,6 @@ relaxation are the shipped ones). The clouds and the scoring are those of ``pcsn
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -23,8 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from bench_clouds import quality_rows  # noqa: E402
+
 import pcsnet.project as pj  # noqa: E402
-from pcsnet import bench  # noqa: E402
 
 _shipped_fit_near = pj._fit_near
 _shipped_project_once = pj._project_once
@@ -78,19 +78,7 @@ def main() -> None:
     pj._fit_near = _robust_fit_near
     pj._project_once = _project_once
     name = f"pcsnet[robust c={args.c:g} it={args.iterations}]"
-    rows = bench.quality(
-        bench.DEFAULT_DATA,
-        args.split,
-        ["pcsnet"],
-        args.noise,
-        None,
-        threads=1,
-        scans=args.scan,
-        only=args.meshes,
-    )
-    for r in rows:
-        r["method"] = name
-    Path(args.out).write_text(json.dumps(rows, indent=1))
+    quality_rows(args.split, "pcsnet", args.noise, args.scan, args.meshes, name, args.out)
 
 
 if __name__ == "__main__":

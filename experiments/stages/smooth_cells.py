@@ -15,7 +15,6 @@ noise-range bench's).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -24,8 +23,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from bench_clouds import quality_rows  # noqa: E402
+
 import pcsnet.project as pj  # noqa: E402
-from pcsnet import bench  # noqa: E402
 from pcsnet.sampling import as_points, column_max, column_min  # noqa: E402
 
 STATE = {"per_cell": 4.0, "k": pj.SMOOTH_K}
@@ -74,19 +74,9 @@ def main() -> None:
     else:
         pj.smooth_points = smooth_cells
         name = f"pcsnet,smooth_input=on[cells of {args.per_cell:g}, k {args.k}]"
-    rows = bench.quality(
-        bench.DEFAULT_DATA,
-        args.split,
-        ["pcsnet,smooth_input=on"],
-        args.noise,
-        None,
-        threads=1,
-        scans=args.scan,
-        only=args.meshes,
+    quality_rows(
+        args.split, "pcsnet,smooth_input=on", args.noise, args.scan, args.meshes, name, args.out
     )
-    for r in rows:
-        r["method"] = name
-    Path(args.out).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

@@ -16,15 +16,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pcsnet import bench  # noqa: E402
-from pcsnet.io import read_mesh  # noqa: E402
-from pcsnet.metrics import point_to_surface_distances  # noqa: E402
+from bench_clouds import dense_clouds, p2f_row  # noqa: E402
+
 from pcsnet.pipeline import SimplifyParams, simplify  # noqa: E402
-from pcsnet.sampling import sample_surface, unit_sphere_frame  # noqa: E402
 
 
 def main() -> None:
@@ -37,35 +33,20 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     rows = []
-    for fi, path in enumerate(bench.manifest_meshes(bench.DEFAULT_DATA, args.split)):
-        name = path.parent.name + "__" + path.stem if path.parent.name else path.stem
-        if args.meshes and not any(m in str(path) for m in args.meshes):
-            continue
-        v, f = read_mesh(path)
-        v = unit_sphere_frame(v).forward(v)
-        clean = sample_surface(v, f, args.n, seed=fi)[0]
-        for sigma in args.noise:
-            cloud = clean + np.random.default_rng(1000 + fi).normal(0.0, sigma, clean.shape)
-            for smooth in ("off", "on"):
-                params = SimplifyParams(
-                    points=args.n // 10, smooth_input=smooth, threads=args.threads, seed=0
-                )
-                t = time.perf_counter()
-                res = simplify(cloud, params)
-                seconds = time.perf_counter() - t
-                d = point_to_surface_distances(res.points, v, f)
-                row = {
-                    "mesh": str(path),
-                    "n": args.n,
-                    "noise": sigma,
-                    "smooth_input": smooth,
-                    "p2f": float(d.mean()),
-                    "p2f_sq": float((d**2).mean()),
-                    "seconds": seconds,
-                }
-                rows.append(row)
-                print(f"{name} σ={sigma} smooth={smooth}: p2f {row['p2f']:.3e} {seconds:.1f}s")
-                Path(args.out).write_text(json.dumps(rows, indent=1))
+    for path, v, f, sigma, cloud in dense_clouds(args.split, args.n, args.noise, args.meshes):
+        for smooth in ("off", "on"):
+            params = SimplifyParams(
+                points=args.n // 10, smooth_input=smooth, threads=args.threads, seed=0
+            )
+            t = time.perf_counter()
+            res = simplify(cloud, params)
+            row = p2f_row(path, v, f, args.n, sigma, res.points, time.perf_counter() - t)
+            row["smooth_input"] = smooth
+            rows.append(row)
+            print(
+                f"{path.stem} σ={sigma} smooth={smooth}: p2f {row['p2f']:.3e} {row['seconds']:.1f}s"
+            )
+            Path(args.out).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
