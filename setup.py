@@ -1,6 +1,6 @@
 """Build of the optional native extensions: ``pcsnet._co3ne`` (Co3Ne over geogram) and
 ``pcsnet._fits`` (the projection's local fits, the grid neighbour search, the elimination's
-rounds and the relaxation's steps, plain C).
+rounds, the relaxation's steps and the normals' orientation, plain C).
 
 The metadata lives in pyproject.toml; this file only adds the extensions. ``_co3ne`` links
 the static ``libgeogram.a`` and the TBB/OpenMP runtimes bundled in the ``geogram`` wheel,
@@ -146,7 +146,7 @@ def fits_extension() -> list[Extension]:
         Extension(
             FITS_NAME,
             sources=[FITS_SOURCE]
-            + [f"pcsnet/_fits/{n}.c" for n in ("grid", "elimination", "relax")],
+            + [f"pcsnet/_fits/{n}.c" for n in ("grid", "elimination", "relax", "orient")],
             depends=["pcsnet/_fits/grid.h"],
             # no fused multiply-adds: the relaxation's steps match NumPy's arithmetic to the bit
             extra_compile_args=["-O2", "-fvisibility=hidden", "-g0", "-ffp-contract=off"],

@@ -25,6 +25,8 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from pcsnet.errors import ParameterError
+from pcsnet.native import fits_module
+from pcsnet.neighbours import Grid, cell_points_for, spatial_order
 from pcsnet.sampling import search_tree
 
 ATTRIBUTE_MODES = ("keep", "drop")
@@ -32,6 +34,8 @@ NORMAL_NEIGHBOURS = 16  # input points in each output point's fitted plane
 ORIENT_NEIGHBOURS = 8  # outputs linked to each other in the orientation graph
 FLAT_RATIO = 0.1  # thinnest / widest spread below which a cloud is a flat tile (oriented up)
 STATS_POINTS = 200_000  # points of the input the frame and the centre are taken on (at most)
+_GRID_LEAST = 100_000  # outputs from which the grid search (in spatial order) finds the kNN
+_NATIVE = fits_module("orient")
 
 
 @dataclass
@@ -157,26 +161,14 @@ class AttributeMap:
         m = len(pts)
         if m > 1:
             k = min(ORIENT_NEIGHBOURS + 1, m)
-            # queried in the search tree's leaf order, where neighbouring queries walk the
-            # same nodes (several times faster than the points' own order on large clouds)
-            search = search_tree(pts)
-            leaf = search.indices
-            idx = np.empty((m, k), dtype=np.intp)
-            idx[leaf] = search.query(pts[leaf], k=k, workers=workers)[1]
-            rows = np.repeat(np.arange(m), k - 1)
-            cols = idx[:, 1:].reshape(-1)
-            # weight 1 - |cos|: the tree follows the smoothest changes of direction
-            dots = np.abs((normals[idx[:, 1:]] * normals[:, None, :]).sum(axis=2)).reshape(-1)
-            graph = coo_matrix((1.0 - dots + 1e-9, (rows, cols)), shape=(m, m)).tocsr()
-            # the tree of the symmetric graph, each edge once (the upper triangle)
-            tree = minimum_spanning_tree(triu(graph + graph.T, format="csr"))
-            tree = tree + tree.T
-            n_parts, part = connected_components(tree, directed=False)
-            flip = np.zeros(m, dtype=bool)
-            for root in np.unique(part, return_index=True)[1]:
-                order, pred = breadth_first_order(tree, int(root), directed=False)
-                flip[order] = _flips(normals, order, pred)
-            normals[flip] = -normals[flip]
+            idx = _neighbours(pts, k, workers)
+            if _NATIVE is not None and m * (k - 1) < 2**32 - 1:  # Kruskal (orient.c)
+                flip = np.empty(m, dtype=np.uint8)
+                part = np.empty(m, dtype=np.int64)
+                n_parts = _NATIVE.orient(m, k, idx, np.ascontiguousarray(normals), flip, part)
+                normals[flip.view(bool)] *= -1.0
+            else:
+                normals, part, n_parts = _orient_scipy(normals, idx)
         else:
             part, n_parts = np.zeros(m, dtype=np.int64), 1
         # each connected part as a whole faces away from the centre (or up, for a tile)
@@ -184,6 +176,45 @@ class AttributeMap:
         score = np.einsum("ij,ij->i", normals, outward)
         votes = np.bincount(part, weights=score, minlength=n_parts)
         return normals * np.where(votes[part] < 0, -1.0, 1.0)[:, None]
+
+
+def _neighbours(pts: np.ndarray, k: int, workers: int) -> np.ndarray:
+    """``(M, k)`` rows of the k points of ``pts`` nearest each (itself first), queried in
+    the points' spatial order, where neighbouring queries walk the same cells (several times
+    faster than the points' own order on large clouds)."""
+    m = len(pts)
+    idx = np.empty((m, k), dtype=np.int64)
+    if m >= _GRID_LEAST:
+        order = spatial_order(pts)
+        grid = Grid(pts, cell_points_for(k))
+        idx[order] = grid.query(pts[order], k=k, workers=workers)[1].reshape(-1, k)
+        del grid
+    else:
+        search = search_tree(pts)
+        leaf = search.indices
+        idx[leaf] = search.query(pts[leaf], k=k, workers=workers)[1].reshape(-1, k)
+    return idx
+
+
+def _orient_scipy(normals: np.ndarray, idx: np.ndarray) -> tuple:
+    """:meth:`AttributeMap._orient`'s signs through SciPy's MST and a walk of each part from
+    its root, when the C build is missing: (normals flipped, part of each, parts)."""
+    m, k = idx.shape
+    rows = np.repeat(np.arange(m), k - 1)
+    cols = idx[:, 1:].reshape(-1)
+    # weight 1 - |cos|: the tree follows the smoothest changes of direction
+    dots = np.abs((normals[idx[:, 1:]] * normals[:, None, :]).sum(axis=2)).reshape(-1)
+    graph = coo_matrix((1.0 - dots + 1e-9, (rows, cols)), shape=(m, m)).tocsr()
+    # the tree of the symmetric graph, each edge once (the upper triangle)
+    tree = minimum_spanning_tree(triu(graph.maximum(graph.T), format="csr"))
+    tree = tree + tree.T
+    n_parts, part = connected_components(tree, directed=False)
+    flip = np.zeros(m, dtype=bool)
+    for root in np.unique(part, return_index=True)[1]:
+        order, pred = breadth_first_order(tree, int(root), directed=False)
+        flip[order] = _flips(normals, order, pred)
+    normals[flip] = -normals[flip]
+    return normals, part, n_parts
 
 
 def _flips(normals: np.ndarray, order: np.ndarray, pred: np.ndarray) -> np.ndarray:

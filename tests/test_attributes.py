@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pcsnet import cli
+from pcsnet import attributes, cli
 from pcsnet import io as pio
 from pcsnet.attributes import AttributeMap, for_outputs
 from pcsnet.errors import InputError
@@ -118,6 +118,27 @@ def test_fitted_normals_are_oriented_and_used_without_input_normals():
     assert AttributeMap(pts, {}, given).at(out, fitted=flipped).normal_source == "input"
     with pytest.raises(ValueError, match="fitted normals"):
         AttributeMap(pts).at(out, fitted=flipped[:10])
+
+
+@pytest.mark.skipif(attributes._NATIVE is None, reason="pcsnet._fits not built")
+@pytest.mark.parametrize("m", [3000, 120_000])  # the tree's and the grid's neighbour search
+def test_native_orientation_matches_the_scipy_tree(m, monkeypatch):
+    """orient.c (Kruskal with a parity union-find) gives the signs of SciPy's MST walked from
+    each part's root: two separate spheres, noisy normals of random sign."""
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([_sphere(m // 2, seed=1), _sphere(m - m // 2, seed=2) + [3.0, 0, 0]])
+    true = pts - np.where(pts[:, :1] > 1.5, [3.0, 0, 0], 0.0)
+    noisy = true + rng.normal(0, 0.2, true.shape)
+    noisy *= rng.choice([-1.0, 1.0], size=(m, 1)) / np.linalg.norm(noisy, axis=1, keepdims=True)
+    amap = AttributeMap(pts[::10])
+    native = amap._orient(pts, noisy.copy(), 2)
+    monkeypatch.setattr(attributes, "_NATIVE", None)
+    fallback = amap._orient(pts, noisy.copy(), 2)
+    # the same trees but where float32 weights tie (then the signs may differ at a point)
+    assert np.mean(np.all(native == fallback, axis=1)) > 0.999
+    # each sphere's normals point out of it (the noise turns none past 90°)
+    assert np.all(np.einsum("ij,ij->i", native, true) > 0)
+    assert np.all(np.einsum("ij,ij->i", fallback, true) > 0)
 
 
 def test_pipeline_normals_come_from_the_fits_and_beat_pca_under_noise():

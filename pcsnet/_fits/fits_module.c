@@ -477,6 +477,8 @@ static PyMethodDef methods[] = {
      "relax_refresh(lo, hi, m, c, k, p, cand, idx, tied) -> ties: the k nearest candidates"},
     {"cell_ranks", cell_ranks, METH_VARARGS,
      "cell_ranks(points, n, ox, oy, oz, cell, d0, d1, d2, ranks) -> occupied cells"},
+    {"orient", orient, METH_VARARGS,
+     "orient(m, k, idx, normals, flip, part) -> parts: the normals' signs along the MST"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -1,6 +1,6 @@
 /* The grid neighbour search and the cell ranks of aggregate (grid.c), the rounds of the
- * weighted sample elimination (elimination.c) and the relaxation's steps (relax.c),
- * registered by the _fits module. */
+ * weighted sample elimination (elimination.c), the relaxation's steps (relax.c) and the
+ * normals' orientation (orient.c), registered by the _fits module. */
 #ifndef PCSNET_GRID_H
 #define PCSNET_GRID_H
 #include <Python.h>
@@ -15,5 +15,6 @@ PyObject *elim_compact(PyObject *self, PyObject *args);
 PyObject *relax_near(PyObject *self, PyObject *args);
 PyObject *relax_move(PyObject *self, PyObject *args);
 PyObject *relax_refresh(PyObject *self, PyObject *args);
+PyObject *orient(PyObject *self, PyObject *args);
 
 #endif
