@@ -470,6 +470,8 @@ def cmd_batch(args) -> int:
         model=str(Path(args.model).resolve()) if args.model else None,
         relax=args.relax,
         rim_hold=args.rim_hold,
+        support_hold=args.support_hold,
+        refit=args.refit,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,

@@ -223,6 +223,8 @@ def cmd_simplify(args: argparse.Namespace) -> int:
         saliency=args.saliency,
         relax=args.relax,
         rim_hold=args.rim_hold,
+        support_hold=args.support_hold,
+        refit=args.refit,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,

@@ -2,7 +2,8 @@
 
     pcsnet-client [--server URL] simplify INPUT... -o OUT_DIR [--points N | --ratio R]
                   [--mesh ply|obj] [--format ply|xyz|pcd|las|laz] [--attributes keep|drop]
-                  [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--relax-step S]
+                  [--project auto|jet|none] [--relax N] [--[no-]rim-hold] [--support-hold R]
+                  [--[no-]refit] [--relax-step S]
                   [--fit-average auto|on|off] [--data-filter auto|on|off]
                   [--wedge on|off] [--rim-pull on|off] [--manifold on|off]
                   [--smooth-input on|off]
@@ -88,6 +89,8 @@ class Options:
     project: str = "auto"
     relax: int = 30
     rim_hold: bool = True
+    support_hold: float = 1.5
+    refit: bool = True
     relax_step: float = 0.0
     fit_average: str = "auto"
     data_filter: str = "auto"
@@ -122,6 +125,10 @@ class Options:
             data["relax"] = str(self.relax)
         if not self.rim_hold:
             data["rim_hold"] = "false"
+        if self.support_hold != 1.5:
+            data["support_hold"] = repr(self.support_hold)
+        if not self.refit:
+            data["refit"] = "false"
         if self.relax_step:
             data["relax_step"] = repr(self.relax_step)
         if self.fit_average != "auto":
@@ -549,6 +556,8 @@ def run_local(task: Task, options: Options, model: str | None, update) -> None:
         project=options.project,
         relax=options.relax,
         rim_hold=options.rim_hold,
+        support_hold=options.support_hold,
+        refit=options.refit,
         relax_step=options.relax_step,
         fit_average=options.fit_average,
         data_filter=options.data_filter,
@@ -703,6 +712,9 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.relax_step <= 1:
         print("pcsnet-client: error: --relax-step must be in [0, 1]", file=sys.stderr)
         return 2
+    if not 0 <= args.support_hold <= 100:
+        print("pcsnet-client: error: --support-hold must be in [0, 100]", file=sys.stderr)
+        return 2
     options = Options(
         points=args.points,
         ratio=args.ratio,
@@ -716,6 +728,8 @@ def main(argv: list[str] | None = None) -> int:
         project=args.project,
         relax=args.relax,
         rim_hold=args.rim_hold,
+        support_hold=args.support_hold,
+        refit=args.refit,
         relax_step=args.relax_step,
         fit_average=args.fit_average,
         data_filter=args.data_filter,

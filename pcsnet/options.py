@@ -117,7 +117,8 @@ def add_saliency_argument(parser) -> None:
 
 def add_stage_arguments(parser, project: bool = True) -> None:
     """The classical stages' switches on an argparse ``parser``: ``--relax N``,
-    ``--[no-]rim-hold``, ``--relax-step S``, ``--fit-average``, ``--data-filter``, ``--wedge``,
+    ``--[no-]rim-hold``, ``--support-hold R``, ``--[no-]refit``, ``--relax-step S``,
+    ``--fit-average``, ``--data-filter``, ``--wedge``,
     ``--rim-pull``, ``--manifold``, ``--smooth-input`` and, with ``project``, ``--project``;
     the defaults are the pipeline's (pcsnet.pipeline.SimplifyParams)."""
     import argparse
@@ -134,6 +135,22 @@ def add_stage_arguments(parser, project: bool = True) -> None:
         default=True,
         help="the relaxation holds points at the rim of the input's support (open boundaries, "
         "scan edges) from moving outwards (default: on)",
+    )
+    parser.add_argument(
+        "--support-hold",
+        type=float,
+        default=1.5,
+        metavar="R",
+        help="the relaxation keeps each point within R radii of its fit's support of where "
+        "the projection put it (the end of a thin part: past it the fit is extrapolated); "
+        "0: off (default: 1.5)",
+    )
+    parser.add_argument(
+        "--refit",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="after the relaxation, the points that left their fit's support moved onto a "
+        "fit of the input made where they are (default: on)",
     )
     parser.add_argument(
         "--relax-step",

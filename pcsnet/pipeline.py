@@ -121,6 +121,13 @@ class SimplifyParams:
     # at the rim of the input's support (an open boundary, a scan's occlusion edge) is not
     # pushed past it; False lets every point move up to a spacing in any direction
     rim_hold: bool = True
+    # the relaxation's support hold (pcsnet.relax, ``support_hold``): on the projection's
+    # fits, no point ends farther from its start than this many radii of its fit's support,
+    # beyond which the fit's quadratic is extrapolated (the end of a thin part); 0: off
+    support_hold: float = 1.5
+    # the relaxation's refit (pipeline._refit): the relaxed points that left their fit's
+    # support moved onto a fit of the input made where they are
+    refit: bool = True
     # the relaxation's step in median spacings; 0: from the input's noise as the projection
     # measured it (pcsnet.relax.step_for_noise: 0.35 on clean input, 0.5 on noisy input),
     # 0.35 when nothing was projected and in adaptive mode
@@ -207,6 +214,10 @@ class SimplifyParams:
             raise ParameterError(f"mode must be {choices(MODES)}, got {self.mode!r}")
         if not 0 <= self.relax <= 100:
             raise ParameterError(f"relax must be in [0, 100] iterations, got {self.relax}")
+        if not (0 <= self.support_hold <= 100 and math.isfinite(self.support_hold)):
+            raise ParameterError(
+                f"support_hold must be 0 (off) or in (0, 100] radii, got {self.support_hold}"
+            )
         if not 0 <= self.relax_step <= 1:
             raise ParameterError(
                 f"relax_step must be 0 (from the noise) or in (0, 1], got {self.relax_step}"
@@ -591,7 +602,7 @@ def _network_stages(
         stages.append(stage)
     if params.relax:
         report("relax", 0.0)
-        merged, stage = _relax(merged, unit[seeds], radii, fits, params, step)
+        merged, stage = _relax(merged, unit, unit[seeds], radii, fits, params, step, noise)
         stages.append(stage)
     wedged = None
     if fits is not None and params.wedge == "on":
@@ -612,6 +623,7 @@ def _network_stages(
         "relax_iterations": params.relax,
         "relax_step": step,
         "rim_hold": params.rim_hold,
+        "support_hold": params.support_hold,
         **({"refined": bool(refined)} if refinable else {}),
         "oversample": params.oversampling(),
         **({"lloyd": params.lloyd, "trim": params.trim} if radii is None else {}),
@@ -621,6 +633,31 @@ def _network_stages(
         moved, plane_normals = wedged
         normals[moved] = plane_normals[moved]
     return merged, normals, stages, run_meta
+
+
+def _refit(
+    merged: np.ndarray, projected: np.ndarray, fits: Fits, unit: np.ndarray, noise: dict
+) -> tuple[np.ndarray, dict]:
+    """The relaxation's refit: the relaxed points that ended farther from where the
+    projection put them than their fit's support radius (past the end of a thin part, where
+    the quadratic they were kept on is extrapolated) moved onto a fit of the input made
+    where they are now, with the projection's support (``noise``: its record; a plain fit
+    of the raw input, without the projection's band and blend); their rows of ``fits``
+    replaced by those fits, in place. Returns the points and the count moved."""
+    from pcsnet.project import NoiseEstimate, fit_support
+
+    far = np.flatnonzero(np.linalg.norm(merged - projected, axis=1) > fits.reach)
+    if len(far) == 0 or min(int(noise["k"]), len(unit)) < 6:
+        return merged, {"moved": 0}
+    radius = NoiseEstimate.from_record(noise).cloud_radius()
+    new = fit_support(merged[far], unit, int(noise["k"]), radius)
+    merged = merged.copy()
+    merged[far] = new.apply(merged[far])
+    for name in ("centroid", "tangents", "normal", "coef", "reach", "spread"):
+        mine, theirs = getattr(fits, name), getattr(new, name)
+        if mine is not None and theirs is not None:
+            mine[far] = theirs
+    return merged, {"moved": int(len(far))}
 
 
 def _rim_pull(
@@ -710,15 +747,19 @@ def relax_step(params: SimplifyParams, noise: dict | None) -> float:
 
 def _relax(
     merged: np.ndarray,
+    unit: np.ndarray,
     seed_points: np.ndarray,
     radii: np.ndarray | None,
     fits: Fits | None,
     params: SimplifyParams,
     step: float,
+    noise: dict | None,
 ) -> tuple[np.ndarray, StageRecord]:
     """Tangential relaxation (pcsnet.relax) of the merged points by ``step`` median spacings
-    per iteration, on the projection's fits when there are any; adaptive mode (``radii``
-    given) keeps each patch's wanted spacing."""
+    per iteration, on the projection's fits when there are any (``noise``: the projection's
+    record), then their refit (:func:`_refit`, ``params.refit``; its record under
+    ``meta["refit"]``, None when it did not run); adaptive mode (``radii`` given) keeps
+    each patch's wanted spacing."""
     from pcsnet.relax import EDGE, relax
 
     t = time.perf_counter()
@@ -727,6 +768,7 @@ def _relax(
         cell = voronoi_assign_weighted(merged, seed_points, radii)
         scale = radii[cell] / float(np.median(radii))
     surfaces = fits.surfaces() if fits is not None else None
+    projected = merged
     merged = relax(
         merged,
         iterations=params.relax,
@@ -735,8 +777,12 @@ def _relax(
         workers=params.threads,
         surfaces=surfaces,
         edge=EDGE if params.rim_hold else None,
+        support_hold=params.support_hold or None,
     )
-    return merged, StageRecord("relax", time.perf_counter() - t)
+    meta: dict[str, Any] = {"refit": None}
+    if fits is not None and params.refit and noise is not None:
+        merged, meta["refit"] = _refit(merged, projected, fits, unit, noise)
+    return merged, StageRecord("relax", time.perf_counter() - t, meta)
 
 
 def merge_patches(

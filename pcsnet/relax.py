@@ -39,6 +39,7 @@ STEP = 0.35  # move per iteration, in median spacings, on clean input
 # it costs 9% of p2f and 8% of D_h (experiments/results-history.md)
 NOISY_STEP = 0.5
 NOISY_RATIO = (0.05, 0.2)  # σ / r of the input's noise estimate over which the step ramps
+SUPPORT_HOLD = 1.5  # the farthest a point may end from its start, in its support's radii
 
 
 def rim_measure(
@@ -125,6 +126,7 @@ def relax(
     workers: int = 0,
     surfaces: tuple[np.ndarray, ...] | None = None,
     edge: tuple[float, float] | None = EDGE,
+    support_hold: float | None = SUPPORT_HOLD,
 ) -> np.ndarray:
     """Relaxed copy ``(M, 3) float64`` of ``points : (M, 3)``.
 
@@ -152,6 +154,13 @@ def relax(
     otherwise carry a rim point past the surface's end, where its quadratic is
     extrapolated. The hold needs ``surfaces`` (their supports are the input's; the cloud's
     own fits say nothing of where the input ends); None turns it off.
+
+    ``support_hold`` h: with ``surfaces``, no point ends farther than h times its support's
+    radius from its start (the tighter of this and ``max_shift``). On clean input a fit's
+    support is under a spacing across: at the end of a thin part the one-sided push would
+    otherwise carry a point along its quadratic, extrapolated past the end (val meshes at
+    σ = 0: 6% of the points travelled farther than their support's radius, and their mean
+    distance to the surface grew 3–6 times); None turns it off.
     Deterministic; ``iterations = 0`` returns a copy.
     """
     base = as_points(points).astype(np.float64)
@@ -195,6 +204,7 @@ def relax(
             lanes,
             surfaces,
             edge,
+            support_hold,
         )
     out = np.empty_like(moved)
     out[order] = moved
@@ -214,6 +224,7 @@ def _relax(
     lanes,
     surfaces,
     edge,
+    support_hold,
 ):
     """The body of :func:`relax`, its row blocks run by ``lanes`` threads of ``pool``."""
     m = len(base)
@@ -274,6 +285,11 @@ def _relax(
     if outward is not None:
         outward, free = outward.T.astype(ftype), free.astype(ftype)
     s = s.astype(ftype)
+    # the support hold: no point ends farther from its start than support_hold radii of its
+    # surface's support, beyond which its quadratic is extrapolated
+    reach_cap = None
+    if support_hold is not None and surfaces is not None:
+        reach_cap = (support_hold * reach).astype(ftype)
     # the rows are cut into blocks of about _BLOCK rows, shared out among the workers; a
     # block's step reads every row's position of the last iteration and writes its own rows
     # of the next, so the blocks only meet at the global median spacing h: same arithmetic
@@ -283,7 +299,7 @@ def _relax(
     native = _NATIVE is not None and ftype is np.float32 and cand.dtype == np.int32
     if native and cand.shape[1] <= _NATIVE_CANDIDATES:
         loop = (iterations, step, neighbours, scale is not None, max_shift, run, blocks, cand)
-        p = _native_loop(*loop, c0, t0, t1, nrm, cf, start, s, free, outward)
+        p = _native_loop(*loop, c0, t0, t1, nrm, cf, start, s, free, outward, reach_cap)
         return p.astype(np.float64) + origin
     p = start.copy()
     nxt = np.empty_like(p)
@@ -313,6 +329,8 @@ def _relax(
         if first:
             cap = max_shift[r] if np.ndim(max_shift) else max_shift
             limit[r] = cap * h * s[r]  # in the spacing of the first iteration
+            if reach_cap is not None:
+                limit[r] = np.minimum(limit[r], reach_cap[r])
         off, d, rel = away[i]
         w = np.exp(-((rel / h) ** 2))
         # Σ w·(away / d) / Σ w: a Gaussian-weighted mean of the unit directions
@@ -356,7 +374,7 @@ def _relax(
 
 def _native_loop(
     iterations, step, neighbours, scaled, max_shift, run, blocks, cand,
-    c0, t0, t1, nrm, cf, start, s, free, outward,
+    c0, t0, t1, nrm, cf, start, s, free, outward, reach_cap,
 ):  # fmt: skip
     """The loop of :func:`_relax` through the C steps (``pcsnet._fits``): the same
     arithmetic on the same float32 values (the loop's ``(3, M)`` arrays), laid out for them
@@ -402,6 +420,8 @@ def _native_loop(
         if first:
             cap = max_shift[r] if np.ndim(max_shift) else max_shift
             limit[r] = cap * h * s[r]
+            if reach_cap is not None:
+                limit[r] = np.minimum(limit[r], reach_cap[r])
         w = np.exp(-((rel[i] / h) ** 2))
         args = (r.start, r.stop, m, neighbours, np.float32(step * h), int(held), p, idx)
         _NATIVE.relax_move(*args, w, rec, limit, nxt)

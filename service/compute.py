@@ -69,6 +69,8 @@ class SimplifyRequest:
     project: str = "auto"
     relax: int = 30
     rim_hold: bool = True
+    support_hold: float = 1.5
+    refit: bool = True
     relax_step: float = 0.0
     saliency: str = "geometric"  # adaptive mode's ŝ
     fit_average: str = "auto"
@@ -117,6 +119,8 @@ class SimplifyRequest:
             project=self.project,
             relax=self.relax,
             rim_hold=self.rim_hold,
+            support_hold=self.support_hold,
+            refit=self.refit,
             relax_step=self.relax_step,
             fit_average=self.fit_average,
             data_filter=self.data_filter,
@@ -155,6 +159,19 @@ def simplify_form(
     relax: Annotated[int, Form(ge=0, le=100, description="relaxation iterations (0: none)")] = 30,
     rim_hold: Annotated[
         bool, Form(description="the relaxation holds points at the rim of the input")
+    ] = True,
+    support_hold: Annotated[
+        float,
+        Form(
+            ge=0,
+            le=100,
+            description="the relaxation keeps each point within this many radii of its "
+            "fit's support (0: off)",
+        ),
+    ] = 1.5,
+    refit: Annotated[
+        bool,
+        Form(description="the relaxed points that left their fit's support are refitted"),
     ] = True,
     relax_step: Annotated[
         float,
@@ -235,6 +252,8 @@ def simplify_form(
         project=project,
         relax=relax,
         rim_hold=rim_hold,
+        support_hold=support_hold,
+        refit=refit,
         relax_step=relax_step,
         saliency=saliency,
         fit_average=fit_average,

@@ -234,6 +234,36 @@ def test_cli_rim_hold_switch_reaches_the_pipeline(tmp_path):
         np.testing.assert_allclose(outs[flag], want.points, atol=1e-9)
 
 
+def test_cli_support_hold_and_refit_reach_the_pipeline(tmp_path):
+    """``--support-hold R`` and ``--[no-]refit`` set the relaxation's hold and refit: on a
+    clean cone (a thin part's end) each setting gives the library call's points, and turning
+    both off gives other points; a negative hold is refused with exit 2."""
+    import trimesh
+
+    from pcsnet.cli import main
+    from pcsnet.pipeline import SimplifyParams, simplify
+    from pcsnet.sampling import sample_surface
+
+    cone = trimesh.creation.cone(radius=0.05, height=1.0, sections=64)
+    cloud = sample_surface(np.asarray(cone.vertices), np.asarray(cone.faces), 8000, seed=1)[0]
+    src = tmp_path / "in.ply"
+    pcsnet.write(src, cloud)
+    cases = {"default": ([], {}), "off": (["--support-hold", "0", "--no-refit"], {})}
+    cases["off"][1].update(support_hold=0.0, refit=False)
+    outs = {}
+    for name, (flags, kw) in cases.items():
+        out = tmp_path / f"{name}.ply"
+        argv = ["simplify", str(src), "-o", str(out), "--points", "800", "--quiet", *flags]
+        assert main(argv) == 0
+        outs[name] = pcsnet.read(out).points
+        want = simplify(cloud, SimplifyParams(points=800, **kw))
+        np.testing.assert_allclose(outs[name], want.points, atol=1e-9)
+    assert not np.array_equal(outs["default"], outs["off"])
+    bad = ["simplify", str(src), "-o", str(tmp_path / "x.ply"), "--support-hold", "-1"]
+    assert main([*bad, "--quiet"]) == 2
+    assert not (tmp_path / "x.ply").exists()
+
+
 def test_cli_relax_step_reaches_the_pipeline(tmp_path, torus):
     """``--relax-step`` sets the relaxation's step: a fixed step gives other points than the
     noise-chosen default, and each equals the library call with that setting."""

@@ -68,10 +68,13 @@ uploads = st.one_of(
     st.binary(max_size=512).map(lambda b: (b, None)),
 )
 filenames = st.sampled_from([*POINT_READ_FORMATS, ".PLY", ".bin", ""]).map(lambda e: f"cloud{e}")
-# a size that the service accepts more often than schemathesis' own (it often sends both)
+# a size that the service accepts more often than schemathesis' own (it often sends both):
+# first a count below every generated cloud's size (a mesh needs 4 points), so that the
+# real clouds reach the pipeline whatever the other fields draw
 sizes = st.one_of(
-    st.integers(1, 3000).map(lambda m: {"points": m, "ratio": None}),
+    st.integers(4, 39).map(lambda m: {"points": m, "ratio": None}),
     st.floats(0, 1, exclude_min=True, exclude_max=True).map(lambda r: {"points": None, "ratio": r}),
+    st.integers(1, 3000).map(lambda m: {"points": m, "ratio": None}),
 )
 
 

@@ -205,3 +205,47 @@ def test_relax_c_steps_refuse_bad_rows_and_indices():
     cand, idx = np.full((10, 3), -1, dtype=np.int32), np.zeros((10, 1), dtype=np.int64)
     with pytest.raises(ValueError, match="outside the points"):
         native.relax_refresh(0, 2, 10, 3, 1, p, cand, idx, np.zeros(2, dtype=np.int64))
+
+
+def test_relax_support_hold_keeps_points_within_their_support():
+    """On clean input a fit's support is under a spacing across: with ``support_hold`` h no
+    point ends more than h radii of its fit's support from its start, where without it the
+    push carries some past the support (there the quadratic is extrapolated)."""
+    from pcsnet.project import fit_at
+
+    rng = np.random.default_rng(8)
+    v = rng.normal(size=(30000, 3))
+    surface = v / np.linalg.norm(v, axis=1, keepdims=True)
+    start = surface[rng.choice(len(surface), 3000, replace=False)]
+    fits = fit_at(start, surface, 12)
+    moved = fits.apply(start)
+    free = relax(moved, iterations=30, surfaces=fits.surfaces(), support_hold=None)
+    held = relax(moved, iterations=30, surfaces=fits.surfaces(), support_hold=1.0)
+    travel = [np.linalg.norm(p - moved, axis=1) / fits.reach for p in (free, held)]
+    assert (travel[0] > 1.0).mean() > 0.01
+    assert travel[1].max() <= 1.0 + 1e-4  # float32 steps
+    assert spacing_cv(held) < 0.7 * spacing_cv(moved)  # it still evens the spacing
+
+
+def test_refit_puts_the_points_at_a_thin_parts_end_back_on_the_surface():
+    """A clean cone: the relaxation pushes the points near its tip along their fits past
+    the tip; the support hold and the refit keep them on the surface (default), without
+    them the mean distance to the cone is much larger, at the tip most."""
+    from pcsnet.metrics import point_to_surface_distances
+    from pcsnet.pipeline import SimplifyParams, simplify
+
+    cone = trimesh.creation.cone(radius=0.05, height=1.0, sections=64)
+    v, f = np.asarray(cone.vertices), np.asarray(cone.faces)
+    cloud = sample_surface(v, f, 30000, seed=0)[0]
+    res = {}
+    for name, kw in (("default", {}), ("off", {"support_hold": 0.0, "refit": False})):
+        res[name] = simplify(cloud, SimplifyParams(points=3000, **kw))
+    dist = {k: point_to_surface_distances(r.points, v, f) for k, r in res.items()}
+    tip = {k: r.points[:, 2] > 0.8 for k, r in res.items()}
+    assert dist["default"].mean() < 0.75 * dist["off"].mean()
+    assert dist["default"][tip["default"]].mean() < 0.75 * dist["off"][tip["off"]].mean()
+    assert res["default"].meta["refit"]["moved"] > 0
+    assert res["off"].meta["refit"] is None
+    assert res["default"].meta["support_hold"] == 1.5 and res["off"].meta["support_hold"] == 0
+    with pytest.raises(ValueError, match="support_hold"):
+        simplify(cloud, SimplifyParams(points=3000, support_hold=-1.0))

@@ -146,9 +146,10 @@ def test_simplify_xyz_ratio_and_baseline(client, cloud):
 
 
 def test_classical_stages_are_switchable_over_http(client, cloud, torus, service_model):
-    """``project``, ``relax``, ``rim_hold``, ``relax_step``, ``fit_average`` and
-    ``data_filter`` reach the pipeline: each setting gives the library call's points with the
-    same setting, and turning the stages off gives other points than the defaults."""
+    """``project``, ``relax``, ``rim_hold``, ``support_hold``, ``refit``, ``relax_step``,
+    ``fit_average`` and ``data_filter`` reach the pipeline: each setting gives the library
+    call's points with the same setting, and turning the stages off gives other points than
+    the defaults."""
     from pcsnet.pipeline import SimplifyParams, simplify
 
     outs = {}
@@ -156,6 +157,7 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
         ("default", {}),
         ("off", {"project": "none", "relax": "0"}),
         ("loose", {"rim_hold": "false", "relax_step": "0.6", "relax": "10"}),
+        ("unheld", {"support_hold": "0", "refit": "false"}),
         ("averaged", {"fit_average": "on"}),
         ("filtered", {"data_filter": "on"}),
     ):
@@ -165,11 +167,13 @@ def test_classical_stages_are_switchable_over_http(client, cloud, torus, service
         outs[name] = read_points_bytes(r.content, "out.ply").points
     assert not np.array_equal(outs["default"], outs["off"])
     assert not np.array_equal(outs["default"], outs["loose"])
+    assert not np.array_equal(outs["default"], outs["unheld"])
     assert not np.array_equal(outs["default"], outs["averaged"])
     assert not np.array_equal(outs["default"], outs["filtered"])
     settings = {
         "off": {"project": "none", "relax": 0},
         "loose": {"rim_hold": False, "relax_step": 0.6, "relax": 10},
+        "unheld": {"support_hold": 0.0, "refit": False},
         "averaged": {"fit_average": "on"},
         "filtered": {"data_filter": "on"},
     }
