@@ -37,7 +37,9 @@ def fps_seeds(points: np.ndarray, k: int, seed: int) -> np.ndarray:
     return sub[farthest_point_sampling(pts[sub], k, seed)]
 
 
-def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: int) -> np.ndarray:
+def lloyd_seeds(
+    points: np.ndarray, seeds: np.ndarray, iterations: int, seed: int, weighted: bool = True
+) -> np.ndarray:
     """``iterations`` Lloyd steps on the seed indices ``seeds : (K,)`` of ``points : (N, 3)``:
     each seed moves to the input point nearest the centroid of its Voronoi cell, every input
     point weighted by the surface area it stands for (the squared distance to its 8th nearest
@@ -45,7 +47,8 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     out of nearly equal area, so that the m outputs of every patch have the same spacing. The
     steps run on a random subsample of ``LLOYD_POINTS_PER_CELL`` points per cell (at least
     ``LLOYD_MIN_POINTS``): enough for the centroids. A step whose seeds would collide (two
-    snapped to one point) is not taken. Returns ``(K,) int64`` indices into ``points``."""
+    snapped to one point) is not taken. ``weighted`` False: every point weighs the same (the
+    lab's comparison). Returns ``(K,) int64`` indices into ``points``."""
     pts = as_points(points)
     idx = np.asarray(seeds, dtype=np.int64)
     if iterations <= 0 or len(idx) < 2:
@@ -63,10 +66,11 @@ def lloyd_seeds(points: np.ndarray, seeds: np.ndarray, iterations: int, seed: in
     # several times faster than the random order of the subsample) and are scattered back
     leaf = tree.indices
     ordered = cloud[leaf]
-    kk = min(9, len(cloud))
-    area = np.empty(len(cloud))
-    area[leaf] = tree.query(ordered, k=kk, workers=-1)[0][:, -1] ** 2
-    area = np.maximum(area, 1e-30)
+    area = np.ones(len(cloud))
+    if weighted:
+        kk = min(9, len(cloud))
+        area[leaf] = tree.query(ordered, k=kk, workers=-1)[0][:, -1] ** 2
+        area = np.maximum(area, 1e-30)
     cur = pts[idx]
     label = np.empty(len(cloud), dtype=np.intp)
     for _ in range(iterations):

@@ -17,8 +17,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pcsnet import bench, patches, pipeline  # noqa: E402
@@ -26,37 +24,7 @@ from pcsnet import bench, patches, pipeline  # noqa: E402
 
 def lloyd_counts(points, seeds, iterations, seed):
     """:func:`pcsnet.patches.lloyd_seeds` with every input point weighing the same."""
-    from scipy.spatial import cKDTree
-
-    pts = patches.as_points(points)
-    idx = np.asarray(seeds, dtype=np.int64)
-    if iterations <= 0 or len(idx) < 2:
-        return idx
-    n, k = len(pts), len(idx)
-    size = min(n, max(patches.LLOYD_MIN_POINTS, patches.LLOYD_POINTS_PER_CELL * k))
-    sub = np.arange(n)
-    if size < n:
-        sub = np.sort(np.random.default_rng(seed + 1).choice(n, size, replace=False))
-    cloud = pts[sub]
-    tree = cKDTree(cloud, balanced_tree=False)
-    leaf = tree.indices
-    ordered = cloud[leaf]
-    area = np.ones(len(cloud))
-    cur = pts[idx]
-    label = np.empty(len(cloud), dtype=np.intp)
-    for _ in range(iterations):
-        label[leaf] = patches._nearest_seed(cur, ordered)
-        mass = np.bincount(label, area, k)
-        cen = np.stack([np.bincount(label, area * cloud[:, c], k) for c in range(3)], axis=1)
-        moved = mass > 0
-        cen[moved] /= mass[moved, None]
-        cen[~moved] = cur[~moved]
-        new = sub[tree.query(cen, k=1, workers=-1)[1]]
-        new[~moved] = idx[~moved]
-        if len(np.unique(new)) < k:
-            break
-        idx, cur = new, pts[new]
-    return idx
+    return patches.lloyd_seeds(points, seeds, iterations, seed, weighted=False)
 
 
 def main() -> None:
