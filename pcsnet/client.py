@@ -47,7 +47,7 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from pcsnet.options import add_saliency_argument, add_stage_arguments
+from pcsnet.options import SUPPORT_HOLD, add_saliency_argument, add_stage_arguments
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 # what pcsnet.io reads (kept here so that the client needs neither numpy nor the core)
@@ -89,7 +89,7 @@ class Options:
     project: str = "auto"
     relax: int = 30
     rim_hold: bool = True
-    support_hold: float = 1.5
+    support_hold: float = SUPPORT_HOLD
     refit: bool = True
     relax_step: float = 0.0
     fit_average: str = "auto"
@@ -125,7 +125,7 @@ class Options:
             data["relax"] = str(self.relax)
         if not self.rim_hold:
             data["rim_hold"] = "false"
-        if self.support_hold != 1.5:
+        if self.support_hold != SUPPORT_HOLD:
             data["support_hold"] = repr(self.support_hold)
         if not self.refit:
             data["refit"] = "false"

@@ -33,6 +33,9 @@ MANIFOLD = ("on", "off")
 # the projection's fits made to the input after jet smoothing (pcsnet.project.smooth_points),
 # on noisy input: off (the default), on
 SMOOTH_INPUT = ("off", "on")
+# the relaxation's support hold (pcsnet.relax): the farthest a point may end from where the
+# projection put it, in radii of its fit's support; 0 turns it off
+SUPPORT_HOLD = 1.5
 ATTRIBUTES = ("keep", "drop")  # the input's per-point fields carried onto the output
 
 OUTPUTS = ("points", "mesh")  # what the service answers
@@ -139,11 +142,11 @@ def add_stage_arguments(parser, project: bool = True) -> None:
     parser.add_argument(
         "--support-hold",
         type=float,
-        default=1.5,
+        default=SUPPORT_HOLD,
         metavar="R",
         help="the relaxation keeps each point within R radii of its fit's support of where "
         "the projection put it (the end of a thin part: past it the fit is extrapolated); "
-        "0: off (default: 1.5)",
+        "0: off (default: %(default)s)",
     )
     parser.add_argument(
         "--refit",

@@ -36,6 +36,7 @@ from pcsnet.options import (
     RIM_PULL,
     SALIENCY_SOURCES,
     SMOOTH_INPUT,
+    SUPPORT_HOLD,
     TRIMS,
     WEDGE,
     choices,
@@ -124,7 +125,7 @@ class SimplifyParams:
     # the relaxation's support hold (pcsnet.relax, ``support_hold``): on the projection's
     # fits, no point ends farther from its start than this many radii of its fit's support,
     # beyond which the fit's quadratic is extrapolated (the end of a thin part); 0: off
-    support_hold: float = 1.5
+    support_hold: float = SUPPORT_HOLD
     # the relaxation's refit (pipeline._refit): the relaxed points that left their fit's
     # support moved onto a fit of the input made where they are
     refit: bool = True

@@ -21,6 +21,7 @@ import numpy as np
 
 from pcsnet.native import fits_module
 from pcsnet.neighbours import Grid, cell_points_for
+from pcsnet.options import SUPPORT_HOLD
 from pcsnet.sampling import as_points, search_tree
 
 # the loop's two steps in C (float32, the same arithmetic as the NumPy steps below), or None
@@ -39,7 +40,6 @@ STEP = 0.35  # move per iteration, in median spacings, on clean input
 # it costs 9% of p2f and 8% of D_h (experiments/results-history.md)
 NOISY_STEP = 0.5
 NOISY_RATIO = (0.05, 0.2)  # σ / r of the input's noise estimate over which the step ramps
-SUPPORT_HOLD = 1.5  # the farthest a point may end from its start, in its support's radii
 
 
 def rim_measure(

@@ -36,6 +36,7 @@ from pcsnet.options import (
     RIM_PULL,
     SALIENCY_SOURCES,
     SMOOTH_INPUT,
+    SUPPORT_HOLD,
     WEDGE,
     choices,
 )
@@ -69,7 +70,7 @@ class SimplifyRequest:
     project: str = "auto"
     relax: int = 30
     rim_hold: bool = True
-    support_hold: float = 1.5
+    support_hold: float = SUPPORT_HOLD
     refit: bool = True
     relax_step: float = 0.0
     saliency: str = "geometric"  # adaptive mode's ŝ
@@ -168,7 +169,7 @@ def simplify_form(
             description="the relaxation keeps each point within this many radii of its "
             "fit's support (0: off)",
         ),
-    ] = 1.5,
+    ] = SUPPORT_HOLD,
     refit: Annotated[
         bool,
         Form(description="the relaxed points that left their fit's support are refitted"),
